@@ -1,0 +1,365 @@
+"""The distance and centroid MPC problems of SPEC §3: data, objective, gradient, constraints.
+
+Both problems share one linear prediction of "features" ``X(k) = S p(k)`` (S = H^T for the
+distance problem, S = Cc for the centroid one), affine in the stacked follower inputs ``z``:
+
+    X(k) = X0(k) + (G z)(k),   k = 1..Np,
+
+with ``z = vec(U_F)`` ordered (control step, follower, x/y). They differ in the residual:
+``yd - ||X_e(k)||^2`` per edge (distance) or ``yd - X(k)`` (centroid). The objective is
+
+    J(z) = q ||r(z)||^2 + r ||D z - d0||^2                              (SPEC §3)
+
+where ``D z - d0`` stacks the input increments Δu_F(0..Nc-1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InvalidInputError
+from .formation import Formation, Graph
+
+INPUT_SETS = ("box", "norm")
+
+
+def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(name, f"must be numeric ({exc})") from None
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = " x ".join("?" if s is None else str(s) for s in shape)
+        raise InvalidInputError(name, f"must have shape {want}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(name, "contains NaN or infinite values")
+    return arr
+
+
+def _positive(name: str, value, integer: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InvalidInputError(name, f"must be a number, got {value!r}") from None
+    if not np.isfinite(v) or v <= 0:
+        raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
+    if integer and v != int(v):
+        raise InvalidInputError(name, f"must be an integer, got {value!r}")
+    return int(v) if integer else v
+
+
+@dataclass(frozen=True, eq=False)
+class MPCProblem:
+    """Common data of both MPC problems (SPEC §3), all in the leader frame R.
+
+    Parameters
+    ----------
+    positions : (N, 2) current positions, row 0 the leader.
+    previous_inputs : (N, 2) inputs applied at t-1 (the leader's row is not used).
+    leader_inputs : (Np, 2) predicted leader inputs over the horizon.
+    prediction_horizon, control_horizon : Np and Nc (Nc <= Np).
+    sample_time : Te in seconds.
+    q, r : tracking and input-rate weights (Q = q I, R = r I).
+    v_lim, a_lim : input magnitude (m/s) and rate (m/s^2) limits; per step ``a_lim * Te``.
+    input_set : "box" (componentwise, the paper's) or "norm" (per-robot Euclidean norms).
+    initial_guess : optional (Nc, N-1, 2) start for iterative solvers.
+    """
+
+    positions: np.ndarray
+    previous_inputs: np.ndarray
+    leader_inputs: np.ndarray
+    prediction_horizon: int = 20
+    control_horizon: int = 4
+    sample_time: float = 0.05
+    q: float = 1.0
+    r: float = 0.05
+    v_lim: float = 5.0
+    a_lim: float = 15.0
+    input_set: str = "box"
+    initial_guess: np.ndarray | None = None
+
+    kind = "abstract"
+
+    def __post_init__(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        Np = _positive("horizon.prediction", self.prediction_horizon, integer=True)
+        Nc = _positive("horizon.control", self.control_horizon, integer=True)
+        if Nc > Np:
+            raise InvalidInputError("horizon.control", f"Nc = {Nc} exceeds Np = {Np}")
+        set_("prediction_horizon", Np)
+        set_("control_horizon", Nc)
+        for name, key in (("sample_time", "sample_time"), ("weights.q", "q"),
+                          ("limits.v_lim", "v_lim"), ("limits.a_lim", "a_lim")):
+            set_(key, _positive(name, getattr(self, key)))
+        try:
+            r = float(self.r)
+        except (TypeError, ValueError):
+            raise InvalidInputError("weights.r", f"must be a number, got {self.r!r}") from None
+        if not np.isfinite(r) or r < 0:
+            raise InvalidInputError("weights.r", f"must be non-negative and finite, got {self.r!r}")
+        set_("r", r)
+        p = _array("positions", self.positions, (None, 2))
+        if len(p) < 2:
+            raise InvalidInputError("positions", "needs a leader and at least one follower")
+        set_("positions", p)
+        N = len(p)
+        set_("previous_inputs", _array("previous_inputs", self.previous_inputs, (N, 2)))
+        set_("leader_inputs", _array("leader_inputs", self.leader_inputs, (Np, 2)))
+        if self.input_set not in INPUT_SETS:
+            raise InvalidInputError("input_set", f"must be one of {INPUT_SETS}, got {self.input_set!r}")
+        if self.initial_guess is not None:
+            set_("initial_guess", _array("initial_guess", self.initial_guess, (Nc, N - 1, 2)))
+        self._check_previous_inputs()
+
+    def _check_previous_inputs(self) -> None:
+        # Δu_F(0) = u_F(0) - u_F(t-1) must fit the rate limit with u_F(0) in the input set;
+        # that is possible iff u_F(t-1) lies within the input set grown by a_lim*Te.
+        prev = self.previous_inputs[1:]
+        slack = self.v_lim + self.a_lim * self.sample_time
+        size = np.abs(prev) if self.input_set == "box" else np.linalg.norm(prev, axis=1)
+        bad = np.argwhere(size > slack * (1 + 1e-12))
+        if bad.size:
+            i = int(bad[0][0]) + 1
+            raise InvalidInputError(
+                f"previous_inputs[{i}]",
+                f"{self.previous_inputs[i].tolist()} lies more than a_lim*Te outside the "
+                f"{self.input_set} input set of radius v_lim = {self.v_lim}: the first rate "
+                "constraint is infeasible",
+            )
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_robots(self) -> int:
+        return len(self.positions)
+
+    @property
+    def n_followers(self) -> int:
+        return self.n_robots - 1
+
+    @property
+    def n_vars(self) -> int:
+        return self.control_horizon * self.n_followers * 2
+
+    @property
+    def rate_limit(self) -> float:
+        """Per-step bound on the input change, ``a_lim * Te``."""
+        return self.a_lim * self.sample_time
+
+    @property
+    def input_shape(self) -> tuple[int, int, int]:
+        return (self.control_horizon, self.n_followers, 2)
+
+    # ------------------------------------------------------------------ prediction model
+    def _feature_matrix(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @cached_property
+    def _hold(self) -> np.ndarray:
+        """M (Np x Nc): M[k-1, c] counts the steps j < k whose input is u_F(c) (inputs held
+        beyond Nc)."""
+        Np, Nc = self.prediction_horizon, self.control_horizon
+        k = np.arange(1, Np + 1)[:, None]
+        c = np.arange(Nc)[None, :]
+        M = (k > c).astype(float)
+        M[:, -1] = np.maximum(0, k[:, 0] - (Nc - 1))
+        return M
+
+    @cached_property
+    def prediction_matrix(self) -> sp.csr_matrix:
+        """G: z -> stacked features X(1..Np), shape (Np * rows * 2, n_vars)."""
+        S_followers = self._feature_matrix()[:, 1:]
+        G = sp.kron(sp.csr_matrix(self._hold), sp.kron(sp.csr_matrix(S_followers), sp.eye(2)))
+        return sp.csr_matrix(self.sample_time * G)
+
+    @cached_property
+    def free_features(self) -> np.ndarray:
+        """X0(k), k = 1..Np (Np, rows, 2): the features with all follower inputs zero."""
+        S = self._feature_matrix()
+        leader_travel = self.sample_time * np.cumsum(self.leader_inputs, axis=0)  # after k steps
+        P = np.repeat(self.positions[None], self.prediction_horizon, axis=0)
+        P[:, 0, :] += leader_travel
+        return np.einsum("rn,knd->krd", S, P)
+
+    @cached_property
+    def increment_matrix(self) -> sp.csr_matrix:
+        """D (n x n) with ``D z - d0`` = Δu_F(0..Nc-1)."""
+        Nc = self.control_horizon
+        Dm = sp.eye(Nc) - sp.eye(Nc, k=-1)
+        return sp.csr_matrix(sp.kron(Dm, sp.eye(2 * self.n_followers)))
+
+    @cached_property
+    def increment_offset(self) -> np.ndarray:
+        """d0: the previous follower inputs in the first block, zero elsewhere."""
+        d0 = np.zeros(self.n_vars)
+        d0[: 2 * self.n_followers] = self.previous_inputs[1:].ravel()
+        return d0
+
+    def features(self, z: np.ndarray) -> np.ndarray:
+        """X(1..Np) for stacked inputs z, shape (Np, rows, 2)."""
+        return self.free_features + (self.prediction_matrix @ z).reshape(self.free_features.shape)
+
+    # ------------------------------------------------------------------ objective
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def residual_jacobian(self, z: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _flat(self, inputs) -> np.ndarray:
+        z = np.asarray(inputs, dtype=float)
+        if z.size != self.n_vars:
+            raise InvalidInputError(
+                "inputs", f"must have {self.input_shape} = {self.n_vars} entries, got {z.shape}"
+            )
+        return z.reshape(-1)
+
+    def increments(self, inputs) -> np.ndarray:
+        """Δu_F(0..Nc-1), shape (Nc, N-1, 2)."""
+        z = self._flat(inputs)
+        return (self.increment_matrix @ z - self.increment_offset).reshape(self.input_shape)
+
+    def objective(self, inputs) -> float:
+        """J of SPEC §3 for inputs of shape (Nc, N-1, 2) (or flat)."""
+        z = self._flat(inputs)
+        res = self.residuals(z)
+        inc = self.increment_matrix @ z - self.increment_offset
+        return float(self.q * res @ res + self.r * inc @ inc)
+
+    def gradient(self, inputs) -> np.ndarray:
+        """dJ/dU, same shape as ``inputs``."""
+        shape = np.shape(inputs)
+        z = self._flat(inputs)
+        res = self.residuals(z)
+        inc = self.increment_matrix @ z - self.increment_offset
+        g = 2 * self.q * (self.residual_jacobian(z).T @ res) + 2 * self.r * (self.increment_matrix.T @ inc)
+        return np.asarray(g).reshape(shape)
+
+    def constraint_violation(self, inputs) -> float:
+        """Largest violation of the input and rate constraints (0 when feasible)."""
+        U = self._flat(inputs).reshape(self.input_shape)
+        dU = self.increments(U)
+        if self.input_set == "box":
+            size_u, size_du = np.abs(U), np.abs(dU)
+        else:
+            size_u, size_du = np.linalg.norm(U, axis=2), np.linalg.norm(dU, axis=2)
+        return float(max(0.0, np.max(size_u - self.v_lim), np.max(size_du - self.rate_limit)))
+
+    def default_guess(self) -> np.ndarray:
+        """The instance's initial guess, else the previous follower inputs held (Nc, N-1, 2)."""
+        if self.initial_guess is not None:
+            return self.initial_guess.copy()
+        return np.repeat(self.previous_inputs[1:][None], self.control_horizon, axis=0)
+
+    def shape_key(self) -> tuple:
+        """Everything that fixes the structure of the optimization problem (not its data)."""
+        return (self.kind, self.n_robots, self._structure(), self.prediction_horizon,
+                self.control_horizon, self.input_set)
+
+    def _structure(self) -> tuple:
+        return ()
+
+    def replace(self, **changes) -> MPCProblem:
+        """A copy with some fields changed (validated again)."""
+        import dataclasses
+
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True, eq=False)
+class DistanceMPC(MPCProblem):
+    """Distance-based MPC (SPEC §3): squared edge lengths track ``yd = d*^2``; nonconvex."""
+
+    edges: tuple = ()
+    desired_distances: np.ndarray = None  # type: ignore[assignment]
+
+    kind = "distance"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.desired_distances is None:
+            raise InvalidInputError("desired_distances", "is required for a distance problem")
+        edges = tuple(tuple(e) for e in self.edges) if len(self.edges) else ()
+        formation = Formation(Graph(self.n_robots, edges), self.desired_distances)
+        object.__setattr__(self, "edges", formation.graph.edges)
+        object.__setattr__(self, "desired_distances", formation.distances)
+
+    @classmethod
+    def from_formation(cls, formation: Formation, **data) -> DistanceMPC:
+        return cls(edges=formation.graph.edges, desired_distances=formation.distances, **data)
+
+    @cached_property
+    def graph(self) -> Graph:
+        return Graph(self.n_robots, self.edges)
+
+    def _feature_matrix(self) -> np.ndarray:
+        return self.graph.incidence().T
+
+    def _structure(self) -> tuple:
+        return self.edges
+
+    @property
+    def n_residuals(self) -> int:
+        return self.prediction_horizon * len(self.edges)
+
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        X = self.features(z)
+        return (self.desired_distances[None, :] ** 2 - np.sum(X * X, axis=2)).reshape(-1)
+
+    def residual_jacobian(self, z: np.ndarray) -> np.ndarray:
+        """d r / d z (Np*m x n): row (k, e) is ``-2 x_e(k)^T G_(k,e)``."""
+        X = self.features(z).reshape(-1, 1)
+        scaled = self.prediction_matrix.multiply(X)  # row (k, e, d) scaled by x_{e,d}(k)
+        n_rows = self.n_residuals
+        summed = sp.csr_matrix(
+            (np.ones(2 * n_rows), (np.repeat(np.arange(n_rows), 2), np.arange(2 * n_rows))),
+            shape=(n_rows, 2 * n_rows),
+        )
+        return -2.0 * (summed @ scaled).toarray()
+
+
+@dataclass(frozen=True, eq=False)
+class CentroidMPC(MPCProblem):
+    """Centroid-position MPC (SPEC §3): positions relative to the centroid track
+    ``yd = Cc P*``; a convex QP."""
+
+    desired_positions: np.ndarray = None  # type: ignore[assignment]
+
+    kind = "centroid"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.desired_positions is None:
+            raise InvalidInputError("desired_positions", "is required for a centroid problem")
+        object.__setattr__(
+            self, "desired_positions",
+            _array("desired_positions", self.desired_positions, (self.n_robots, 2)),
+        )
+
+    @classmethod
+    def from_formation(cls, formation: Formation, **data) -> CentroidMPC:
+        if formation.positions is None:
+            raise InvalidInputError("desired_positions", "the formation has no realizing positions")
+        return cls(desired_positions=formation.positions, **data)
+
+    def _feature_matrix(self) -> np.ndarray:
+        N = self.n_robots
+        return np.eye(N) - np.ones((N, N)) / N
+
+    @cached_property
+    def targets(self) -> np.ndarray:
+        """yd = Cc P* (N x 2)."""
+        return self._feature_matrix() @ self.desired_positions
+
+    @property
+    def n_residuals(self) -> int:
+        return self.prediction_horizon * self.n_robots * 2
+
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        return (self.targets[None] - self.features(z)).reshape(-1)
+
+    def residual_jacobian(self, z: np.ndarray | None = None) -> np.ndarray:
+        return -self.prediction_matrix.toarray()

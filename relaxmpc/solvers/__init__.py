@@ -1,0 +1,74 @@
+"""Registry of solution methods: ``solve(problem, method, backend, **options)`` dispatches here.
+
+Each method is a function ``(problem, backend, settings) -> SolveResult`` with its own
+settings dataclass; methods whose optional packages are missing are simply not registered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from ..errors import InvalidInputError, SolverNotFoundError
+from ..problems import CentroidMPC, DistanceMPC, MPCProblem
+from .qp import QPSettings, solve_qp
+from .result import SolveResult
+from .scp import SCPSettings, solve_scp
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    function: Callable[..., SolveResult]
+    settings: type
+    kinds: tuple[str, ...]
+    description: str
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register(method: Method) -> None:
+    METHODS[method.name] = method
+
+
+register(Method("scp", solve_scp, SCPSettings, ("distance", "centroid"),
+                "trust-region sequential convex programming (Gauss-Newton QPs)"))
+register(Method("qp", solve_qp, QPSettings, ("centroid",), "the centroid MPC as one exact QP"))
+
+
+def default_method(problem: MPCProblem) -> str:
+    return "scp" if isinstance(problem, DistanceMPC) else "qp"
+
+
+def solve(problem: MPCProblem, method: str | None = None, backend: str | None = None,
+          **options: Any) -> SolveResult:
+    """Solve an MPC problem.
+
+    Parameters
+    ----------
+    problem : a :class:`DistanceMPC` or :class:`CentroidMPC`.
+    method : a registered method name; default ``"scp"`` for distance, ``"qp"`` for centroid.
+    backend : the QP route (e.g. ``"cvxpy-clarabel"``); default the fastest available.
+    options : fields of the method's settings dataclass, plus ``initial_guess`` for
+        iterative methods (default: the instance's, else the previous inputs held).
+    """
+    if not isinstance(problem, (DistanceMPC, CentroidMPC)):
+        raise InvalidInputError("problem", f"expected a DistanceMPC or CentroidMPC, got {type(problem).__name__}")
+    name = method or default_method(problem)
+    if name not in METHODS:
+        raise SolverNotFoundError(f"unknown method {name!r}; available: {', '.join(sorted(METHODS))}")
+    entry = METHODS[name]
+    if problem.kind not in entry.kinds:
+        raise InvalidInputError("method", f"{name!r} does not solve {problem.kind} problems")
+    extra = {}
+    if "initial_guess" in options:
+        extra["initial_guess"] = options.pop("initial_guess")
+    fields = {f.name for f in dataclasses.fields(entry.settings)}
+    unknown = set(options) - fields
+    if unknown:
+        raise InvalidInputError(
+            "options", f"unknown option(s) {sorted(unknown)} for method {name!r}; known: {sorted(fields)}"
+        )
+    return entry.function(problem, backend=backend, settings=entry.settings(**options), **extra)

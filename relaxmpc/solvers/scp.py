@@ -1,0 +1,124 @@
+"""Sequential convex programming for the distance MPC: Gauss-Newton QPs in a trust region.
+
+At the iterate z, the squared distances are linearized, ``r(z + δ) ≈ r(z) + J_r(z) δ``, so
+that the model of J,
+
+    m(z') = q ||r(z) + J_r(z)(z' - z)||^2 + r ||D z' - d0||^2,
+
+is a convex quadratic, exact at z' = z. Each iteration minimizes m over the input constraints
+and the box ``|z' - z| <= Δ``, then compares the actual decrease ``J(z) - J(z')`` with the
+predicted one ``m(z) - m(z')`` (SCvx-style): the step is rejected when their ratio is below
+rho0, the radius shrinks below rho1 and grows above rho2.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..backends import DEFAULT_BACKEND, get_qp
+from ..errors import InvalidInputError
+from ..problems import MPCProblem
+from .qp import residual_qp_shape
+from .result import SolveResult
+
+
+@dataclass(frozen=True)
+class SCPSettings:
+    """Trust-region SCP settings.
+
+    ``tol_decrease`` is relative to ``max(1, J)``: the method stops as optimal when the QP
+    predicts less decrease than that and the step is shorter than ``tol_step`` (m/s).
+    ``initial_radius``/``max_radius`` default to v_lim and 2 v_lim (the whole box).
+    """
+
+    max_iterations: int = 200
+    initial_radius: float | None = None
+    max_radius: float | None = None
+    min_radius: float = 1e-9
+    rho0: float = 0.01
+    rho1: float = 0.25
+    rho2: float = 0.75
+    shrink: float = 0.5
+    grow: float = 2.0
+    tol_decrease: float = 1e-12
+    tol_step: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.rho0 < self.rho1 < self.rho2 <= 1:
+            raise InvalidInputError("scp.rho", "need 0 <= rho0 < rho1 < rho2 <= 1")
+        if not 0 < self.shrink < 1 < self.grow:
+            raise InvalidInputError("scp.shrink/grow", "need 0 < shrink < 1 < grow")
+        if self.max_iterations < 1:
+            raise InvalidInputError("scp.max_iterations", "must be at least 1")
+
+
+def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSettings | None = None,
+              initial_guess: np.ndarray | None = None) -> SolveResult:
+    """Minimize the problem's J by trust-region SCP from ``initial_guess`` (default: the
+    problem's :meth:`~relaxmpc.problems.MPCProblem.default_guess`)."""
+    start = time.perf_counter()
+    settings = settings or SCPSettings()
+    backend = backend or DEFAULT_BACKEND
+    qp = get_qp(residual_qp_shape(problem, trust_region=True), backend)
+    z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1)
+    D, d0 = problem.increment_matrix, problem.increment_offset
+    radius = settings.initial_radius or problem.v_lim
+    max_radius = settings.max_radius or 2.0 * problem.v_lim
+    # From an infeasible start the first QP only has to restore feasibility: no trust region,
+    # and its step is accepted whatever J does.
+    feasible = problem.constraint_violation(z) <= 1e-9
+    J = problem.objective(z)
+    history: list[dict] = [dict(iteration=0, objective=J, predicted=np.nan, actual=np.nan,
+                                radius=radius, step=0.0, accepted=True)]
+    qp_iterations, qp_time = 0, 0.0
+    status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
+    for iteration in range(1, settings.max_iterations + 1):
+        res = problem.residuals(z)
+        A = problem.residual_jacobian(z)
+        c = res - A @ z
+        used_radius = radius if feasible else 1e6
+        out = qp.solve(A, c, d0, problem.q, problem.r, problem.v_lim, problem.rate_limit,
+                       center=z, radius=used_radius)
+        qp_iterations += out.iterations
+        qp_time += out.solve_time
+        if not out.success:
+            status = "infeasible" if out.status == "infeasible" else "solver_error"
+            message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
+            break
+        z_new = out.z
+        lin = c + A @ z_new
+        inc = D @ z_new - d0
+        model_new = problem.q * lin @ lin + problem.r * inc @ inc
+        predicted = J - model_new
+        step = float(np.max(np.abs(z_new - z)))
+        if feasible and predicted <= settings.tol_decrease * max(1.0, J) and step <= settings.tol_step:
+            status, message = "optimal", "predicted decrease and step below tolerance"
+            history.append(dict(iteration=iteration, objective=J, predicted=predicted,
+                                actual=np.nan, radius=used_radius, step=step, accepted=False))
+            break
+        J_new = problem.objective(z_new)
+        actual = J - J_new
+        rho = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -np.inf)
+        accepted = (not feasible) or rho >= settings.rho0
+        if feasible:
+            if rho < settings.rho1:
+                radius = settings.shrink * min(radius, step)
+            elif rho > settings.rho2:
+                radius = min(max_radius, max(radius, settings.grow * step))
+        history.append(dict(iteration=iteration, objective=J_new if accepted else J,
+                            predicted=predicted, actual=actual, radius=used_radius, step=step,
+                            accepted=accepted))
+        if accepted:
+            z, J = z_new, J_new
+            feasible = True
+        if radius < settings.min_radius:
+            status, message = "optimal", "trust region collapsed: no further decrease possible"
+            break
+    U = z.reshape(problem.input_shape)
+    n_iter = len(history) - 1
+    return SolveResult(status, problem.objective(U), U, n_iter, qp_time, method="scp", solver=backend,
+                       qp_iterations=qp_iterations, wall_time=time.perf_counter() - start,
+                       message=message, history=history, stats={"settings": asdict(settings)})
