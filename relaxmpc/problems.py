@@ -16,7 +16,7 @@ where ``D z - d0`` stacks the input increments Δu_F(0..Nc-1).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -50,6 +50,48 @@ def _positive(name: str, value, integer: bool = False) -> float:
     if integer and v != int(v):
         raise InvalidInputError(name, f"must be an integer, got {value!r}")
     return int(v) if integer else v
+
+
+DENSE_PREDICTION_MAX = 40_000  # entries of G below which dense products beat sparse ones
+
+
+@dataclass(frozen=True)
+class _Structure:
+    """Shape-only matrices, computed once per (kind, N, edges, Np, Nc) and shared."""
+
+    features: np.ndarray  # S (rows x N): H^T or Cc
+    hold: np.ndarray  # M (Np x Nc)
+    prediction: sp.csr_matrix  # G / Te
+    prediction_dense: np.ndarray | None
+    increments: sp.csr_matrix  # D
+    jacobian_pattern: tuple  # (indptr, cols, coef / Te, feature index) of the distance Jacobian
+
+
+@lru_cache(maxsize=256)
+def _structure(key: tuple) -> _Structure:
+    kind, N, edges, Np, Nc = key
+    if kind == "distance":
+        S = Graph(N, edges).incidence().T
+    else:
+        S = np.eye(N) - np.ones((N, N)) / N
+    k = np.arange(1, Np + 1)[:, None]
+    M = (k > np.arange(Nc)[None, :]).astype(float)
+    M[:, -1] = np.maximum(0, k[:, 0] - (Nc - 1))
+    G = sp.csr_matrix(sp.kron(sp.csr_matrix(M), sp.kron(sp.csr_matrix(S[:, 1:]), sp.eye(2))))
+    G_dense = G.toarray() if G.shape[0] * G.shape[1] <= DENSE_PREDICTION_MAX else None
+    D = sp.csr_matrix(sp.kron(sp.eye(Nc) - sp.eye(Nc, k=-1), sp.eye(2 * (N - 1))))
+    # Row (k, e, d) of G touches only columns of coordinate d, so row (k, e) of the distance
+    # Jacobian, -2 sum_d x_{e,d}(k) G_(k,e,d), holds G's entries with no overlap: its pattern
+    # is G's, fixed per shape; only the values change with z.
+    Gc = G.tocoo()
+    rows = Gc.row // 2
+    order = np.lexsort((Gc.col, rows))
+    n_res = G.shape[0] // 2
+    indptr = np.searchsorted(rows[order], np.arange(n_res + 1))
+    pattern = (indptr, Gc.col[order], -2.0 * Gc.data[order], Gc.row[order])
+    for a in (M, S) + ((G_dense,) if G_dense is not None else ()):
+        a.flags.writeable = False
+    return _Structure(S, M, G, G_dense, D, pattern)
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,42 +196,40 @@ class MPCProblem:
         return (self.control_horizon, self.n_followers, 2)
 
     # ------------------------------------------------------------------ prediction model
-    def _feature_matrix(self) -> np.ndarray:
-        raise NotImplementedError
-
     @cached_property
+    def _structure_data(self) -> _Structure:
+        return _structure(self._structure_key())
+
+    def _structure_key(self) -> tuple:
+        return (self.kind, self.n_robots, self._structure(), self.prediction_horizon, self.control_horizon)
+
+    @property
     def _hold(self) -> np.ndarray:
-        """M (Np x Nc): M[k-1, c] counts the steps j < k whose input is u_F(c) (inputs held
-        beyond Nc)."""
-        Np, Nc = self.prediction_horizon, self.control_horizon
-        k = np.arange(1, Np + 1)[:, None]
-        c = np.arange(Nc)[None, :]
-        M = (k > c).astype(float)
-        M[:, -1] = np.maximum(0, k[:, 0] - (Nc - 1))
-        return M
+        return self._structure_data.hold
 
     @cached_property
     def prediction_matrix(self) -> sp.csr_matrix:
         """G: z -> stacked features X(1..Np), shape (Np * rows * 2, n_vars)."""
-        S_followers = self._feature_matrix()[:, 1:]
-        G = sp.kron(sp.csr_matrix(self._hold), sp.kron(sp.csr_matrix(S_followers), sp.eye(2)))
-        return sp.csr_matrix(self.sample_time * G)
+        return self.sample_time * self._structure_data.prediction
+
+    @cached_property
+    def _prediction_dense(self) -> np.ndarray | None:
+        dense = self._structure_data.prediction_dense
+        return None if dense is None else self.sample_time * dense
 
     @cached_property
     def free_features(self) -> np.ndarray:
         """X0(k), k = 1..Np (Np, rows, 2): the features with all follower inputs zero."""
-        S = self._feature_matrix()
+        S = self._structure_data.features
         leader_travel = self.sample_time * np.cumsum(self.leader_inputs, axis=0)  # after k steps
         P = np.repeat(self.positions[None], self.prediction_horizon, axis=0)
         P[:, 0, :] += leader_travel
         return np.einsum("rn,knd->krd", S, P)
 
-    @cached_property
+    @property
     def increment_matrix(self) -> sp.csr_matrix:
         """D (n x n) with ``D z - d0`` = Δu_F(0..Nc-1)."""
-        Nc = self.control_horizon
-        Dm = sp.eye(Nc) - sp.eye(Nc, k=-1)
-        return sp.csr_matrix(sp.kron(Dm, sp.eye(2 * self.n_followers)))
+        return self._structure_data.increments
 
     @cached_property
     def increment_offset(self) -> np.ndarray:
@@ -200,7 +240,9 @@ class MPCProblem:
 
     def features(self, z: np.ndarray) -> np.ndarray:
         """X(1..Np) for stacked inputs z, shape (Np, rows, 2)."""
-        return self.free_features + (self.prediction_matrix @ z).reshape(self.free_features.shape)
+        G = self._prediction_dense
+        Gz = (G if G is not None else self.prediction_matrix) @ z
+        return self.free_features + Gz.reshape(self.free_features.shape)
 
     # ------------------------------------------------------------------ objective
     def residuals(self, z: np.ndarray) -> np.ndarray:
@@ -295,9 +337,6 @@ class DistanceMPC(MPCProblem):
     def graph(self) -> Graph:
         return Graph(self.n_robots, self.edges)
 
-    def _feature_matrix(self) -> np.ndarray:
-        return self.graph.incidence().T
-
     def _structure(self) -> tuple:
         return self.edges
 
@@ -309,16 +348,16 @@ class DistanceMPC(MPCProblem):
         X = self.features(z)
         return (self.desired_distances[None, :] ** 2 - np.sum(X * X, axis=2)).reshape(-1)
 
+    def residual_jacobian_sparse(self, z: np.ndarray) -> sp.csr_matrix:
+        """d r / d z as CSR with a pattern fixed by the problem shape (explicit zeros kept)."""
+        indptr, cols, coef, feature_index = self._structure_data.jacobian_pattern
+        X = self.features(z).reshape(-1)
+        values = (self.sample_time * coef) * X[feature_index]
+        return sp.csr_matrix((values, cols, indptr), shape=(self.n_residuals, self.n_vars))
+
     def residual_jacobian(self, z: np.ndarray) -> np.ndarray:
         """d r / d z (Np*m x n): row (k, e) is ``-2 x_e(k)^T G_(k,e)``."""
-        X = self.features(z).reshape(-1, 1)
-        scaled = self.prediction_matrix.multiply(X)  # row (k, e, d) scaled by x_{e,d}(k)
-        n_rows = self.n_residuals
-        summed = sp.csr_matrix(
-            (np.ones(2 * n_rows), (np.repeat(np.arange(n_rows), 2), np.arange(2 * n_rows))),
-            shape=(n_rows, 2 * n_rows),
-        )
-        return -2.0 * (summed @ scaled).toarray()
+        return self.residual_jacobian_sparse(z).toarray()
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,14 +384,10 @@ class CentroidMPC(MPCProblem):
             raise InvalidInputError("desired_positions", "the formation has no realizing positions")
         return cls(desired_positions=formation.positions, **data)
 
-    def _feature_matrix(self) -> np.ndarray:
-        N = self.n_robots
-        return np.eye(N) - np.ones((N, N)) / N
-
     @cached_property
     def targets(self) -> np.ndarray:
         """yd = Cc P* (N x 2)."""
-        return self._feature_matrix() @ self.desired_positions
+        return self._structure_data.features @ self.desired_positions
 
     @property
     def n_residuals(self) -> int:
@@ -360,6 +395,10 @@ class CentroidMPC(MPCProblem):
 
     def residuals(self, z: np.ndarray) -> np.ndarray:
         return (self.targets[None] - self.features(z)).reshape(-1)
+
+    def residual_jacobian_sparse(self, z: np.ndarray | None = None) -> sp.csr_matrix:
+        """The constant Jacobian ``-G`` (the residual is affine)."""
+        return -self.prediction_matrix
 
     def residual_jacobian(self, z: np.ndarray | None = None) -> np.ndarray:
         return -self.prediction_matrix.toarray()

@@ -27,8 +27,14 @@ class QPResult:
         return self.z is not None and self.status in ("optimal", "optimal_inaccurate")
 
 
-BACKENDS = ("cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
-DEFAULT_BACKEND = "cvxpy-clarabel"
+BACKENDS = ("native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
+# The fastest correct route (see the benchmark in the README); input_set "norm" needs cones.
+DEFAULT_BACKEND = "native-piqp"
+DEFAULT_CONIC_BACKEND = "native-clarabel"
+
+
+def default_backend(input_set: str) -> str:
+    return DEFAULT_BACKEND if input_set == "box" else DEFAULT_CONIC_BACKEND
 
 
 def available_backends() -> list[str]:
@@ -45,4 +51,8 @@ def get_qp(shape, backend: str):
         from .cvxpy_ import CvxpyResidualQP
 
         return CvxpyResidualQP(shape, solver)
+    if route == "native":
+        from .native import ClarabelResidualQP, PiqpResidualQP
+
+        return PiqpResidualQP(shape) if solver == "piqp" else ClarabelResidualQP(shape)
     raise SolverNotFoundError(f"unknown backend {backend!r}")  # pragma: no cover

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
+import scipy.sparse as sp
 
 from ..errors import SolverNotFoundError
 from . import QPResult
@@ -102,7 +103,7 @@ class CvxpyResidualQP:
 
     def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None, warm_start=True) -> QPResult:
         """Solve for the given data; returns the minimizer and solver statistics."""
-        self.A.value = np.asarray(A)
+        self.A.value = A.toarray() if sp.issparse(A) else np.asarray(A)
         self.c.value = np.asarray(c)
         self.d0.value = np.asarray(d0)
         self.q.value, self.r.value = float(q), float(r)

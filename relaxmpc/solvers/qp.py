@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backends import DEFAULT_BACKEND, get_qp
+from ..backends import default_backend, get_qp
 from ..backends.cvxpy_ import QPShape
 from ..problems import CentroidMPC
 from .result import SolveResult
@@ -27,10 +27,10 @@ def solve_qp(problem: CentroidMPC, backend: str | None = None,
              settings: QPSettings | None = None) -> SolveResult:
     """Solve the centroid QP exactly: the residual is affine, so one QP is the whole problem."""
     start = time.perf_counter()
-    backend = backend or DEFAULT_BACKEND
+    backend = backend or default_backend(problem.input_set)
     qp = get_qp(residual_qp_shape(problem, trust_region=False), backend)
     z_free = np.zeros(problem.n_vars)
-    A = problem.residual_jacobian(z_free)
+    A = problem.residual_jacobian_sparse(z_free)
     c = problem.residuals(z_free)
     out = qp.solve(A, c, problem.increment_offset, problem.q, problem.r, problem.v_lim,
                    problem.rate_limit)

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..backends import DEFAULT_BACKEND, get_qp
+from ..backends import default_backend, get_qp
 from ..errors import InvalidInputError
 from ..problems import MPCProblem
 from .qp import residual_qp_shape
@@ -61,7 +61,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     problem's :meth:`~relaxmpc.problems.MPCProblem.default_guess`)."""
     start = time.perf_counter()
     settings = settings or SCPSettings()
-    backend = backend or DEFAULT_BACKEND
+    backend = backend or default_backend(problem.input_set)
     qp = get_qp(residual_qp_shape(problem, trust_region=True), backend)
     z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1)
     D, d0 = problem.increment_matrix, problem.increment_offset
@@ -77,7 +77,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
     for iteration in range(1, settings.max_iterations + 1):
         res = problem.residuals(z)
-        A = problem.residual_jacobian(z)
+        A = problem.residual_jacobian_sparse(z)
         c = res - A @ z
         used_radius = radius if feasible else 1e6
         out = qp.solve(A, c, d0, problem.q, problem.r, problem.v_lim, problem.rate_limit,

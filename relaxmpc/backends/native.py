@@ -1,0 +1,248 @@
+"""The residual QP built directly in NumPy/SciPy and solved by PIQP or Clarabel through their own
+APIs, set up once per shape and updated in place (the fast path; CVXPY is the reference).
+
+Two formulations of the same QP (see :mod:`relaxmpc.backends.cvxpy_`):
+
+* condensed (small problems, PIQP dense): ``min 1/2 z^T P z + g^T z`` with
+  ``P = 2 (q A^T A + r D^T D)``, ``g = 2 (q A^T c - r D^T d0)``;
+* lifted (large problems, PIQP sparse and Clarabel): variables ``(z, w)`` with the constant
+  ``P = blkdiag(2 r D^T D, 2 q I)`` and the sparse equality ``w - A z = c``, whose pattern is the
+  Jacobian's (fixed per shape), so an update rewrites one data array.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import SolverNotFoundError
+from . import QPResult
+
+DENSE_MAX_VARS = 120
+
+
+def _increment_matrix(n_followers: int, control_horizon: int) -> sp.csc_matrix:
+    Dm = sp.eye(control_horizon) - sp.eye(control_horizon, k=-1)
+    return sp.csc_matrix(sp.kron(Dm, sp.eye(2 * n_followers)))
+
+
+def _bounds(shape, v_lim, center, radius):
+    n = shape.n_vars
+    lo, hi = np.full(n, -v_lim), np.full(n, v_lim)
+    if shape.trust_region:
+        lo = np.maximum(lo, center - radius)
+        hi = np.minimum(hi, center + radius)
+    return lo, hi
+
+
+class _Triplets:
+    """COO triplets assembled into a CSC matrix once; ``slots[t]`` is where triplet t lands."""
+
+    def __init__(self, rows, cols, vals, shape):
+        rows, cols, vals = (np.concatenate(a) for a in (rows, cols, vals))
+        order = np.lexsort((rows, cols))
+        self.indices = rows[order].astype(np.int64)
+        self.indptr = np.searchsorted(cols[order], np.arange(shape[1] + 1))
+        self.data = vals[order].astype(float)
+        self.slots = np.empty_like(order)
+        self.slots[order] = np.arange(len(order))
+        self.shape = shape
+
+    def matrix(self) -> sp.csc_matrix:
+        return sp.csc_matrix((self.data.copy(), self.indices, self.indptr), shape=self.shape)
+
+
+class LiftedLayout:
+    """The lifted QP's sparse structure for one Jacobian pattern: where ``-A`` lands."""
+
+    def __init__(self, shape, A: sp.csr_matrix, row_offset: int, extra_rows, extra_cols, extra_vals,
+                 n_rows: int):
+        n, m = shape.n_vars, shape.n_residuals
+        Acoo = A.tocoo()
+        self.n_jac = Acoo.nnz
+        self.pattern = (A.indptr.copy(), A.indices.copy())
+        rows = [row_offset + Acoo.row, row_offset + np.arange(m)] + list(extra_rows)
+        cols = [Acoo.col, n + np.arange(m)] + list(extra_cols)
+        vals = [-Acoo.data, np.ones(m)] + list(extra_vals)
+        self.triplets = _Triplets(rows, cols, vals, (n_rows, n + m))
+        # CSR data order -> COO order is the identity for a canonical CSR
+        self.jac_slots = self.triplets.slots[: self.n_jac]
+
+    def same_pattern(self, A: sp.csr_matrix) -> bool:
+        return (A.nnz == self.n_jac and np.array_equal(A.indptr, self.pattern[0])
+                and np.array_equal(A.indices, self.pattern[1]))
+
+    def update(self, A: sp.csr_matrix) -> sp.csc_matrix:
+        self.triplets.data[self.jac_slots] = -A.data
+        return self.triplets.matrix()
+
+
+def _lifted_cost(shape, D, q, r, d0):
+    n, m = shape.n_vars, shape.n_residuals
+    P = sp.block_diag([2.0 * r * (D.T @ D), 2.0 * q * sp.eye(m)], format="csc")
+    g = np.concatenate([-2.0 * r * (D.T @ d0), np.zeros(m)])
+    return sp.triu(P, format="csc"), g
+
+
+def _as_csr(A) -> sp.csr_matrix:
+    return A if sp.issparse(A) and A.format == "csr" else sp.csr_matrix(A)
+
+
+# ---------------------------------------------------------------------------- PIQP
+_PIQP_STATUS = {"PIQP_SOLVED": "optimal", "PIQP_MAX_ITER_REACHED": "max_iterations",
+                "PIQP_PRIMAL_INFEASIBLE": "infeasible", "PIQP_DUAL_INFEASIBLE": "infeasible"}
+
+
+class PiqpResidualQP:
+    """PIQP through its own API: dense condensed for small problems, sparse lifted otherwise."""
+
+    def __init__(self, shape, dense: bool | None = None):
+        import piqp
+
+        if shape.input_set != "box":
+            raise SolverNotFoundError("native-piqp handles input_set 'box' only; use native-clarabel")
+        self.piqp, self.shape = piqp, shape
+        self.dense = shape.n_vars <= DENSE_MAX_VARS if dense is None else dense
+        self.D = _increment_matrix(shape.n_followers, shape.control_horizon)
+        self.D_dense = self.D.toarray()
+        self.solver = None
+        self.layout: LiftedLayout | None = None
+
+    def _settings(self, solver) -> None:
+        s = solver.settings
+        s.eps_abs, s.eps_rel = 1e-10, 1e-11
+        s.eps_duality_gap_abs, s.eps_duality_gap_rel = 1e-10, 1e-11
+        s.max_iter = 500
+        s.verbose = False
+
+    def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
+        start = time.perf_counter()
+        lo, hi = _bounds(self.shape, v_lim, center, radius)
+        h_l, h_u = d0 - rate, d0 + rate
+        if self.dense:
+            Ad = A.toarray() if sp.issparse(A) else np.asarray(A)
+            P = np.asfortranarray(2.0 * (q * Ad.T @ Ad + r * self.D_dense.T @ self.D_dense))
+            g = 2.0 * (q * Ad.T @ c - r * self.D_dense.T @ d0)
+            if self.solver is None:
+                self.solver = self.piqp.DenseSolver()
+                self._settings(self.solver)
+                self.solver.setup(P, g, None, None, np.asfortranarray(self.D_dense), h_l, h_u, lo, hi)
+            else:
+                self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
+        else:
+            A = _as_csr(A)
+            n, m = self.shape.n_vars, self.shape.n_residuals
+            big = np.full(m, np.inf)
+            x_l, x_u = np.concatenate([lo, -big]), np.concatenate([hi, big])
+            G = sp.hstack([self.D, sp.csc_matrix((n, m))], format="csc")
+            if self.layout is None or not self.layout.same_pattern(A):
+                self.layout = LiftedLayout(self.shape, A, 0, [], [], [], m)
+                P, g = _lifted_cost(self.shape, self.D, q, r, d0)
+                self.solver = self.piqp.SparseSolver()
+                self._settings(self.solver)
+                self.solver.setup(P, g, self.layout.update(A), c, G, h_l, h_u, x_l, x_u)
+                self._qr = (q, r)
+            else:
+                P, g = _lifted_cost(self.shape, self.D, q, r, d0)
+                kw = {"P": P} if self._qr != (q, r) else {}
+                self._qr = (q, r)
+                self.solver.update(c=g, A=self.layout.update(A), b=c, h_l=h_l, h_u=h_u, x_l=x_l,
+                                   x_u=x_u, **kw)
+        status = self.solver.solve()
+        result = self.solver.result
+        wall = time.perf_counter() - start
+        mapped = _PIQP_STATUS.get(status.name, "solver_error")
+        z = np.array(result.x[: self.shape.n_vars]) if mapped in ("optimal", "max_iterations") else None
+        return QPResult(z, mapped, int(result.info.iter), float(result.info.run_time) or wall,
+                        "" if mapped == "optimal" else status.name, wall_time=wall)
+
+
+# ---------------------------------------------------------------------------- Clarabel
+class ClarabelResidualQP:
+    """Clarabel through its own API on the lifted form; handles "box" and "norm" input sets."""
+
+    def __init__(self, shape):
+        import clarabel
+
+        self.clarabel, self.shape = clarabel, shape
+        self.D = _increment_matrix(shape.n_followers, shape.control_horizon)
+        self.solver = None
+        self.layout: LiftedLayout | None = None
+
+    def _structure(self, A):
+        """Constraint rows after the equality block, as triplets, and the cone list."""
+        sh, cl = self.shape, self.clarabel
+        n, m = sh.n_vars, sh.n_residuals
+        I, Dc = sp.eye(n, format="coo"), self.D.tocoo()
+        rows, cols, vals, cones = [], [], [], [cl.ZeroConeT(m)]
+        offset = m
+
+        def add(block, sign):
+            nonlocal offset
+            rows.append(offset + block.row)
+            cols.append(block.col)
+            vals.append(sign * block.data)
+            offset += block.shape[0]
+
+        if sh.input_set == "box":
+            for block, sign in ((I, 1.0), (I, -1.0), (Dc, 1.0), (Dc, -1.0)):
+                add(block, sign)
+            cones.append(cl.NonnegativeConeT(4 * n))
+        else:
+            if sh.trust_region:
+                add(I, 1.0)
+                add(I, -1.0)
+                cones.append(cl.NonnegativeConeT(2 * n))
+            for block in (I, Dc):  # b - A x = (limit, block_kf z - offset_kf) in SOC(3)
+                for kf in range(n // 2):
+                    sub = block.tocsr()[2 * kf : 2 * kf + 2].tocoo()
+                    rows.append(offset + 1 + sub.row)
+                    cols.append(sub.col)
+                    vals.append(-sub.data)
+                    offset += 3
+                    cones.append(cl.SecondOrderConeT(3))
+        layout = LiftedLayout(sh, A, 0, rows, cols, vals, offset)
+        return layout, cones
+
+    def _rhs(self, c, d0, v_lim, rate, center, radius):
+        sh = self.shape
+        n = sh.n_vars
+        if sh.input_set == "box":
+            lo, hi = _bounds(sh, v_lim, center, radius)
+            return np.concatenate([c, hi, -lo, d0 + rate, rate - d0])
+        parts = [c]
+        if sh.trust_region:
+            parts += [center + radius, radius - center]
+        soc_u = np.zeros((n // 2, 3))
+        soc_u[:, 0] = v_lim
+        soc_du = np.zeros((n // 2, 3))
+        soc_du[:, 0] = rate
+        soc_du[:, 1:] = -d0.reshape(-1, 2)
+        return np.concatenate(parts + [soc_u.ravel(), soc_du.ravel()])
+
+    def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
+        start = time.perf_counter()
+        A = _as_csr(A)
+        P, g = _lifted_cost(self.shape, self.D, q, r, d0)
+        b = self._rhs(c, d0, v_lim, rate, center, radius)
+        if self.layout is None or not self.layout.same_pattern(A):
+            self.layout, self.cones = self._structure(A)
+            settings = self.clarabel.DefaultSettings()
+            settings.verbose = False
+            settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
+            settings.tol_ktratio = 1e-8
+            settings.presolve_enable = False  # keep the structure fixed for in-place updates
+            self.solver = self.clarabel.DefaultSolver(P, g, self.layout.update(A), b, self.cones, settings)
+        else:
+            self.solver.update(P=P, q=g, A=self.layout.update(A), b=b)
+        sol = self.solver.solve()
+        wall = time.perf_counter() - start
+        name = str(sol.status)
+        mapped = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "MaxIterations": "max_iterations",
+                  "PrimalInfeasible": "infeasible", "AlmostPrimalInfeasible": "infeasible"}.get(name, "solver_error")
+        z = np.array(sol.x[: self.shape.n_vars]) if mapped in ("optimal", "optimal_inaccurate",
+                                                              "max_iterations") else None
+        return QPResult(z, mapped, int(sol.iterations), float(sol.solve_time), "" if mapped == "optimal" else name,
+                        wall_time=wall)

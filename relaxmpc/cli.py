@@ -1,0 +1,146 @@
+"""The ``relaxmpc`` command line: a thin layer over the library.
+
+Bad input exits with code 2 and one line on stderr; an internal failure exits with 1 and a
+one-line hint; ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from .errors import InvalidInputError, RelaxmpcError, SolverNotFoundError
+
+
+class UsageError(Exception):
+    """A command-line usage error (exit code 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage block
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _finite(value: float):
+    return value if isinstance(value, (int, str, bool)) or value is None or math.isfinite(value) else None
+
+
+def _jsonable(d: dict) -> dict:
+    return {k: (_finite(v) if isinstance(v, float) else v) for k, v in d.items()}
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive and finite, got {text!r}")
+    return value
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_simulate(args) -> int:
+    from .instances import atomic_write_text
+    from .sim import paper_scenario, simulate
+
+    if args.scenario != "paper":
+        raise InvalidInputError("--scenario", f"unknown scenario {args.scenario!r}; available: paper")
+    scenario = paper_scenario(v_lim=args.v_lim)
+    log = simulate(scenario, args.strategy, method=args.method, backend=args.backend,
+                   progress=not args.json and sys.stderr.isatty())
+    metrics = log.metrics()
+    if args.out:
+        out = Path(args.out)
+        atomic_write_text(out / "log.csv", log.to_csv())
+        atomic_write_text(out / "metrics.json", json.dumps(_jsonable(metrics), indent=1) + "\n")
+    if args.json:
+        print(json.dumps(_jsonable(metrics)))
+    else:
+        for key, value in metrics.items():
+            print(f"{key:>24}: {value}")
+    return 0
+
+
+def cmd_solve(args) -> int:
+    from .instances import load_instance, result_to_dict
+    from .solvers import solve
+
+    problem = load_instance(args.file)
+    result = solve(problem, method=args.method, backend=args.backend)
+    data = result_to_dict(result)
+    if args.json:
+        print(json.dumps(data))
+    else:
+        print(f"status {data['status']}  J = {data['objective']:.10g}  iterations {data['iterations']}"
+              f"  solve time {1e3 * data['solve_time_s']:.2f} ms  ({data['method']}/{data['solver']})")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from .experiments import reproduce
+
+    reproduce(Path(args.out), progress=True)
+    print(f"wrote {args.out}/ (index: {args.out}/README.md)")
+    return 0
+
+
+# ---------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="relaxmpc", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+    p = sub.add_parser("simulate", help="run a closed-loop scenario and print its metrics")
+    p.add_argument("--scenario", default="paper")
+    p.add_argument("--strategy", choices=["distance", "centroid"], default="distance")
+    p.add_argument("--v-lim", type=_positive_float, default=5.0, help="input limit (m/s)")
+    p.add_argument("--method", default=None)
+    p.add_argument("--backend", default=None)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", default=None, help="write log.csv and metrics.json here")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("solve", help="solve one relaxmpc-instance/1 file")
+    p.add_argument("file")
+    p.add_argument("--method", default=None)
+    p.add_argument("--backend", default=None)
+    p.add_argument("--json", action="store_true", help="print a relaxmpc-result/1 object")
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures")
+    p.add_argument("--out", default="paper_figs")
+    p.set_defaults(func=cmd_reproduce)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in argv
+    try:
+        args = build_parser().parse_args(argv)
+        if args.command is None:
+            raise UsageError("relaxmpc: a command is required (simulate, solve, reproduce, ...)")
+        return int(args.func(args) or 0)
+    except (UsageError, InvalidInputError, SolverNotFoundError) as exc:
+        if debug:
+            raise
+        msg = str(exc) if isinstance(exc, UsageError) else f"relaxmpc: error: {exc}"
+        print(" ".join(msg.split()), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("relaxmpc: interrupted", file=sys.stderr)
+        return 130
+    except (RelaxmpcError, Exception) as exc:  # noqa: B014 (internal failure: one-line hint)
+        if debug:
+            raise
+        print(f"relaxmpc: internal error: {type(exc).__name__}: {' '.join(str(exc).split())} "
+              "(rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
