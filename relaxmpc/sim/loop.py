@@ -128,16 +128,29 @@ class SimulationLog:
         return out.getvalue()
 
 
-def _problem(strategy: str, scenario: Scenario, positions, previous, leader_inputs, guess):
+def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarray,
+                previous_inputs: np.ndarray, plan: np.ndarray | None = None):
+    """The MPC problem the leader solves at time ``t`` (SPEC §3-4), in frame R.
+
+    ``positions`` and ``previous_inputs`` (N x 2) and the optional warm-start ``plan``
+    (Nc x N-1 x 2) are in the world frame; returns ``(problem, rotation)`` where the rotation
+    maps frame-R row vectors back to the world (``u_world = u_R @ rotation.T``).
+    """
+    sc = scenario
+    Rot = rotation(sc.path.heading(t))
+    leader = LeaderTracker(sc.path, sc.leader_gain)
+    leader_world = leader.predict(t, positions[0], previous_inputs[0], sc.prediction_horizon,
+                                  sc.sample_time, sc.v_lim, sc.rate_limit)
     data = dict(
-        positions=positions, previous_inputs=previous, leader_inputs=leader_inputs,
-        prediction_horizon=scenario.prediction_horizon, control_horizon=scenario.control_horizon,
-        sample_time=scenario.sample_time, q=scenario.q, r=scenario.r, v_lim=scenario.v_lim,
-        a_lim=scenario.a_lim, input_set=scenario.input_set, initial_guess=guess,
+        positions=(positions - positions[0]) @ Rot, previous_inputs=previous_inputs @ Rot,
+        leader_inputs=leader_world @ Rot, initial_guess=None if plan is None else plan @ Rot,
+        prediction_horizon=sc.prediction_horizon, control_horizon=sc.control_horizon,
+        sample_time=sc.sample_time, q=sc.q, r=sc.r, v_lim=sc.v_lim, a_lim=sc.a_lim,
+        input_set=sc.input_set,
     )
     if strategy == "distance":
-        return DistanceMPC.from_formation(scenario.formation, **data)
-    return CentroidMPC.from_formation(scenario.formation, **data)
+        return DistanceMPC.from_formation(sc.formation, **data), Rot
+    return CentroidMPC.from_formation(sc.formation, **data), Rot
 
 
 def simulate(scenario: Scenario, strategy: str = "distance", method: str | None = None,
@@ -156,7 +169,6 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
     solver_options = dict(solver_options or {})
     sc = scenario
     N, K, Te, Nc = sc.formation.graph.n_robots, sc.steps, sc.sample_time, sc.control_horizon
-    leader = LeaderTracker(sc.path, sc.leader_gain)
     positions = np.empty((K + 1, N, 2))
     positions[0] = sc.initial_positions
     inputs = np.zeros((K, N, 2))
@@ -175,19 +187,12 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
     for k in iterator:
         t = k * Te
         p = positions[k]
-        theta = sc.path.heading(t)
-        headings[k] = theta
-        Rot = rotation(theta)
-        leader_world = leader.predict(t, p[0], previous[0], sc.prediction_horizon, Te, sc.v_lim,
-                                      sc.rate_limit)
-        to_frame = lambda v: np.asarray(v) @ Rot  # noqa: E731 (row vectors: R^T v)
-        guess = None
         shifted_world = None
         if plan_world is not None:
             shifted_world = np.concatenate([plan_world[1:], plan_world[-1:]], axis=0)
-            guess = to_frame(shifted_world)
-        problem = _problem(strategy, sc, to_frame(p - p[0]), to_frame(previous),
-                           to_frame(leader_world), guess)
+        problem, Rot = mpc_problem(sc, strategy, t, p, previous, shifted_world)
+        headings[k] = sc.path.heading(t)
+        leader_now = Rot @ problem.leader_inputs[0]
         try:
             result = solve_fn(problem, method=method, backend=backend, **solver_options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
@@ -209,7 +214,7 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
         records.append(record)
         plan_world = U_world
         plans[k] = U_world
-        command = np.vstack([leader_world[0], U_world[0]])
+        command = np.vstack([leader_now, U_world[0]])
         commands[k] = command
         applied = saturate(command, previous, sc.v_lim, sc.rate_limit)
         inputs[k] = applied

@@ -14,7 +14,8 @@ from ..errors import InvalidInputError, SolverNotFoundError
 from ..problems import CentroidMPC, DistanceMPC, MPCProblem
 from .qp import QPSettings, solve_qp
 from .result import SolveResult
-from .scp import SCPSettings, solve_scp
+from .scp import ConvexifiedSCPSettings, SCPSettings, solve_scp, solve_scp_convexified
+from .slsqp import SLSQPSettings, solve_slsqp
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,11 @@ def register(method: Method) -> None:
 
 register(Method("scp", solve_scp, SCPSettings, ("distance", "centroid"),
                 "trust-region sequential convex programming (Gauss-Newton QPs)"))
+register(Method("scp-convex", solve_scp_convexified, ConvexifiedSCPSettings, ("distance",),
+                "SCP with Gauss-Newton plus the PSD part of the exact Hessian (convexified SQP)"))
 register(Method("qp", solve_qp, QPSettings, ("centroid",), "the centroid MPC as one exact QP"))
+register(Method("slsqp", solve_slsqp, SLSQPSettings, ("distance", "centroid"),
+                "SciPy SLSQP with exact gradients"))
 
 
 def default_method(problem: MPCProblem) -> str:

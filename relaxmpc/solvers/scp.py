@@ -17,12 +17,37 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..backends import default_backend, get_qp
 from ..errors import InvalidInputError
-from ..problems import MPCProblem
-from .qp import residual_qp_shape
+from ..problems import DistanceMPC, MPCProblem
+from .qp import QPShape, residual_qp_shape
 from .result import SolveResult
+
+
+MODELS = ("gauss-newton", "convexified")
+
+
+def curvature_rows(problem: DistanceMPC, residuals: np.ndarray) -> sp.csr_matrix:
+    """Rows B with ``q ||B δ||^2`` = the convex part of the second-order term of J.
+
+    The exact Hessian adds ``2q Σ r_ke ∇²r_ke = -4q Σ r_ke G_keᵀ G_ke`` to Gauss-Newton's
+    ``2q J_rᵀJ_r``; the terms with ``r_ke < 0`` (edge longer than desired) are PSD and are kept,
+    ``B = sqrt(2 max(-r, 0)) G`` row-wise, with G's pattern (explicit zeros kept).
+    """
+    G = problem.prediction_matrix
+    scale = np.repeat(np.sqrt(2.0 * np.maximum(-residuals, 0.0)), 2)
+    row_of_entry = np.repeat(np.arange(G.shape[0]), np.diff(G.indptr))
+    return sp.csr_matrix((G.data * scale[row_of_entry], G.indices, G.indptr), shape=G.shape)
+
+
+def _stack_rows(top: sp.csr_matrix, bottom: sp.csr_matrix) -> sp.csr_matrix:
+    """``vstack`` that keeps explicit zeros, so the pattern depends on the shape only."""
+    indptr = np.concatenate([top.indptr, top.indptr[-1] + bottom.indptr[1:]])
+    return sp.csr_matrix((np.concatenate([top.data, bottom.data]),
+                          np.concatenate([top.indices, bottom.indices]), indptr),
+                         shape=(top.shape[0] + bottom.shape[0], top.shape[1]))
 
 
 @dataclass(frozen=True)
@@ -32,9 +57,14 @@ class SCPSettings:
     ``tol_decrease`` is relative to ``max(1, J)``: the method stops as optimal when the QP
     predicts less decrease than that and the step is shorter than ``tol_step`` (m/s).
     ``initial_radius``/``max_radius`` default to v_lim and 2 v_lim (the whole box).
+    ``model`` is "gauss-newton" (linearized squared distances, the default) or "convexified"
+    (Gauss-Newton plus the positive-semidefinite part of the residual curvature: the exact
+    Hessian of the edges that are too long, which Gauss-Newton leaves out; see
+    :func:`curvature_rows`).
     """
 
-    max_iterations: int = 200
+    model: str = "gauss-newton"
+    max_iterations: int = 1000
     initial_radius: float | None = None
     max_radius: float | None = None
     min_radius: float = 1e-9
@@ -51,6 +81,8 @@ class SCPSettings:
             raise InvalidInputError("scp.rho", "need 0 <= rho0 < rho1 < rho2 <= 1")
         if not 0 < self.shrink < 1 < self.grow:
             raise InvalidInputError("scp.shrink/grow", "need 0 < shrink < 1 < grow")
+        if self.model not in MODELS:
+            raise InvalidInputError("scp.model", f"must be one of {MODELS}, got {self.model!r}")
         if self.max_iterations < 1:
             raise InvalidInputError("scp.max_iterations", "must be at least 1")
 
@@ -62,7 +94,11 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     start = time.perf_counter()
     settings = settings or SCPSettings()
     backend = backend or default_backend(problem.input_set)
-    qp = get_qp(residual_qp_shape(problem, trust_region=True), backend)
+    shape = residual_qp_shape(problem, trust_region=True)
+    convexified = settings.model == "convexified" and isinstance(problem, DistanceMPC)
+    if convexified:
+        shape = QPShape(**{**asdict(shape), "n_residuals": 3 * shape.n_residuals})
+    qp = get_qp(shape, backend)
     z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1)
     D, d0 = problem.increment_matrix, problem.increment_offset
     radius = settings.initial_radius or problem.v_lim
@@ -79,6 +115,10 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         res = problem.residuals(z)
         A = problem.residual_jacobian_sparse(z)
         c = res - A @ z
+        if convexified:
+            B = curvature_rows(problem, res)
+            A = _stack_rows(A, B)
+            c = np.concatenate([c, -(B @ z)])
         used_radius = radius if feasible else 1e6
         out = qp.solve(A, c, d0, problem.q, problem.r, problem.v_lim, problem.rate_limit,
                        center=z, radius=used_radius)
@@ -122,3 +162,20 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     return SolveResult(status, problem.objective(U), U, n_iter, qp_time, method="scp", solver=backend,
                        qp_iterations=qp_iterations, wall_time=time.perf_counter() - start,
                        message=message, history=history, stats={"settings": asdict(settings)})
+
+
+@dataclass(frozen=True)
+class ConvexifiedSCPSettings(SCPSettings):
+    """SCP with the convexified second-order model (``model="convexified"``)."""
+
+    model: str = "convexified"
+    max_iterations: int = 300
+
+
+def solve_scp_convexified(problem: MPCProblem, backend: str | None = None,
+                          settings: ConvexifiedSCPSettings | None = None,
+                          initial_guess: np.ndarray | None = None) -> SolveResult:
+    """:func:`solve_scp` with the convexified-Hessian model, reported as ``scp-convex``."""
+    result = solve_scp(problem, backend, settings or ConvexifiedSCPSettings(), initial_guess)
+    result.method = "scp-convex"
+    return result

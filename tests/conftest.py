@@ -1,0 +1,38 @@
+"""Shared builders of random MPC problems for the tests."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relaxmpc import CentroidMPC, DistanceMPC, Formation
+
+
+def random_problem(kind: str, seed: int, n_robots: int = 3, input_set: str = "box",
+                   prediction_horizon: int = 8, control_horizon: int = 3, **changes):
+    """A random, generic (symmetry-free) problem with feasible previous inputs."""
+    rng = np.random.default_rng(seed)
+    if n_robots == 3:
+        formation = Formation.isosceles(leg=rng.uniform(1.0, 2.0), apex_deg=rng.uniform(60, 120))
+    else:
+        formation = Formation.regular_polygon(n_robots, side=1.5)
+    positions = rng.normal(scale=1.5, size=(n_robots, 2))
+    positions[0] = 0.0
+    data = dict(
+        positions=positions,
+        previous_inputs=rng.uniform(-1.0, 1.0, size=(n_robots, 2)),
+        leader_inputs=np.array([2.0, 0.4]) + rng.normal(scale=0.2, size=(prediction_horizon, 2)),
+        prediction_horizon=prediction_horizon, control_horizon=control_horizon,
+        input_set=input_set, v_lim=float(rng.uniform(2.0, 5.0)),
+    )
+    data.update(changes)
+    cls = DistanceMPC if kind == "distance" else CentroidMPC
+    return cls.from_formation(formation, **data)
+
+
+@pytest.fixture
+def paper_first_problem():
+    """The paper scenario's MPC problem at t = 0 (SPEC §4), built by the simulator's own path."""
+    from relaxmpc.experiments import paper_problem
+
+    return paper_problem()

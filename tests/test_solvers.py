@@ -1,0 +1,128 @@
+"""Centroid QP and distance SCP against independent computations (other solvers, KKT, SLSQP)."""
+
+import numpy as np
+import pytest
+from conftest import random_problem
+from scipy.optimize import linprog
+
+import relaxmpc as rm
+from relaxmpc.optimality import stationarity_residual
+
+QP_BACKENDS = ["cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp", "native-piqp", "native-clarabel"]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_centroid_qp_same_optimum_on_every_route(seed):
+    problem = random_problem("centroid", seed, prediction_horizon=20, control_horizon=4)
+    values = {b: rm.solve(problem, backend=b) for b in QP_BACKENDS}
+    reference = values["cvxpy-clarabel"]
+    for backend, result in values.items():
+        assert result.status == "optimal", backend
+        assert result.objective == pytest.approx(reference.objective, rel=1e-7), backend
+        np.testing.assert_allclose(result.inputs, reference.inputs, atol=1e-4, err_msg=backend)
+
+
+@pytest.mark.parametrize("input_set", ["box", "norm"])
+def test_centroid_qp_satisfies_kkt(input_set):
+    problem = random_problem("centroid", 11, input_set=input_set, v_lim=2.0, prediction_horizon=20)
+    result = rm.solve(problem)
+    assert problem.constraint_violation(result.inputs) <= 1e-8
+    # conic interior points stop ~1e-9 inside the cones; times the Hessian scale (~1e3)
+    # that leaves ~1e-6 in the gradient
+    assert stationarity_residual(problem, result.inputs) <= (1e-6 if input_set == "box" else 5e-6)
+
+
+def test_centroid_qp_is_globally_optimal_by_linear_variational_inequality():
+    # convex problem: z* optimal iff grad(z*)^T (y - z*) >= 0 for every feasible y (an LP)
+    problem = random_problem("centroid", 5, v_lim=2.0)
+    result = rm.solve(problem)
+    z = result.inputs.reshape(-1)
+    g = problem.gradient(z)
+    D = problem.increment_matrix.toarray()
+    d0, rate = problem.increment_offset, problem.rate_limit
+    lp = linprog(g, A_ub=np.vstack([D, -D]), b_ub=np.concatenate([d0 + rate, rate - d0]),
+                 bounds=[(-problem.v_lim, problem.v_lim)] * z.size, method="highs")
+    assert lp.status == 0
+    assert g @ (lp.x - z) >= -1e-6 * max(1.0, np.abs(g).sum())
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_scp_matches_or_beats_slsqp_from_the_same_start(seed):
+    problem = random_problem("distance", seed, prediction_horizon=10, control_horizon=3)
+    scp = rm.solve(problem)
+    slsqp = rm.solve(problem, method="slsqp")
+    assert scp.status == "optimal"
+    # both are local methods: SCP must reach the same value, or a better one
+    assert scp.objective <= slsqp.objective * (1 + 1e-6) + 1e-9 or np.isclose(
+        scp.objective, slsqp.objective, rtol=1e-6)
+    assert problem.constraint_violation(scp.inputs) <= 1e-8
+    assert stationarity_residual(problem, scp.inputs) <= 1e-5
+
+
+@pytest.mark.parametrize("backend", ["native-piqp", "cvxpy-clarabel"])
+def test_scp_accepted_iterates_never_increase_j(backend):
+    problem = random_problem("distance", 21, prediction_horizon=12)
+    result = rm.solve(problem, backend=backend)
+    accepted = [h["objective"] for h in result.history if h["accepted"]]
+    assert len(accepted) > 2
+    assert all(b <= a + 1e-12 * max(1.0, a) for a, b in zip(accepted, accepted[1:]))
+    assert result.objective <= problem.objective(problem.default_guess())
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_native_and_cvxpy_routes_give_the_same_iterates(seed):
+    problem = random_problem("distance", 30 + seed, prediction_horizon=20, control_horizon=4)
+    runs = {b: rm.solve(problem, backend=b) for b in ["native-piqp", "native-clarabel", "cvxpy-clarabel"]}
+    ref = runs["cvxpy-clarabel"]
+    for name, run in runs.items():
+        assert run.objective == pytest.approx(ref.objective, rel=1e-8), name
+        # the same path: objective after each of the first iterations agrees
+        k = min(5, len(run.history), len(ref.history))
+        np.testing.assert_allclose([h["objective"] for h in run.history[:k]],
+                                   [h["objective"] for h in ref.history[:k]], rtol=1e-8, err_msg=name)
+
+
+def test_scp_norm_input_set_is_feasible_and_stationary():
+    problem = random_problem("distance", 8, input_set="norm", v_lim=2.0)
+    result = rm.solve(problem)
+    assert result.status == "optimal"
+    assert problem.constraint_violation(result.inputs) <= 1e-8
+    assert stationarity_residual(problem, result.inputs) <= 1e-5
+    slsqp = rm.solve(problem, method="slsqp")
+    assert result.objective <= slsqp.objective * (1 + 1e-6)
+
+
+def test_scp_from_infeasible_start_returns_feasible_answer():
+    problem = random_problem("distance", 2, initial_guess=np.full((3, 2, 2), 10.0))
+    result = rm.solve(problem)
+    assert result.status == "optimal"
+    assert problem.constraint_violation(result.inputs) <= 1e-8
+
+
+def test_zero_residual_problem_has_zero_optimum():
+    # already in formation, leader still, previous inputs zero: J* = 0 at U = 0
+    f = rm.Formation.isosceles()
+    problem = rm.DistanceMPC.from_formation(f, positions=f.positions, previous_inputs=np.zeros((3, 2)),
+                                            leader_inputs=np.zeros((20, 2)),
+                                            initial_guess=np.full((4, 2, 2), 0.3))
+    result = rm.solve(problem)
+    assert result.objective == pytest.approx(0.0, abs=1e-10)
+
+
+def test_paper_first_problem_local_minima(paper_first_problem):
+    # SCP from zero and SLSQP from zero end at different stationary points (see README)
+    scp = rm.solve(paper_first_problem)
+    assert scp.objective == pytest.approx(59.2653, abs=1e-3)
+    assert stationarity_residual(paper_first_problem, scp.inputs) <= 1e-5
+    slsqp = rm.solve(paper_first_problem, method="slsqp")
+    assert slsqp.objective == pytest.approx(49.0153, abs=1e-3)
+
+
+def test_unknown_method_and_option_raise_project_errors():
+    problem = random_problem("distance", 0)
+    with pytest.raises(rm.SolverNotFoundError, match="available"):
+        rm.solve(problem, method="nope")
+    with pytest.raises(rm.SolverNotFoundError, match="available"):
+        rm.solve(problem, backend="nope")
+    with pytest.raises(rm.InvalidInputError, match="unknown option"):
+        rm.solve(problem, tolerance=1)
