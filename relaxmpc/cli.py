@@ -42,6 +42,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
+    return value
+
+
 # ---------------------------------------------------------------------------- commands
 def cmd_simulate(args) -> int:
     from .instances import atomic_write_text
@@ -83,7 +93,7 @@ def cmd_solve(args) -> int:
 def cmd_reproduce(args) -> int:
     from .experiments import reproduce
 
-    reproduce(Path(args.out), progress=True)
+    reproduce(Path(args.out), workers=args.workers, progress=True)
     print(f"wrote {args.out}/ (index: {args.out}/README.md)")
     return 0
 
@@ -113,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures")
     p.add_argument("--out", default="paper_figs")
+    p.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
     p.set_defaults(func=cmd_reproduce)
     return parser
 

@@ -1,11 +1,28 @@
-"""Named experiments: the paper's scenario problems and its reproduction (tables, figures)."""
+"""Named experiments: the paper scenario's problems and the reproduction of its Section IV."""
 
 from __future__ import annotations
 
+import csv
+import io
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
 import numpy as np
 
-from .sim import paper_scenario
+from .formation import Formation
+from .instances import atomic_write_text
+from .metrics import convergence_energy, convergence_index, orientation
+from .sim import Scenario, SinePath, paper_scenario, simulate
 from .sim.loop import mpc_problem
+
+PAPER_TABLE2 = {"distance": (0.45, 42.0), "centroid": (1.05, 91.0)}
+TABLE2_COLUMNS = ["strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
+                  "mean_solve_ms"]
+TIMING_COLUMNS = {"mean_solve_ms", "median_solve_ms", "p95_solve_ms", "wall_s"}
+COMPUTE_BACKENDS = ("native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 
 
 def paper_problem(strategy: str = "distance", v_lim: float = 5.0):
@@ -14,3 +31,243 @@ def paper_problem(strategy: str = "distance", v_lim: float = 5.0):
     N = sc.formation.graph.n_robots
     problem, _ = mpc_problem(sc, strategy, 0.0, sc.initial_positions, np.zeros((N, 2)))
     return problem
+
+
+def five_robot_scenario(v_lim: float = 5.0) -> Scenario:
+    """N = 5 (Table I): a regular pentagon of side 1.5 m with the leader at its rear vertex,
+    complete graph; robots start on the line 1 m above the path start, 1.5 m apart."""
+    return paper_scenario(
+        v_lim=v_lim, formation=Formation.regular_polygon(5, side=1.5),
+        initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0], [-3.0, 1.0], [3.0, 1.0]]),
+        name="five_robots")
+
+
+# ---------------------------------------------------------------------------- running
+@dataclass(frozen=True)
+class Run:
+    """One closed-loop run to perform; ``keep_log`` returns the whole log, else metrics only."""
+
+    scenario: Scenario
+    strategy: str
+    backend: str | None = None
+    keep_log: bool = False
+    tags: dict = field(default_factory=dict)
+
+
+def _execute(run: Run):
+    log = simulate(run.scenario, run.strategy, backend=run.backend)
+    return log.metrics(), (log if run.keep_log else None)
+
+
+def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, desc: str = "runs"):
+    """Execute runs on a local process pool (results in input order, independent of workers)."""
+    workers = workers or min(len(runs), os.cpu_count() or 1)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(runs), desc=desc, unit="run")
+    results = []
+    if workers <= 1:
+        for run in runs:
+            results.append(_execute(run))
+            bar and bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for out in pool.map(_execute, runs):
+                results.append(out)
+                bar and bar.update()
+    if bar:
+        bar.close()
+    return results
+
+
+# ---------------------------------------------------------------------------- tables
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        if math.isinf(value):
+            return "inf"
+        return f"{value:.6g}"
+    return str(value)
+
+
+def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_fmt(row[c]) for c in columns])
+    atomic_write_text(path, out.getvalue())
+
+
+def table2_row(metrics: dict) -> dict:
+    return {
+        "strategy": metrics["strategy"], "v_lim": metrics["v_lim"], "conv_time_s": metrics["conv_time_s"],
+        "energy": metrics["energy"], "final_error_m": metrics["final_error_m"],
+        "max_leader_distance_m": metrics["max_leader_distance_m"],
+        "mean_solve_ms": 1e3 * metrics["mean_solve_time_s"],
+    }
+
+
+def claims(rows: list[dict]) -> dict:
+    """The paper's two claims evaluated on (strategy, v_lim) rows."""
+    get = {(r["strategy"], r["v_lim"]): r for r in rows}
+    d5, c5 = get[("distance", 5.0)], get[("centroid", 5.0)]
+    d2, c2 = get[("distance", 2.3)], get[("centroid", 2.3)]
+    claim1 = d5["conv_time_s"] < c5["conv_time_s"] and d5["energy"] < c5["energy"]
+    claim2 = math.isfinite(d2["conv_time_s"]) and (
+        not math.isfinite(c2["conv_time_s"]) or c2["conv_time_s"] > 2 * d2["conv_time_s"])
+    return {"faster_and_cheaper_at_5": claim1, "holds_formation_at_2.3": claim2}
+
+
+def shape_measures(log) -> dict:
+    """Table III measurements after convergence: orientation spread, shape, scale and
+    position errors."""
+    k = convergence_index(log.error, log.scenario.epsilon)
+    k = 0 if k is None else k
+    f = log.scenario.formation
+    ii = [e[0] for e in f.graph.edges]
+    jj = [e[1] for e in f.graph.edges]
+    p = log.positions[k:]
+    ratio = np.linalg.norm(p[:, jj] - p[:, ii], axis=2) / f.distances
+    scale = np.mean(ratio, axis=1)
+    shape = np.std(ratio / scale[:, None], axis=1)
+    ang = np.unwrap(orientation(log.positions, log.headings)[k:])
+    R = [np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]]) for h in log.headings[k:]]
+    centroid = np.array([(log.positions[k + j].mean(0) - log.positions[k + j, 0]) @ R[j]
+                         for j in range(len(R))])
+    return {
+        "orientation_range_deg": float(np.degrees(ang.max() - ang.min())) if len(ang) else 0.0,
+        "shape_error": float(shape.max()),
+        "scale_error": float(np.max(np.abs(scale - 1))),
+        "centroid_spread_m": float(np.max(np.linalg.norm(centroid - centroid.mean(0), axis=1))),
+    }
+
+
+# ---------------------------------------------------------------------------- sensitivity
+def sensitivity_configs() -> list[tuple[str, object, Scenario]]:
+    """Each factor the paper leaves open, one value at a time around the SPEC defaults."""
+    base = paper_scenario()
+    configs: list[tuple[str, object, Scenario]] = []
+    rng = np.random.default_rng(2024)
+    for seed in range(6):
+        p = base.initial_positions.copy()
+        p[1:] += rng.uniform(-1.0, 1.0, size=(2, 2))
+        configs.append(("initial positions", f"seed {seed}", base.with_(initial_positions=p)))
+    for apex in (60, 75, 90, 105, 120):
+        configs.append(("apex angle [deg]", apex,
+                        base.with_(formation=Formation.isosceles(apex_deg=apex))))
+    for ahead in (True, False):
+        configs.append(("followers", "ahead" if ahead else "behind",
+                        base.with_(formation=Formation.isosceles(ahead=ahead))))
+    for amplitude in (0.0, 1.0, 2.0, 3.0):
+        configs.append(("path amplitude [m]", amplitude, base.with_(path=SinePath(amplitude=amplitude))))
+    return configs
+
+
+THRESHOLDS = (0.02, 0.05, 0.1)
+
+
+def sensitivity(workers=None, progress=True) -> list[dict]:
+    """Rows (factor, value, strategy, v_lim, conv_time_s, energy, final_error_m) and the claims."""
+    configs = sensitivity_configs()
+    runs = [Run(sc.with_(v_lim=v), s, keep_log=True, tags={"factor": f, "value": val})
+            for f, val, sc in configs for v in (5.0, 2.3) for s in ("distance", "centroid")]
+    outs = run_all(runs, workers, progress, desc="sensitivity")
+    rows = []
+    for run, (metrics, log) in zip(runs, outs):
+        row = {**run.tags, "strategy": run.strategy, "v_lim": run.scenario.v_lim,
+               "conv_time_s": metrics["conv_time_s"], "energy": metrics["energy"],
+               "final_error_m": metrics["final_error_m"]}
+        rows.append(row)
+        if run.tags["factor"] == "apex angle [deg]" and run.tags["value"] == 90:
+            # the convergence threshold is applied to the SPEC-default runs after the fact
+            for eps in THRESHOLDS:
+                k = convergence_index(log.error, eps)
+                rows.append({"factor": "threshold [m]", "value": eps, "strategy": run.strategy,
+                             "v_lim": run.scenario.v_lim,
+                             "conv_time_s": math.inf if k is None else float(log.times[k]),
+                             "energy": convergence_energy(log.inputs, k),
+                             "final_error_m": metrics["final_error_m"]})
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["factor"], r["value"]), []).append(r)
+    for group in groups.values():
+        verdict = claims(group)
+        for r in group:
+            r["claim_5"] = verdict["faster_and_cheaper_at_5"]
+            r["claim_2.3"] = verdict["holds_formation_at_2.3"]
+    return rows
+
+
+SENSITIVITY_COLUMNS = ["factor", "value", "strategy", "v_lim", "conv_time_s", "energy", "final_error_m",
+                       "claim_5", "claim_2.3"]
+
+
+# ---------------------------------------------------------------------------- reproduction
+def main_runs(workers=None, progress=True):
+    """The four Table II runs (logs kept) and their rows."""
+    runs = [Run(paper_scenario(v_lim=v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
+    outs = run_all(runs, workers, progress, desc="table II")
+    logs = {(r.strategy, r.scenario.v_lim): log for r, (_, log) in zip(runs, outs)}
+    return [table2_row(m) for m, _ in outs], logs
+
+
+def five_robot_runs(workers=None, progress=True):
+    runs = [Run(five_robot_scenario(v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
+    outs = run_all(runs, workers, progress, desc="five robots")
+    logs = {(r.strategy, r.scenario.v_lim): log for r, (_, log) in zip(runs, outs)}
+    return [table2_row(m) for m, _ in outs], logs
+
+
+def compute_rows(workers=None, progress=True) -> list[dict]:
+    """Solve-time statistics per strategy and solver route on the v_lim = 5 paper run."""
+    runs = [Run(paper_scenario(), s, backend=b) for b in COMPUTE_BACKENDS for s in ("distance", "centroid")]
+    outs = run_all(runs, workers, progress, desc="solver routes")
+    rows = []
+    for run, (m, _) in zip(runs, outs):
+        rows.append({"strategy": run.strategy, "backend": run.backend,
+                     "mean_solve_ms": 1e3 * m["mean_solve_time_s"],
+                     "median_solve_ms": 1e3 * m["median_solve_time_s"],
+                     "p95_solve_ms": 1e3 * m["p95_solve_time_s"],
+                     "mean_iterations": m["mean_iterations"], "mean_qp_iterations": m["mean_qp_iterations"],
+                     "conv_time_s": m["conv_time_s"], "energy": m["energy"]})
+    return rows
+
+
+COMPUTE_COLUMNS = ["strategy", "backend", "mean_solve_ms", "median_solve_ms", "p95_solve_ms",
+                   "mean_iterations", "mean_qp_iterations", "conv_time_s", "energy"]
+
+
+def reproduce(out: Path, workers: int | None = None, progress: bool = True) -> dict:
+    """Regenerate every table and figure of the paper's Section IV into ``out``."""
+    from . import plotting
+    from .report import write_reports
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, logs = main_runs(workers, progress)
+    write_csv(out / "table2.csv", rows, TABLE2_COLUMNS)
+    for fig_name, v in (("fig2", 5.0), ("fig3", 2.3)):
+        pair = [logs[("distance", v)], logs[("centroid", v)]]
+        titles = [f"distance-based, v_lim = {v:g} m/s", f"centroid-position-based, v_lim = {v:g} m/s"]
+        plotting.save(plotting.trajectories_figure(pair, titles), out / f"{fig_name}_trajectories")
+        plotting.save(plotting.inputs_figure(pair, titles), out / f"{fig_name}_inputs")
+    five_rows, five_logs = five_robot_runs(workers, progress)
+    write_csv(out / "five_robots.csv", five_rows, TABLE2_COLUMNS)
+    plotting.save(plotting.trajectories_figure(
+        [five_logs[("distance", 5.0)], five_logs[("centroid", 5.0)]],
+        ["N = 5 distance-based, v_lim = 5 m/s", "N = 5 centroid-position-based, v_lim = 5 m/s"]),
+        out / "five_robots")
+    sens = sensitivity(workers, progress)
+    write_csv(out / "sensitivity.csv", sens, SENSITIVITY_COLUMNS)
+    plotting.save(plotting.sensitivity_figure(sens), out / "sensitivity")
+    compute = compute_rows(workers, progress)
+    write_csv(out / "compute.csv", compute, COMPUTE_COLUMNS)
+    measures = {s: shape_measures(logs[(s, 5.0)]) for s in ("distance", "centroid")}
+    measures_23 = {s: shape_measures(logs[(s, 2.3)]) for s in ("distance", "centroid")}
+    summary = {"table2": rows, "claims": claims(rows), "five_robots": five_rows,
+               "five_claims": claims(five_rows), "sensitivity": sens, "compute": compute,
+               "measures": measures, "measures_2.3": measures_23}
+    write_reports(out, summary)
+    return summary

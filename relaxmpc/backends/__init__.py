@@ -41,9 +41,27 @@ def available_backends() -> list[str]:
     return list(BACKENDS)
 
 
+def get_qp(shape, backend: str, workspace: dict | None = None):
+    """The compiled residual QP for ``shape`` on ``backend``, built once and reused.
+
+    With a ``workspace`` dict the QP lives there instead of the process-wide cache, so that a
+    closed-loop run does not depend on what was solved before it (a solver updated in place
+    rounds differently from a fresh one).
+    """
+    if workspace is None:
+        return _shared_qp(shape, backend)
+    key = (shape, backend)
+    if key not in workspace:
+        workspace[key] = _build_qp(shape, backend)
+    return workspace[key]
+
+
 @lru_cache(maxsize=64)
-def get_qp(shape, backend: str):
-    """The compiled residual QP for ``shape`` on ``backend`` (built once, then reused)."""
+def _shared_qp(shape, backend: str):
+    return _build_qp(shape, backend)
+
+
+def _build_qp(shape, backend: str):
     if backend not in BACKENDS:
         raise SolverNotFoundError(f"unknown backend {backend!r}; available: {', '.join(BACKENDS)}")
     route, _, solver = backend.partition("-")

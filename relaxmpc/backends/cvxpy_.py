@@ -32,6 +32,10 @@ SOLVER_OPTIONS = {
                        "polish_refine_iter": 10}),
 }
 SOC_CAPABLE = {"clarabel"}
+# CVXPY's OSQP warm start updates the lower and upper bounds in two calls; when the trust region
+# moves, the intermediate l > u is rejected by OSQP ("Problem data validation") and the old
+# bounds are kept, so OSQP is set up afresh for every solve.
+NO_WARM_START = {"osqp"}
 
 _STATUS = {
     cp.OPTIMAL: "optimal",
@@ -114,7 +118,8 @@ class CvxpyResidualQP:
         name, options = SOLVER_OPTIONS[self.solver]
         start = time.perf_counter()
         try:
-            self.problem.solve(solver=name, warm_start=warm_start, **options)
+            self.problem.solve(solver=name, warm_start=warm_start and self.solver not in NO_WARM_START,
+                               **options)
         except cp.SolverError as exc:
             return QPResult(None, "solver_error", 0, time.perf_counter() - start, str(exc))
         wall = time.perf_counter() - start

@@ -80,7 +80,7 @@ class LiftedLayout:
 
 
 def _lifted_cost(shape, D, q, r, d0):
-    n, m = shape.n_vars, shape.n_residuals
+    m = shape.n_residuals
     P = sp.block_diag([2.0 * r * (D.T @ D), 2.0 * q * sp.eye(m)], format="csc")
     g = np.concatenate([-2.0 * r * (D.T @ d0), np.zeros(m)])
     return sp.triu(P, format="csc"), g

@@ -167,6 +167,7 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
         raise InvalidInputError("strategy", f"must be one of {STRATEGIES}, got {strategy!r}")
     solve_fn = solve_fn or solve
     solver_options = dict(solver_options or {})
+    solver_options.setdefault("workspace", {})  # this run's own QPs: reproducible runs
     sc = scenario
     N, K, Te, Nc = sc.formation.graph.n_robots, sc.steps, sc.sample_time, sc.control_horizon
     positions = np.empty((K + 1, N, 2))

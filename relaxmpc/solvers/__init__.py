@@ -7,8 +7,9 @@ settings dataclass; methods whose optional packages are missing are simply not r
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from ..errors import InvalidInputError, SolverNotFoundError
 from ..problems import CentroidMPC, DistanceMPC, MPCProblem
@@ -48,7 +49,7 @@ def default_method(problem: MPCProblem) -> str:
 
 
 def solve(problem: MPCProblem, method: str | None = None, backend: str | None = None,
-          **options: Any) -> SolveResult:
+          workspace: dict | None = None, **options: Any) -> SolveResult:
     """Solve an MPC problem.
 
     Parameters
@@ -56,6 +57,8 @@ def solve(problem: MPCProblem, method: str | None = None, backend: str | None = 
     problem : a :class:`DistanceMPC` or :class:`CentroidMPC`.
     method : a registered method name; default ``"scp"`` for distance, ``"qp"`` for centroid.
     backend : the QP route (e.g. ``"cvxpy-clarabel"``); default the fastest available.
+    workspace : optional dict holding this caller's compiled QPs (default: a process-wide
+        cache); the simulator gives each run its own so that runs are reproducible.
     options : fields of the method's settings dataclass, plus ``initial_guess`` for
         iterative methods (default: the instance's, else the previous inputs held).
     """
@@ -76,4 +79,5 @@ def solve(problem: MPCProblem, method: str | None = None, backend: str | None = 
         raise InvalidInputError(
             "options", f"unknown option(s) {sorted(unknown)} for method {name!r}; known: {sorted(fields)}"
         )
-    return entry.function(problem, backend=backend, settings=entry.settings(**options), **extra)
+    return entry.function(problem, backend=backend, settings=entry.settings(**options),
+                          workspace=workspace, **extra)

@@ -25,7 +25,6 @@ from ..problems import DistanceMPC, MPCProblem
 from .qp import QPShape, residual_qp_shape
 from .result import SolveResult
 
-
 MODELS = ("gauss-newton", "convexified")
 
 
@@ -88,7 +87,7 @@ class SCPSettings:
 
 
 def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSettings | None = None,
-              initial_guess: np.ndarray | None = None) -> SolveResult:
+              initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
     """Minimize the problem's J by trust-region SCP from ``initial_guess`` (default: the
     problem's :meth:`~relaxmpc.problems.MPCProblem.default_guess`)."""
     start = time.perf_counter()
@@ -98,7 +97,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     convexified = settings.model == "convexified" and isinstance(problem, DistanceMPC)
     if convexified:
         shape = QPShape(**{**asdict(shape), "n_residuals": 3 * shape.n_residuals})
-    qp = get_qp(shape, backend)
+    qp = get_qp(shape, backend, workspace)
     z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1)
     D, d0 = problem.increment_matrix, problem.increment_offset
     radius = settings.initial_radius or problem.v_lim
@@ -174,8 +173,8 @@ class ConvexifiedSCPSettings(SCPSettings):
 
 def solve_scp_convexified(problem: MPCProblem, backend: str | None = None,
                           settings: ConvexifiedSCPSettings | None = None,
-                          initial_guess: np.ndarray | None = None) -> SolveResult:
+                          initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
     """:func:`solve_scp` with the convexified-Hessian model, reported as ``scp-convex``."""
-    result = solve_scp(problem, backend, settings or ConvexifiedSCPSettings(), initial_guess)
+    result = solve_scp(problem, backend, settings or ConvexifiedSCPSettings(), initial_guess, workspace)
     result.method = "scp-convex"
     return result

@@ -19,7 +19,7 @@ class SLSQPSettings:
 
 
 def solve_slsqp(problem: MPCProblem, backend: str | None = None, settings: SLSQPSettings | None = None,
-                initial_guess: np.ndarray | None = None) -> SolveResult:
+                initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
     """Minimize J with SLSQP; box constraints as bounds, rate (and norm) constraints as
     inequalities with their Jacobians."""
     settings = settings or SLSQPSettings()
