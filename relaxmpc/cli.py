@@ -98,6 +98,28 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_instances(args) -> int:
+    from .instance_sets import generate
+
+    rows = generate(Path(args.out), seed=args.seed, every=args.every, random_starts=args.random_starts,
+                    cold=args.cold, progress=True)
+    print(f"wrote {len(rows)} instances and manifest.csv to {args.out}/")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .compare import compare, parse_methods, summary_table
+
+    rows = compare(Path(args.instances), Path(args.out), parse_methods(args.methods), progress=True,
+                   limit=args.limit)
+    for t in summary_table(rows):
+        print(f"{t['method']:>11} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
+              f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "
+              f"iterations {t['median_iterations']:.0f}")
+    print(f"wrote {args.out}/results.csv, summary.md, profile.png, convergence.png")
+    return 0
+
+
 # ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="relaxmpc", description=__doc__.splitlines()[0])
@@ -120,6 +142,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default=None)
     p.add_argument("--json", action="store_true", help="print a relaxmpc-result/1 object")
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("instances", help="instance sets for solver comparisons")
+    isub = p.add_subparsers(dest="action", parser_class=_Parser, required=True)
+    g = isub.add_parser("generate", help="write seeded instance files and a manifest")
+    g.add_argument("--out", required=True)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--every", type=_positive_int, default=25, help="sample every k-th closed-loop step")
+    g.add_argument("--random-starts", type=int, default=2, help="random initial placements per fleet size")
+    g.add_argument("--cold", type=int, default=24, help="cold random problems per fleet size")
+    g.set_defaults(func=cmd_instances)
+
+    p = sub.add_parser("compare", help="run methods on an instance set against an IPOPT reference")
+    p.add_argument("--instances", required=True)
+    p.add_argument("--methods", default=None, help="comma list of method[:backend] (default: all)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--limit", type=_positive_int, default=None, help="only the first K instances")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures")
     p.add_argument("--out", default="paper_figs")

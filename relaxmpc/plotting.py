@@ -135,3 +135,15 @@ def save(fig, stem) -> list[str]:
         names.append(stem.with_suffix(f".{ext}").name)
     plt.close(fig)
     return names
+
+
+def save_png(fig, path) -> None:
+    """Save one PNG atomically (temporary file, then rename)."""
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, metadata={"Software": None})
+    tmp.replace(path)
+    plt.close(fig)

@@ -44,6 +44,19 @@ register(Method("slsqp", solve_slsqp, SLSQPSettings, ("distance", "centroid"),
                 "SciPy SLSQP with exact gradients"))
 
 
+try:  # optional: the IPOPT reference needs CasADi (the "ipopt" extra)
+    import casadi  # noqa: F401
+except ImportError:  # pragma: no cover
+    pass
+else:
+    from .ipopt import FatropSettings, IpoptSettings, solve_fatrop, solve_ipopt
+
+    register(Method("ipopt", solve_ipopt, IpoptSettings, ("distance", "centroid"),
+                    "CasADi + IPOPT, exact Hessian (reference); starts='best' for the best-known mode"))
+    register(Method("fatrop", solve_fatrop, FatropSettings, ("distance", "centroid"),
+                    "CasADi + FATROP (general NLP structure)"))
+
+
 def default_method(problem: MPCProblem) -> str:
     return "scp" if isinstance(problem, DistanceMPC) else "qp"
 

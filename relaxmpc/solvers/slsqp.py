@@ -52,9 +52,14 @@ def solve_slsqp(problem: MPCProblem, backend: str | None = None, settings: SLSQP
             return {"type": "ineq", "fun": fun, "jac": jac}
 
         constraints = [norm_con(np.eye(n), np.zeros(n), v), norm_con(D, d0, rate)]
+    history = [{"iteration": 0, "objective": problem.objective(z0)}]
+
+    def record(z):
+        history.append({"iteration": len(history), "objective": problem.objective(z)})
+
     t0 = time.perf_counter()
     sol = minimize(problem.objective, z0, jac=lambda z: problem.gradient(z), method="SLSQP",
-                   bounds=bounds, constraints=constraints,
+                   bounds=bounds, constraints=constraints, callback=record,
                    options={"maxiter": settings.max_iterations, "ftol": settings.tolerance})
     solve_time = time.perf_counter() - t0
     z = sol.x
@@ -64,4 +69,5 @@ def solve_slsqp(problem: MPCProblem, backend: str | None = None, settings: SLSQP
         status, z = "solver_error", z0
     U = z.reshape(problem.input_shape)
     return SolveResult(status, problem.objective(U), U, int(sol.nit), solve_time, method="slsqp",
-                       solver="scipy", wall_time=time.perf_counter() - start, message=str(sol.message))
+                       solver="scipy", wall_time=time.perf_counter() - start, message=str(sol.message),
+                       history=history)

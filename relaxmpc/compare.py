@@ -1,0 +1,281 @@
+"""Run every method on the same instances and say how they differ, with IPOPT as the reference.
+
+Writes ``results.csv`` (one row per instance, method and backend), ``summary.md``, ``profile.png``
+(Dolan-Moré performance profiles of solve time) and ``convergence.png`` (J - J* per iteration).
+Rows are saved after every instance, and a rerun skips what is already there.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InvalidInputError
+from .instance_sets import read_manifest
+from .instances import atomic_write_text, load_instance
+from .optimality import stationarity_residual
+from .solvers import METHODS, solve
+
+RESULT_COLUMNS = ["instance", "source", "n_robots", "method", "backend", "status", "objective", "best_known",
+                  "gap", "violation", "stationarity", "iterations", "qp_iterations", "solve_time_s"]
+REACHED = 1e-6  # gap below which an answer "reaches the best known value"
+SHIFT = 0.010  # shifted geometric mean shift (s)
+
+
+@dataclass(frozen=True)
+class Entry:
+    method: str
+    backend: str | None = None
+
+    @property
+    def label(self) -> str:
+        return self.method if self.backend is None else f"{self.method}:{self.backend}"
+
+
+DEFAULT_ENTRIES = [Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"), Entry("scp", "cvxpy-clarabel"),
+                   Entry("scp", "cvxpy-piqp"), Entry("scp", "cvxpy-osqp"), Entry("scp-convex", "native-piqp"),
+                   Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
+
+
+def parse_methods(text: str | None) -> list[Entry]:
+    """``"scp:native-piqp,ipopt"`` -> entries; None -> every registered default entry."""
+    if not text:
+        return [e for e in DEFAULT_ENTRIES if e.method in METHODS]
+    entries = []
+    for item in text.split(","):
+        method, _, backend = item.strip().partition(":")
+        if method not in METHODS:
+            raise InvalidInputError("--methods", f"unknown method {method!r}; available: {', '.join(sorted(METHODS))}")
+        entries.append(Entry(method, backend or None))
+    return entries
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, columns, lineterminator="\n", extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buffer.getvalue())
+
+
+def _fmt(value) -> str:
+    return f"{value:.12g}" if isinstance(value, float) else str(value)
+
+
+def best_known(problem, seed: int = 0) -> float:
+    """The best-known J*: IPOPT from the given start, zero and seeded random starts."""
+    if "ipopt" in METHODS:
+        return solve(problem, method="ipopt", starts="best", seed=seed).objective
+    return solve(problem, method="slsqp").objective  # pragma: no cover - without CasADi
+
+
+def run_entry(problem, entry: Entry) -> tuple[dict, list[float]]:
+    result = solve(problem, method=entry.method, backend=entry.backend)
+    row = {"method": entry.method, "backend": entry.backend or result.solver, "status": result.status,
+           "objective": result.objective, "violation": problem.constraint_violation(result.inputs),
+           "stationarity": stationarity_residual(problem, result.inputs), "iterations": result.iterations,
+           "qp_iterations": result.qp_iterations, "solve_time_s": result.solve_time}
+    history = [h["objective"] for h in result.history if h.get("accepted", True)]
+    return row, history
+
+
+def compare(instances: Path, out: Path, entries: list[Entry] | None = None, progress: bool = True,
+            limit: int | None = None) -> list[dict]:
+    """Run ``entries`` on every instance of ``instances``; resumable; returns the result rows."""
+    instances, out = Path(instances), Path(out)
+    if not instances.is_dir():
+        raise InvalidInputError("--instances", f"{str(instances)!r} is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    entries = entries or parse_methods(None)
+    manifest = read_manifest(instances)[:limit]
+    if not manifest:
+        raise InvalidInputError("--instances", f"no instance files in {str(instances)!r}")
+    results_path, best_path, hist_path = out / "results.csv", out / "best_known.csv", out / "histories.json"
+    rows = _read_csv(results_path)
+    done = {(r["instance"], r["method"], r["backend"]) for r in rows}
+    best = {r["instance"]: float(r["best_known"]) for r in _read_csv(best_path)}
+    histories = json.loads(hist_path.read_text()) if hist_path.exists() else {}
+    representative = _representatives(manifest)
+    iterator = manifest
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(manifest, desc="compare", unit="instance")
+    for item in iterator:
+        name = item["id"]
+        problem = None
+        if name not in best:
+            problem = load_instance(instances / item["file"])
+            best[name] = best_known(problem)
+            _write_csv(best_path, [{"instance": k, "best_known": _fmt(v)} for k, v in best.items()],
+                       ["instance", "best_known"])
+        new = []
+        for entry in entries:
+            backend_label = entry.backend or _solver_label(entry.method)
+            if (name, entry.method, backend_label) in done:
+                continue
+            problem = problem or load_instance(instances / item["file"])
+            row, history = run_entry(problem, entry)
+            row.update(instance=name, source=item.get("source", ""), n_robots=item.get("n_robots", ""))
+            if name in representative:
+                histories.setdefault(name, {})[entry.label] = history
+            new.append(row)
+        if new:
+            rows += [{k: _fmt(v) for k, v in r.items()} for r in new]
+            done |= {(r["instance"], r["method"], r["backend"]) for r in new}
+            _write_csv(results_path, rows, [c for c in RESULT_COLUMNS if c not in ("best_known", "gap")])
+            atomic_write_text(hist_path, json.dumps(histories))
+    final = finalize(rows, best)
+    _write_csv(results_path, final, RESULT_COLUMNS)
+    atomic_write_text(out / "summary.md", summary_markdown(final, entries))
+    plot_profile(final, out / "profile.png")
+    plot_convergence(histories, best, out / "convergence.png")
+    return final
+
+
+def _solver_label(method: str) -> str:
+    return {"slsqp": "scipy", "ipopt": "casadi-ipopt", "fatrop": "casadi-fatrop"}.get(method, "")
+
+
+def _representatives(manifest: list[dict], per_source: int = 2) -> set[str]:
+    chosen, seen = set(), {}
+    for item in manifest:
+        key = (item.get("source"), item.get("n_robots"))
+        if seen.get(key, 0) < per_source and int(item.get("sample") or 1) != 0:
+            chosen.add(item["id"])
+            seen[key] = seen.get(key, 0) + 1
+    return chosen
+
+
+def finalize(rows: list[dict], best: dict[str, float]) -> list[dict]:
+    """Best known J* = min(IPOPT best-known, every feasible answer); gap = (J - J*) / max(1, J*)."""
+    star = dict(best)
+    for r in rows:
+        if float(r["violation"]) <= 1e-6 and r["status"] != "solver_error":
+            star[r["instance"]] = min(star.get(r["instance"], math.inf), float(r["objective"]))
+    out = []
+    for r in rows:
+        j_star = star[r["instance"]]
+        gap = (float(r["objective"]) - j_star) / max(1.0, j_star)
+        out.append({**r, "best_known": _fmt(j_star), "gap": _fmt(gap)})
+    return out
+
+
+def shifted_geomean(times, shift: float = SHIFT) -> float:
+    times = np.asarray(times, dtype=float)
+    return float(np.exp(np.mean(np.log(times + shift))) - shift)
+
+
+def summary_table(rows: list[dict]) -> list[dict]:
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["method"], r["backend"]), []).append(r)
+    table = []
+    for (method, backend), rs in groups.items():
+        gaps = np.array([float(r["gap"]) for r in rs])
+        table.append({
+            "method": method, "backend": backend, "n": len(rs),
+            "success": np.mean([r["status"] == "optimal" for r in rs]),
+            "reached_best": np.mean(gaps <= REACHED),
+            "median_gap": float(np.median(gaps)), "worst_gap": float(np.max(gaps)),
+            "sgm_time_ms": 1e3 * shifted_geomean([float(r["solve_time_s"]) for r in rs]),
+            "median_iterations": float(np.median([float(r["iterations"]) for r in rs])),
+            "median_qp_iterations": float(np.median([float(r["qp_iterations"]) for r in rs])),
+            "max_stationarity": float(np.max([float(r["stationarity"]) for r in rs if r["status"] == "optimal"]
+                                             or [np.nan])),
+        })
+    return table
+
+
+def summary_markdown(rows: list[dict], entries=None) -> str:
+    n_inst = len({r["instance"] for r in rows})
+    lines = [f"# Solver comparison ({n_inst} instances)", "",
+             "Gap to the best known value J* (the best of IPOPT from the given start, zero and 8 random "
+             "starts, and of every method's feasible answer): `(J - J*) / max(1, J*)`; *reached* = gap <= 1e-6. "
+             "Time: shifted geometric mean of the solve time (shift 10 ms).", "",
+             "| method | backend | success | reached best | median gap | worst gap | time [ms] (sgm) "
+             "| median iterations | median QP iterations | max KKT residual |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for t in summary_table(rows):
+        lines.append(f"| {t['method']} | {t['backend']} | {t['success']:.1%} | {t['reached_best']:.1%} "
+                     f"| {t['median_gap']:.1e} | {t['worst_gap']:.2e} | {t['sgm_time_ms']:.2f} "
+                     f"| {t['median_iterations']:.0f} | {t['median_qp_iterations']:.0f} | {t['max_stationarity']:.1e} |")
+    lines += ["", "## Reached the best known value, by instance source", "",
+              "| method | backend | " + " | ".join(_sources(rows)) + " |",
+              "|---|---|" + "---|" * len(_sources(rows))]
+    for (method, backend) in dict.fromkeys((r["method"], r["backend"]) for r in rows):
+        cells = []
+        for source in _sources(rows):
+            rs = [r for r in rows if r["method"] == method and r["backend"] == backend
+                  and f"{r['source']} N={r['n_robots']}" == source]
+            cells.append(f"{np.mean([float(r['gap']) <= REACHED for r in rs]):.0%} ({len(rs)})" if rs else "")
+        lines.append(f"| {method} | {backend} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _sources(rows):
+    return sorted({f"{r['source']} N={r['n_robots']}" for r in rows})
+
+
+def plot_profile(rows: list[dict], path: Path) -> None:
+    """Dolan-Moré profile: fraction of instances solved (status optimal) within tau times the
+    fastest solve of that instance."""
+    from . import plotting
+
+    plt = plotting.plt
+    labels = list(dict.fromkeys(f"{r['method']}:{r['backend']}" for r in rows))
+    instances = list(dict.fromkeys(r["instance"] for r in rows))
+    T = np.full((len(instances), len(labels)), np.inf)
+    for r in rows:
+        if r["status"] == "optimal":
+            T[instances.index(r["instance"]), labels.index(f"{r['method']}:{r['backend']}")] = float(r["solve_time_s"])
+    best = np.min(T, axis=1, keepdims=True)
+    ratio = T / best
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
+    taus = np.logspace(0, 3, 400)
+    for j, label in enumerate(labels):
+        ax.step(taus, [(ratio[:, j] <= t).mean() for t in taus], where="post", label=label, lw=1.2)
+    ax.set_xscale("log")
+    ax.set_xlabel("τ (solve time / fastest on the instance)")
+    ax.set_ylabel("fraction of instances solved within τ")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=7, loc="lower right")
+    plotting.save_png(fig, path)
+
+
+def plot_convergence(histories: dict, best: dict, path: Path) -> None:
+    """J - J* against iteration for each method on the representative instances."""
+    from . import plotting
+
+    plt = plotting.plt
+    names = sorted(histories)[:4]
+    if not names:
+        return
+    fig, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.2), constrained_layout=True, squeeze=False)
+    for ax, name in zip(axes[0], names):
+        j_star = best.get(name, 0.0)
+        floor = j_star
+        for h in histories[name].values():
+            if h:
+                floor = min(floor, min(h))
+        for label, h in histories[name].items():
+            if len(h) > 1:
+                ax.semilogy(np.maximum(np.array(h) - floor, 1e-14) / max(1.0, floor), lw=1, label=label)
+        ax.set_title(name)
+        ax.set_xlabel("iteration")
+    axes[0, 0].set_ylabel("(J - J*) / max(1, J*)")
+    axes[0, -1].legend(fontsize=6)
+    plotting.save_png(fig, path)
