@@ -79,7 +79,7 @@ def cmd_solve(args) -> int:
     from .instances import load_instance, result_to_dict
     from .solvers import solve
 
-    problem = load_instance(args.file)
+    problem = load_instance(args.file, require_rigid=args.require_rigid)
     result = solve(problem, method=args.method, backend=args.backend)
     data = result_to_dict(result)
     if args.json:
@@ -141,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None)
     p.add_argument("--backend", default=None)
     p.add_argument("--json", action="store_true", help="print a relaxmpc-result/1 object")
+    p.add_argument("--require-rigid", action="store_true", help="a non-rigid formation graph is an error")
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("instances", help="instance sets for solver comparisons")
@@ -167,9 +168,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"relaxmpc: warning: {' '.join(str(message).split())}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
+    if not debug:
+        warnings.formatwarning = _one_line_warning
     try:
         args = build_parser().parse_args(argv)
         if args.command is None:

@@ -40,7 +40,7 @@ class Entry:
 
 DEFAULT_ENTRIES = [Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"), Entry("scp", "cvxpy-clarabel"),
                    Entry("scp", "cvxpy-piqp"), Entry("scp", "cvxpy-osqp"), Entry("scp-convex", "native-piqp"),
-                   Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
+                   Entry("scp-multistart", "native-piqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
 
 
 def parse_methods(text: str | None) -> list[Entry]:

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import math
 import os
+import pickle
+import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .formation import Formation
-from .instances import atomic_write_text
+from .instances import atomic_write_bytes, atomic_write_text
 from .metrics import convergence_energy, convergence_index, orientation
 from .sim import Scenario, SinePath, paper_scenario, simulate
 from .sim.loop import mpc_problem
@@ -59,24 +62,48 @@ def _execute(run: Run):
     return log.metrics(), (log if run.keep_log else None)
 
 
-def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, desc: str = "runs"):
-    """Execute runs on a local process pool (results in input order, independent of workers)."""
-    workers = workers or min(len(runs), os.cpu_count() or 1)
+def run_key(run: Run) -> str:
+    """A stable name for a run's cached result (hash of its full specification)."""
+    return hashlib.sha256(pickle.dumps(run, protocol=4)).hexdigest()[:24]
+
+
+def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, desc: str = "runs",
+            cache: Path | None = None):
+    """Execute runs on a local process pool (results in input order, independent of workers).
+
+    With ``cache``, each finished run is stored there (atomically) and found again by a rerun,
+    so an interrupted command resumes where it stopped.
+    """
+    results: list = [None] * len(runs)
+    keys = [run_key(r) for r in runs] if cache is not None else [None] * len(runs)
+    todo = []
+    for i, key in enumerate(keys):
+        path = None if key is None else Path(cache) / f"{key}.pkl"
+        if path is not None and path.exists():
+            results[i] = pickle.loads(path.read_bytes())
+        else:
+            todo.append(i)
+    workers = workers or min(max(len(todo), 1), os.cpu_count() or 1)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(runs), desc=desc, unit="run")
-    results = []
-    if workers <= 1:
-        for run in runs:
-            results.append(_execute(run))
-            bar and bar.update()
+        bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc=desc, unit="run")
+
+    def keep(i, out):
+        results[i] = out
+        if keys[i] is not None:
+            Path(cache).mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(Path(cache) / f"{keys[i]}.pkl", pickle.dumps(out, protocol=4))
+        bar and bar.update()
+
+    if workers <= 1 or len(todo) <= 1:
+        for i in todo:
+            keep(i, _execute(runs[i]))
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for out in pool.map(_execute, runs):
-                results.append(out)
-                bar and bar.update()
+            for i, out in zip(todo, pool.map(_execute, [runs[i] for i in todo])):
+                keep(i, out)
     if bar:
         bar.close()
     return results
@@ -168,12 +195,12 @@ def sensitivity_configs() -> list[tuple[str, object, Scenario]]:
 THRESHOLDS = (0.02, 0.05, 0.1)
 
 
-def sensitivity(workers=None, progress=True) -> list[dict]:
+def sensitivity(workers=None, progress=True, cache: Path | None = None) -> list[dict]:
     """Rows (factor, value, strategy, v_lim, conv_time_s, energy, final_error_m) and the claims."""
     configs = sensitivity_configs()
     runs = [Run(sc.with_(v_lim=v), s, keep_log=True, tags={"factor": f, "value": val})
             for f, val, sc in configs for v in (5.0, 2.3) for s in ("distance", "centroid")]
-    outs = run_all(runs, workers, progress, desc="sensitivity")
+    outs = run_all(runs, workers, progress, desc="sensitivity", cache=cache)
     rows = []
     for run, (metrics, log) in zip(runs, outs):
         row = {**run.tags, "strategy": run.strategy, "v_lim": run.scenario.v_lim,
@@ -205,25 +232,25 @@ SENSITIVITY_COLUMNS = ["factor", "value", "strategy", "v_lim", "conv_time_s", "e
 
 
 # ---------------------------------------------------------------------------- reproduction
-def main_runs(workers=None, progress=True):
+def main_runs(workers=None, progress=True, cache: Path | None = None):
     """The four Table II runs (logs kept) and their rows."""
     runs = [Run(paper_scenario(v_lim=v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
-    outs = run_all(runs, workers, progress, desc="table II")
+    outs = run_all(runs, workers, progress, desc="table II", cache=cache)
     logs = {(r.strategy, r.scenario.v_lim): log for r, (_, log) in zip(runs, outs)}
     return [table2_row(m) for m, _ in outs], logs
 
 
-def five_robot_runs(workers=None, progress=True):
+def five_robot_runs(workers=None, progress=True, cache: Path | None = None):
     runs = [Run(five_robot_scenario(v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
-    outs = run_all(runs, workers, progress, desc="five robots")
+    outs = run_all(runs, workers, progress, desc="five robots", cache=cache)
     logs = {(r.strategy, r.scenario.v_lim): log for r, (_, log) in zip(runs, outs)}
     return [table2_row(m) for m, _ in outs], logs
 
 
-def compute_rows(workers=None, progress=True) -> list[dict]:
+def compute_rows(workers=None, progress=True, cache: Path | None = None) -> list[dict]:
     """Solve-time statistics per strategy and solver route on the v_lim = 5 paper run."""
     runs = [Run(paper_scenario(), s, backend=b) for b in COMPUTE_BACKENDS for s in ("distance", "centroid")]
-    outs = run_all(runs, workers, progress, desc="solver routes")
+    outs = run_all(runs, workers, progress, desc="solver routes", cache=cache)
     rows = []
     for run, (m, _) in zip(runs, outs):
         rows.append({"strategy": run.strategy, "backend": run.backend,
@@ -240,29 +267,34 @@ COMPUTE_COLUMNS = ["strategy", "backend", "mean_solve_ms", "median_solve_ms", "p
 
 
 def reproduce(out: Path, workers: int | None = None, progress: bool = True) -> dict:
-    """Regenerate every table and figure of the paper's Section IV into ``out``."""
+    """Regenerate every table and figure of the paper's Section IV into ``out``.
+
+    Finished runs are cached in ``out/.cache`` while the command runs, so a killed reproduction
+    resumes; the cache is removed when everything is written.
+    """
     from . import plotting
     from .report import write_reports
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, logs = main_runs(workers, progress)
+    cache = out / ".cache"
+    rows, logs = main_runs(workers, progress, cache)
     write_csv(out / "table2.csv", rows, TABLE2_COLUMNS)
     for fig_name, v in (("fig2", 5.0), ("fig3", 2.3)):
         pair = [logs[("distance", v)], logs[("centroid", v)]]
         titles = [f"distance-based, v_lim = {v:g} m/s", f"centroid-position-based, v_lim = {v:g} m/s"]
         plotting.save(plotting.trajectories_figure(pair, titles), out / f"{fig_name}_trajectories")
         plotting.save(plotting.inputs_figure(pair, titles), out / f"{fig_name}_inputs")
-    five_rows, five_logs = five_robot_runs(workers, progress)
+    five_rows, five_logs = five_robot_runs(workers, progress, cache)
     write_csv(out / "five_robots.csv", five_rows, TABLE2_COLUMNS)
     plotting.save(plotting.trajectories_figure(
         [five_logs[("distance", 5.0)], five_logs[("centroid", 5.0)]],
         ["N = 5 distance-based, v_lim = 5 m/s", "N = 5 centroid-position-based, v_lim = 5 m/s"]),
         out / "five_robots")
-    sens = sensitivity(workers, progress)
+    sens = sensitivity(workers, progress, cache)
     write_csv(out / "sensitivity.csv", sens, SENSITIVITY_COLUMNS)
     plotting.save(plotting.sensitivity_figure(sens), out / "sensitivity")
-    compute = compute_rows(workers, progress)
+    compute = compute_rows(workers, progress, cache)
     write_csv(out / "compute.csv", compute, COMPUTE_COLUMNS)
     measures = {s: shape_measures(logs[(s, 5.0)]) for s in ("distance", "centroid")}
     measures_23 = {s: shape_measures(logs[(s, 2.3)]) for s in ("distance", "centroid")}
@@ -270,4 +302,5 @@ def reproduce(out: Path, workers: int | None = None, progress: bool = True) -> d
                "five_claims": claims(five_rows), "sensitivity": sens, "compute": compute,
                "measures": measures, "measures_2.3": measures_23}
     write_reports(out, summary)
+    shutil.rmtree(cache, ignore_errors=True)
     return summary

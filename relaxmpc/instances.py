@@ -18,21 +18,26 @@ RESULT_FORMAT = "relaxmpc-result/1"
 KINDS = {"distance": DistanceMPC, "centroid": CentroidMPC}
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename, so that a reader
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename, so that a reader
     never sees a partial file and an interrupted write leaves the old file intact."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def problem_to_dict(problem: MPCProblem) -> dict[str, Any]:
@@ -71,8 +76,9 @@ def _get(data: dict, key: str, where: str = "") -> Any:
     return data[key]
 
 
-def problem_from_dict(data: dict[str, Any]) -> MPCProblem:
-    """Build and validate a problem from an instance dictionary."""
+def problem_from_dict(data: dict[str, Any], require_rigid: bool = False) -> MPCProblem:
+    """Build and validate a problem from an instance dictionary (a non-rigid graph warns, or
+    raises with ``require_rigid``)."""
     if not isinstance(data, dict):
         raise InvalidInputError("instance", "must be a JSON object")
     fmt = data.get("format", INSTANCE_FORMAT)
@@ -105,12 +111,12 @@ def problem_from_dict(data: dict[str, Any]) -> MPCProblem:
         for index, e in enumerate(edges):
             if len(e) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in e):
                 raise InvalidInputError(f"edges[{index}]", f"must be a pair of integers, got {e!r}")
-        return DistanceMPC(edges=tuple(map(tuple, edges)),
-                           desired_distances=_get(data, "desired_distances"), **common)
+        return DistanceMPC(edges=tuple(map(tuple, edges)), desired_distances=_get(data, "desired_distances"),
+                           require_rigid=require_rigid, **common)
     return CentroidMPC(desired_positions=_get(data, "desired_positions"), **common)
 
 
-def load_instance(path: str | os.PathLike) -> MPCProblem:
+def load_instance(path: str | os.PathLike, require_rigid: bool = False) -> MPCProblem:
     """Read a ``relaxmpc-instance/1`` file; the problem class follows the file's ``kind``."""
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -124,7 +130,7 @@ def load_instance(path: str | os.PathLike) -> MPCProblem:
         raise InvalidInputError(
             "instance", f"{str(path)!r} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
         ) from None
-    return problem_from_dict(data)
+    return problem_from_dict(data, require_rigid)
 
 
 def save_instance(problem: MPCProblem, path: str | os.PathLike) -> None:

@@ -8,7 +8,7 @@ from scipy.optimize import nnls
 from .problems import MPCProblem
 
 
-def constraint_gradients(problem: MPCProblem, inputs, active_tol: float = 1e-7):
+def constraint_gradients(problem: MPCProblem, inputs, active_tol: float = 1e-5):
     """Gradients (rows) of the constraints ``g_i(z) <= 0`` active at ``inputs`` (within
     ``active_tol``), for the "box" or "norm" input set of SPEC §3."""
     z = np.asarray(inputs, dtype=float).reshape(-1)
@@ -32,9 +32,13 @@ def constraint_gradients(problem: MPCProblem, inputs, active_tol: float = 1e-7):
     return np.array(rows).reshape(-1, n)
 
 
-def stationarity_residual(problem: MPCProblem, inputs, active_tol: float = 1e-7) -> float:
+def stationarity_residual(problem: MPCProblem, inputs, active_tol: float = 1e-5) -> float:
     """``min_{λ >= 0} ||∇J(z) + Σ λ_i ∇g_i(z)||_inf`` over the active constraints, relative to
-    ``max(1, ||∇J||_inf)``: zero at a KKT point (the projected gradient)."""
+    ``max(1, ||∇J||_inf)``: zero at a KKT point (the projected gradient).
+
+    Constraints within ``active_tol`` of their bound count as active: solvers stop up to ~1e-6
+    inside a bound (SCP's step tolerance), where the multiplier is still needed.
+    """
     grad = problem.gradient(np.asarray(inputs, dtype=float)).reshape(-1)
     G = constraint_gradients(problem, inputs, active_tol)
     if len(G) == 0:

@@ -94,6 +94,34 @@ def _structure(key: tuple) -> _Structure:
     return _Structure(S, M, G, G_dense, D, pattern)
 
 
+class RigidityWarning(UserWarning):
+    """The formation graph is not infinitesimally rigid: the formation is not locally unique."""
+
+
+@lru_cache(maxsize=1024)
+def _formation_report(n_robots: int, edges: tuple, distances: tuple) -> tuple[str | None, str | None]:
+    formation = Formation(Graph(n_robots, edges), np.array(distances))
+    realizable = formation.check_realizable()
+    if not realizable.ok:
+        return realizable.message, None
+    rigid = formation.check_rigid(realizable.details["positions"])
+    return None, None if rigid.ok else rigid.message
+
+
+def check_formation(n_robots: int, edges: tuple, distances: tuple, require_rigid: bool = False) -> None:
+    """Realizability is required; rigidity gives a :class:`RigidityWarning`, or an error when
+    ``require_rigid`` (results are cached per formation, so the closed loop checks once)."""
+    import warnings
+
+    unrealizable, not_rigid = _formation_report(n_robots, edges, distances)
+    if unrealizable:
+        raise InvalidInputError("desired_distances", unrealizable)
+    if not_rigid:
+        if require_rigid:
+            raise InvalidInputError("edges", not_rigid)
+        warnings.warn(not_rigid, RigidityWarning, stacklevel=3)
+
+
 @dataclass(frozen=True, eq=False)
 class MPCProblem:
     """Common data of both MPC problems (SPEC §3), all in the leader frame R.
@@ -134,16 +162,9 @@ class MPCProblem:
             raise InvalidInputError("horizon.control", f"Nc = {Nc} exceeds Np = {Np}")
         set_("prediction_horizon", Np)
         set_("control_horizon", Nc)
-        for name, key in (("sample_time", "sample_time"), ("weights.q", "q"),
+        for name, key in (("sample_time", "sample_time"), ("weights.q", "q"), ("weights.r", "r"),
                           ("limits.v_lim", "v_lim"), ("limits.a_lim", "a_lim")):
             set_(key, _positive(name, getattr(self, key)))
-        try:
-            r = float(self.r)
-        except (TypeError, ValueError):
-            raise InvalidInputError("weights.r", f"must be a number, got {self.r!r}") from None
-        if not np.isfinite(r) or r < 0:
-            raise InvalidInputError("weights.r", f"must be non-negative and finite, got {self.r!r}")
-        set_("r", r)
         p = _array("positions", self.positions, (None, 2))
         if len(p) < 2:
             raise InvalidInputError("positions", "needs a leader and at least one follower")
@@ -290,6 +311,55 @@ class MPCProblem:
             size_u, size_du = np.linalg.norm(U, axis=2), np.linalg.norm(dU, axis=2)
         return float(max(0.0, np.max(size_u - self.v_lim), np.max(size_du - self.rate_limit)))
 
+    def interior_point(self) -> np.ndarray:
+        """A strictly feasible input sequence: the previous inputs scaled by α and held.
+
+        ``|α u|`` < v_lim and ``(1-α)|u|`` < a_lim Te hold for α between ``1 - a_lim Te/|u|`` and
+        ``v_lim/|u|`` (per component for "box", per robot for "norm"), an interval that is not empty
+        exactly when the problem is feasible (checked at construction).
+        """
+        prev = self.previous_inputs[1:]
+        size = np.abs(prev) if self.input_set == "box" else np.linalg.norm(prev, axis=1)
+        size = np.maximum(size, 1e-300)
+        low = float(np.max(np.maximum(0.0, 1.0 - self.rate_limit / size)))
+        high = float(np.min(np.minimum(1.0, self.v_lim / size)))
+        alpha = 0.5 * (low + high)
+        return np.repeat((alpha * prev)[None], self.control_horizon, axis=0).reshape(-1)
+
+    def repair(self, z: np.ndarray) -> np.ndarray:
+        """Pull a nearly feasible point into the feasible set.
+
+        Returns ``z_c + θ (z - z_c)`` with z_c = :meth:`interior_point` and the largest θ in [0, 1]
+        that satisfies every constraint (closed form per box row or cone). Solvers stop a little
+        outside active constraints (conic interior points by ~1e-7 on badly scaled problems); this
+        moves them inside without a projection QP and leaves feasible points unchanged.
+        """
+        z = np.asarray(z, dtype=float).reshape(-1)
+        if self.constraint_violation(z) == 0.0:
+            return z
+        zc = self.interior_point()
+        d = z - zc
+        D, d0 = self.increment_matrix, self.increment_offset
+        pairs = ((zc, d, self.v_lim), (D @ zc - d0, D @ d, self.rate_limit))
+        theta = 1.0
+        for p, q, limit in pairs:
+            if self.input_set == "box":
+                for sign in (1.0, -1.0):
+                    grow = sign * q > 0
+                    if np.any(grow):
+                        theta = min(theta, float(np.min((limit - sign * p[grow]) / (sign * q[grow]))))
+            else:
+                P, Q = p.reshape(-1, 2), q.reshape(-1, 2)
+                a = np.sum(Q * Q, axis=1)
+                b = np.sum(P * Q, axis=1)
+                c = np.sum(P * P, axis=1) - limit**2  # < 0: z_c strictly inside
+                moving = a > 0
+                roots = (-b[moving] + np.sqrt(b[moving] ** 2 - a[moving] * c[moving])) / a[moving]
+                if roots.size:
+                    theta = min(theta, float(np.min(roots)))
+        theta = max(0.0, theta * (1.0 - 1e-14))
+        return zc + theta * d
+
     def default_guess(self) -> np.ndarray:
         """The instance's initial guess, else the previous follower inputs held (Nc, N-1, 2)."""
         if self.initial_guess is not None:
@@ -317,6 +387,7 @@ class DistanceMPC(MPCProblem):
 
     edges: tuple = ()
     desired_distances: np.ndarray = None  # type: ignore[assignment]
+    require_rigid: bool = False
 
     kind = "distance"
 
@@ -328,6 +399,8 @@ class DistanceMPC(MPCProblem):
         formation = Formation(Graph(self.n_robots, edges), self.desired_distances)
         object.__setattr__(self, "edges", formation.graph.edges)
         object.__setattr__(self, "desired_distances", formation.distances)
+        check_formation(formation.graph.n_robots, formation.graph.edges, tuple(formation.distances),
+                        self.require_rigid)
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> DistanceMPC:

@@ -28,7 +28,7 @@ SOLVER_OPTIONS = {
     "clarabel": (cp.CLARABEL, {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
                                "tol_ktratio": 1e-8, "max_iter": 200}),
     "piqp": (cp.PIQP, {"eps_abs": 1e-10, "eps_rel": 1e-11, "max_iter": 500}),
-    "osqp": (cp.OSQP, {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000, "polishing": True,
+    "osqp": (cp.OSQP, {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000, "polishing": True,
                        "polish_refine_iter": 10}),
 }
 SOC_CAPABLE = {"clarabel"}

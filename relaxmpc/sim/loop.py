@@ -204,7 +204,10 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
             status, U = "solver_error", np.full((Nc, N - 1, 2), np.nan)
             record = dict(status=status, objective=np.nan, iterations=0, qp_iterations=0,
                           solve_time=0.0, fallback=False, message=str(exc))
-        if status in FAILED or not np.all(np.isfinite(U)):
+        unusable = status in FAILED or not np.all(np.isfinite(U))
+        if not unusable and status != "optimal":  # e.g. max_iterations: use it only if feasible
+            unusable = problem.constraint_violation(U) > 1e-6
+        if unusable:
             record["fallback"] = True
             if shifted_world is not None:
                 U_world = shifted_world

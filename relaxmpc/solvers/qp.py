@@ -35,7 +35,7 @@ def solve_qp(problem: CentroidMPC, backend: str | None = None,
     out = qp.solve(A, c, problem.increment_offset, problem.q, problem.r, problem.v_lim,
                    problem.rate_limit)
     if out.success:
-        z = out.z
+        z = problem.repair(out.z)
         status = "optimal"
     else:
         z = problem.default_guess().reshape(-1)

@@ -127,7 +127,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
             status = "infeasible" if out.status == "infeasible" else "solver_error"
             message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
             break
-        z_new = out.z
+        z_new = problem.repair(out.z)
         lin = c + A @ z_new
         inc = D @ z_new - d0
         model_new = problem.q * lin @ lin + problem.r * inc @ inc
@@ -178,3 +178,46 @@ def solve_scp_convexified(problem: MPCProblem, backend: str | None = None,
     result = solve_scp(problem, backend, settings or ConvexifiedSCPSettings(), initial_guess, workspace)
     result.method = "scp-convex"
     return result
+
+
+@dataclass(frozen=True)
+class MultiStartSCPSettings(SCPSettings):
+    """SCP from several starts, keeping the best answer: the given start, zero, the previous
+    inputs held, then ``starts - 3`` seeded random points of the input box."""
+
+    starts: int = 6
+    seed: int = 0
+
+
+def start_points(problem: MPCProblem, given: np.ndarray, count: int, seed: int = 0) -> list[np.ndarray]:
+    """Deterministic starts for multi-start methods (duplicates removed)."""
+    held = np.repeat(problem.previous_inputs[1:][None], problem.control_horizon, axis=0).reshape(-1)
+    points = [given.reshape(-1), np.zeros(problem.n_vars), held]
+    rng = np.random.default_rng(seed)
+    while len(points) < count:
+        points.append(rng.uniform(-problem.v_lim, problem.v_lim, problem.n_vars))
+    unique = []
+    for p in points[:count]:
+        if not any(np.array_equal(p, q) for q in unique):
+            unique.append(p)
+    return unique
+
+
+def solve_scp_multistart(problem: MPCProblem, backend: str | None = None,
+                         settings: MultiStartSCPSettings | None = None, initial_guess: np.ndarray | None = None,
+                         workspace: dict | None = None) -> SolveResult:
+    """Best of :func:`solve_scp` from :func:`start_points`; iterations and times are totals."""
+    settings = settings or MultiStartSCPSettings()
+    single = SCPSettings(**{k: v for k, v in asdict(settings).items() if k not in ("starts", "seed")})
+    given = problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)
+    start = time.perf_counter()
+    results = [solve_scp(problem, backend, single, z0, workspace)
+               for z0 in start_points(problem, given, settings.starts, settings.seed)]
+    best = min(results, key=lambda r: (r.status != "optimal", r.objective))
+    best.method = "scp-multistart"
+    best.iterations = sum(r.iterations for r in results)
+    best.qp_iterations = sum(r.qp_iterations for r in results)
+    best.solve_time = sum(r.solve_time for r in results)
+    best.wall_time = time.perf_counter() - start
+    best.stats = {**best.stats, "starts": len(results), "objectives": [r.objective for r in results]}
+    return best
