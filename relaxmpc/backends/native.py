@@ -161,22 +161,35 @@ class PiqpResidualQP:
 
 # ---------------------------------------------------------------------------- Clarabel
 class ClarabelResidualQP:
-    """Clarabel through its own API on the lifted form; handles "box" and "norm" input sets."""
+    """Clarabel through its own API; handles "box" and "norm" input sets. Small problems use the
+    condensed form (better scaled: interior points stop closer to the cones), large ones the
+    lifted form."""
 
-    def __init__(self, shape):
+    def __init__(self, shape, dense: bool | None = None):
         import clarabel
 
         self.clarabel, self.shape = clarabel, shape
+        self.dense = shape.n_vars <= DENSE_MAX_VARS if dense is None else dense
         self.D = _increment_matrix(shape.n_followers, shape.control_horizon)
+        self.D_dense = self.D.toarray()
         self.solver = None
         self.layout: LiftedLayout | None = None
+        n = shape.n_vars
+        cols, rows = np.triu_indices(n)[::-1]  # column-major upper triangle: (row <= col)
+        order = np.lexsort((rows, cols))
+        self._triu = (rows[order], cols[order])
+        self._triu_indptr = np.searchsorted(cols[order], np.arange(n + 1))
 
-    def _structure(self, A):
+    def _dense_upper(self, P: np.ndarray) -> sp.csc_matrix:
+        rows, cols = self._triu
+        return sp.csc_matrix((P[rows, cols], rows, self._triu_indptr), shape=P.shape)
+
+    def _structure(self, A, equality_rows: int):
         """Constraint rows after the equality block, as triplets, and the cone list."""
         sh, cl = self.shape, self.clarabel
-        n, m = sh.n_vars, sh.n_residuals
+        n, m = sh.n_vars, equality_rows
         I, Dc = sp.eye(n, format="coo"), self.D.tocoo()
-        rows, cols, vals, cones = [], [], [], [cl.ZeroConeT(m)]
+        rows, cols, vals, cones = [], [], [], ([cl.ZeroConeT(m)] if m else [])
         offset = m
 
         def add(block, sign):
@@ -203,6 +216,9 @@ class ClarabelResidualQP:
                     vals.append(-sub.data)
                     offset += 3
                     cones.append(cl.SecondOrderConeT(3))
+        if not m:  # condensed: a constant constraint matrix on z alone
+            matrix = _Triplets(rows, cols, vals, (offset, n)).matrix()
+            return matrix, cones
         layout = LiftedLayout(sh, A, 0, rows, cols, vals, offset)
         return layout, cones
 
@@ -222,21 +238,36 @@ class ClarabelResidualQP:
         soc_du[:, 1:] = -d0.reshape(-1, 2)
         return np.concatenate(parts + [soc_u.ravel(), soc_du.ravel()])
 
+    def _settings(self):
+        settings = self.clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
+        settings.tol_ktratio = 1e-8
+        settings.presolve_enable = False  # keep the structure fixed for in-place updates
+        return settings
+
     def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
         start = time.perf_counter()
-        A = _as_csr(A)
-        P, g = _lifted_cost(self.shape, self.D, q, r, d0)
-        b = self._rhs(c, d0, v_lim, rate, center, radius)
-        if self.layout is None or not self.layout.same_pattern(A):
-            self.layout, self.cones = self._structure(A)
-            settings = self.clarabel.DefaultSettings()
-            settings.verbose = False
-            settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-10
-            settings.tol_ktratio = 1e-8
-            settings.presolve_enable = False  # keep the structure fixed for in-place updates
-            self.solver = self.clarabel.DefaultSolver(P, g, self.layout.update(A), b, self.cones, settings)
+        if self.dense:
+            Ad = A.toarray() if sp.issparse(A) else np.asarray(A)
+            P = self._dense_upper(2.0 * (q * Ad.T @ Ad + r * self.D_dense.T @ self.D_dense))
+            g = 2.0 * (q * Ad.T @ c - r * self.D_dense.T @ d0)
+            b = self._rhs(np.zeros(0), d0, v_lim, rate, center, radius)
+            if self.solver is None:
+                self.constraints, self.cones = self._structure(None, 0)
+                self.solver = self.clarabel.DefaultSolver(P, g, self.constraints, b, self.cones, self._settings())
+            else:
+                self.solver.update(P=P, q=g, b=b)
         else:
-            self.solver.update(P=P, q=g, A=self.layout.update(A), b=b)
+            A = _as_csr(A)
+            P, g = _lifted_cost(self.shape, self.D, q, r, d0)
+            b = self._rhs(c, d0, v_lim, rate, center, radius)
+            if self.layout is None or not self.layout.same_pattern(A):
+                self.layout, self.cones = self._structure(A, self.shape.n_residuals)
+                self.solver = self.clarabel.DefaultSolver(P, g, self.layout.update(A), b, self.cones,
+                                                          self._settings())
+            else:
+                self.solver.update(P=P, q=g, A=self.layout.update(A), b=b)
         sol = self.solver.solve()
         wall = time.perf_counter() - start
         name = str(sol.status)
