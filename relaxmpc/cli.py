@@ -120,6 +120,37 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import run_bench, simulation_timing, write_bench
+
+    try:
+        sizes = tuple(int(v) for v in args.sizes.split(","))
+    except ValueError:
+        raise InvalidInputError("--sizes", f"must be a comma list of integers, got {args.sizes!r}") from None
+    if any(n < 3 for n in sizes):
+        raise InvalidInputError("--sizes", "fleet sizes must be at least 3")
+    rows = run_bench(sizes, progress=True)
+    print(write_bench(rows, simulation_timing(), Path(args.out)), end="")
+    print(f"wrote {args.out}/bench.csv, bench.txt, scaling.png")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .sweep import load_config, run_sweep
+
+    config = load_config(args.config)
+    rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler, progress=True)
+    print(f"{len(rows)} cases in {args.out}/results.csv")
+    return 0
+
+
+def cmd_sweep_report(args) -> int:
+    from .sweep_report import report
+
+    print(report(args.dir), end="")
+    return 0
+
+
 # ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="relaxmpc", description=__doc__.splitlines()[0])
@@ -160,6 +191,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--limit", type=_positive_int, default=None, help="only the first K instances")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("bench", help="time every method on closed-loop instances of several fleet sizes")
+    p.add_argument("--sizes", default="3,5,10,20,50")
+    p.add_argument("--out", default="bench")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("sweep", help="run a Monte Carlo sweep (TOML) on a local pool or a Dask cluster")
+    p.add_argument("config")
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("sweep-report", help="summary tables and figures of a sweep")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_sweep_report)
 
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures")
     p.add_argument("--out", default="paper_figs")

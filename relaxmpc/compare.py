@@ -38,9 +38,9 @@ class Entry:
         return self.method if self.backend is None else f"{self.method}:{self.backend}"
 
 
-DEFAULT_ENTRIES = [Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"), Entry("scp", "cvxpy-clarabel"),
+DEFAULT_ENTRIES = [Entry("scp", "native-daqp"), Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"), Entry("scp", "cvxpy-clarabel"),
                    Entry("scp", "cvxpy-piqp"), Entry("scp", "cvxpy-osqp"), Entry("scp-convex", "native-piqp"),
-                   Entry("scp-multistart", "native-piqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
+                   Entry("scp-newton", "native-daqp"), Entry("scp-multistart", "native-daqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
 
 
 def parse_methods(text: str | None) -> list[Entry]:

@@ -25,7 +25,7 @@ PAPER_TABLE2 = {"distance": (0.45, 42.0), "centroid": (1.05, 91.0)}
 TABLE2_COLUMNS = ["strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
                   "mean_solve_ms"]
 TIMING_COLUMNS = {"mean_solve_ms", "median_solve_ms", "p95_solve_ms", "wall_s"}
-COMPUTE_BACKENDS = ("native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
+COMPUTE_BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 
 
 def paper_problem(strategy: str = "distance", v_lim: float = 5.0):

@@ -64,7 +64,9 @@ class _Structure:
     prediction: sp.csr_matrix  # G / Te
     prediction_dense: np.ndarray | None
     increments: sp.csr_matrix  # D
+    increments_dense: np.ndarray | None
     jacobian_pattern: tuple  # (indptr, cols, coef / Te, feature index) of the distance Jacobian
+    jacobian_dense_map: np.ndarray | None  # G / Te as (residuals, 2, n) for dense Jacobians
 
 
 @lru_cache(maxsize=256)
@@ -89,9 +91,12 @@ def _structure(key: tuple) -> _Structure:
     n_res = G.shape[0] // 2
     indptr = np.searchsorted(rows[order], np.arange(n_res + 1))
     pattern = (indptr, Gc.col[order], -2.0 * Gc.data[order], Gc.row[order])
-    for a in (M, S) + ((G_dense,) if G_dense is not None else ()):
-        a.flags.writeable = False
-    return _Structure(S, M, G, G_dense, D, pattern)
+    D_dense = D.toarray() if G_dense is not None else None
+    G3 = None if G_dense is None else G_dense.reshape(n_res, 2, G.shape[1])
+    for a in (M, S, G_dense, D_dense, G3):
+        if a is not None:
+            a.flags.writeable = False
+    return _Structure(S, M, G, G_dense, D, D_dense, pattern, G3)
 
 
 class RigidityWarning(UserWarning):
@@ -252,6 +257,12 @@ class MPCProblem:
         """D (n x n) with ``D z - d0`` = Δu_F(0..Nc-1)."""
         return self._structure_data.increments
 
+    @property
+    def _D(self):
+        """D, dense when the problem is small (faster products), else sparse."""
+        dense = self._structure_data.increments_dense
+        return self._structure_data.increments if dense is None else dense
+
     @cached_property
     def increment_offset(self) -> np.ndarray:
         """d0: the previous follower inputs in the first block, zero elsewhere."""
@@ -283,33 +294,41 @@ class MPCProblem:
     def increments(self, inputs) -> np.ndarray:
         """Δu_F(0..Nc-1), shape (Nc, N-1, 2)."""
         z = self._flat(inputs)
-        return (self.increment_matrix @ z - self.increment_offset).reshape(self.input_shape)
+        return (self._D @ z - self.increment_offset).reshape(self.input_shape)
 
     def objective(self, inputs) -> float:
         """J of SPEC §3 for inputs of shape (Nc, N-1, 2) (or flat)."""
         z = self._flat(inputs)
         res = self.residuals(z)
-        inc = self.increment_matrix @ z - self.increment_offset
+        inc = self._D @ z - self.increment_offset
         return float(self.q * res @ res + self.r * inc @ inc)
+
+    def residuals_from_features(self, X: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def jacobian_from_features(self, X: np.ndarray):
+        """d r / d z at the point whose features are X: dense for small problems, else CSR with
+        the shape's fixed pattern."""
+        raise NotImplementedError
 
     def gradient(self, inputs) -> np.ndarray:
         """dJ/dU, same shape as ``inputs``."""
         shape = np.shape(inputs)
         z = self._flat(inputs)
         res = self.residuals(z)
-        inc = self.increment_matrix @ z - self.increment_offset
-        g = 2 * self.q * (self.residual_jacobian(z).T @ res) + 2 * self.r * (self.increment_matrix.T @ inc)
+        inc = self._D @ z - self.increment_offset
+        g = 2 * self.q * (self.residual_jacobian(z).T @ res) + 2 * self.r * (self._D.T @ inc)
         return np.asarray(g).reshape(shape)
 
     def constraint_violation(self, inputs) -> float:
         """Largest violation of the input and rate constraints (0 when feasible)."""
-        U = self._flat(inputs).reshape(self.input_shape)
-        dU = self.increments(U)
+        z = self._flat(inputs)
+        dz = self._D @ z - self.increment_offset
         if self.input_set == "box":
-            size_u, size_du = np.abs(U), np.abs(dU)
+            size_u, size_du = np.abs(z), np.abs(dz)
         else:
-            size_u, size_du = np.linalg.norm(U, axis=2), np.linalg.norm(dU, axis=2)
-        return float(max(0.0, np.max(size_u - self.v_lim), np.max(size_du - self.rate_limit)))
+            size_u, size_du = np.hypot(z[0::2], z[1::2]), np.hypot(dz[0::2], dz[1::2])
+        return float(max(0.0, size_u.max() - self.v_lim, size_du.max() - self.rate_limit))
 
     def interior_point(self) -> np.ndarray:
         """A strictly feasible input sequence: the previous inputs scaled by α and held.
@@ -339,7 +358,7 @@ class MPCProblem:
             return z
         zc = self.interior_point()
         d = z - zc
-        D, d0 = self.increment_matrix, self.increment_offset
+        D, d0 = self._D, self.increment_offset
         pairs = ((zc, d, self.v_lim), (D @ zc - d0, D @ d, self.rate_limit))
         theta = 1.0
         for p, q, limit in pairs:
@@ -417,9 +436,23 @@ class DistanceMPC(MPCProblem):
     def n_residuals(self) -> int:
         return self.prediction_horizon * len(self.edges)
 
+    @cached_property
+    def _squared_targets(self) -> np.ndarray:
+        return self.desired_distances**2
+
     def residuals(self, z: np.ndarray) -> np.ndarray:
-        X = self.features(z)
-        return (self.desired_distances[None, :] ** 2 - np.sum(X * X, axis=2)).reshape(-1)
+        return self.residuals_from_features(self.features(z))
+
+    def residuals_from_features(self, X: np.ndarray) -> np.ndarray:
+        return (self._squared_targets[None, :] - np.einsum("ked,ked->ke", X, X)).reshape(-1)
+
+    def jacobian_from_features(self, X: np.ndarray):
+        G3 = self._structure_data.jacobian_dense_map
+        if G3 is not None:
+            return (-2.0 * self.sample_time) * np.einsum("ad,adn->an", X.reshape(-1, 2), G3)
+        indptr, cols, coef, feature_index = self._structure_data.jacobian_pattern
+        values = (self.sample_time * coef) * X.reshape(-1)[feature_index]
+        return sp.csr_matrix((values, cols, indptr), shape=(self.n_residuals, self.n_vars))
 
     def residual_jacobian_sparse(self, z: np.ndarray) -> sp.csr_matrix:
         """d r / d z as CSR with a pattern fixed by the problem shape (explicit zeros kept)."""
@@ -467,7 +500,14 @@ class CentroidMPC(MPCProblem):
         return self.prediction_horizon * self.n_robots * 2
 
     def residuals(self, z: np.ndarray) -> np.ndarray:
-        return (self.targets[None] - self.features(z)).reshape(-1)
+        return self.residuals_from_features(self.features(z))
+
+    def residuals_from_features(self, X: np.ndarray) -> np.ndarray:
+        return (self.targets[None] - X).reshape(-1)
+
+    def jacobian_from_features(self, X: np.ndarray):
+        dense = self._prediction_dense
+        return -dense if dense is not None else -self.prediction_matrix
 
     def residual_jacobian_sparse(self, z: np.ndarray | None = None) -> sp.csr_matrix:
         """The constant Jacobian ``-G`` (the residual is affine)."""

@@ -8,7 +8,7 @@ from scipy.optimize import linprog
 import relaxmpc as rm
 from relaxmpc.optimality import stationarity_residual
 
-QP_BACKENDS = ["cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp", "native-piqp", "native-clarabel"]
+QP_BACKENDS = ["cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp", "native-daqp", "native-piqp", "native-clarabel"]
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -72,7 +72,7 @@ def test_scp_accepted_iterates_never_increase_j(backend):
 @pytest.mark.parametrize("seed", range(3))
 def test_native_and_cvxpy_routes_give_the_same_iterates(seed):
     problem = random_problem("distance", 30 + seed, prediction_horizon=20, control_horizon=4)
-    runs = {b: rm.solve(problem, backend=b) for b in ["native-piqp", "native-clarabel", "cvxpy-clarabel"]}
+    runs = {b: rm.solve(problem, backend=b) for b in ["native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel"]}
     ref = runs["cvxpy-clarabel"]
     for name, run in runs.items():
         assert run.objective == pytest.approx(ref.objective, rel=1e-8), name
@@ -126,3 +126,40 @@ def test_unknown_method_and_option_raise_project_errors():
         rm.solve(problem, backend="nope")
     with pytest.raises(rm.InvalidInputError, match="unknown option"):
         rm.solve(problem, tolerance=1)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
+    problem = random_problem("distance", 60 + seed, prediction_horizon=20, control_horizon=4)
+    fast = rm.solve(problem, method="scp-newton")
+    reference = rm.solve(problem, method="scp-newton", backend="cvxpy-clarabel")
+    gn = rm.solve(problem)
+    assert fast.status == reference.status == "optimal"
+    assert fast.objective == pytest.approx(reference.objective, rel=1e-8)
+    k = min(4, len(fast.history), len(reference.history))
+    np.testing.assert_allclose([h["objective"] for h in fast.history[:k]],
+                               [h["objective"] for h in reference.history[:k]], rtol=1e-8)
+    if np.allclose(fast.inputs, gn.inputs, atol=1e-3):
+        assert fast.objective == pytest.approx(gn.objective, rel=1e-8)
+    assert stationarity_residual(problem, fast.inputs) <= 1e-6
+
+
+def test_newton_hessian_matches_finite_differences():
+    from relaxmpc.solvers.scp import newton_rows
+
+    problem = random_problem("distance", 5, prediction_horizon=10)
+    z = np.random.default_rng(2).uniform(-1, 1, problem.n_vars)
+    X = problem.features(z)
+    res = problem.residuals_from_features(X)
+    A = problem.jacobian_from_features(X)
+    G3 = problem._structure_data.jacobian_dense_map
+    G2 = G3.reshape(-1, G3.shape[2])
+    exact = 2 * problem.q * (A.T @ A - 2 * problem.sample_time**2 * (G2 * np.repeat(res, 2)[:, None]).T @ G2)
+    exact += 2 * problem.r * problem.increment_matrix.toarray().T @ problem.increment_matrix.toarray()
+    h = 1e-5
+    fd = np.column_stack([(problem.gradient(z + h * e) - problem.gradient(z - h * e)) / (2 * h)
+                          for e in np.eye(problem.n_vars)])
+    np.testing.assert_allclose(exact, fd, rtol=1e-5, atol=1e-4)
+    B, shifted = newton_rows(problem, X, res, A)
+    # the model's gradient is exact: 2q B^T (c_B + B z) = 2q A^T r
+    np.testing.assert_allclose(B.T @ shifted, A.T @ res, rtol=1e-8, atol=1e-8)

@@ -27,14 +27,19 @@ class QPResult:
         return self.z is not None and self.status in ("optimal", "optimal_inaccurate")
 
 
-BACKENDS = ("native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
-# The fastest correct route (see the benchmark in the README); input_set "norm" needs cones.
-DEFAULT_BACKEND = "native-piqp"
-DEFAULT_CONIC_BACKEND = "native-clarabel"
+BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
+# The fastest correct route by size (see the benchmark in the README): DAQP's dense active set for
+# small box-constrained QPs, Clarabel on the sparse lifted form beyond; input_set "norm" needs cones.
+SMALL_QP_VARS = 200
 
 
-def default_backend(input_set: str) -> str:
-    return DEFAULT_BACKEND if input_set == "box" else DEFAULT_CONIC_BACKEND
+def default_backend(input_set: str, n_vars: int = 0) -> str:
+    if input_set != "box":
+        return "native-clarabel"
+    return "native-daqp" if n_vars <= SMALL_QP_VARS else "native-clarabel"
+
+
+DEFAULT_BACKEND = default_backend("box")
 
 
 def available_backends() -> list[str]:
@@ -70,7 +75,7 @@ def _build_qp(shape, backend: str):
 
         return CvxpyResidualQP(shape, solver)
     if route == "native":
-        from .native import ClarabelResidualQP, PiqpResidualQP
+        from .native import ClarabelResidualQP, DaqpResidualQP, PiqpResidualQP
 
-        return PiqpResidualQP(shape) if solver == "piqp" else ClarabelResidualQP(shape)
+        return {"piqp": PiqpResidualQP, "clarabel": ClarabelResidualQP, "daqp": DaqpResidualQP}[solver](shape)
     raise SolverNotFoundError(f"unknown backend {backend!r}")  # pragma: no cover

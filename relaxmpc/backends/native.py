@@ -277,3 +277,38 @@ class ClarabelResidualQP:
                                                               "max_iterations") else None
         return QPResult(z, mapped, int(sol.iterations), float(sol.solve_time), "" if mapped == "optimal" else name,
                         wall_time=wall)
+
+
+# ---------------------------------------------------------------------------- DAQP
+_DAQP_STATUS = {1: "optimal", 2: "optimal", -1: "infeasible", -2: "solver_error", -3: "solver_error",
+                -4: "max_iterations", -6: "solver_error"}
+
+
+class DaqpResidualQP:
+    """DAQP (dual active-set, dense) on the condensed QP: the fastest route for small MPC QPs,
+    exact to rounding where interior-point routes stop at their tolerance."""
+
+    def __init__(self, shape):
+        import daqp
+
+        if shape.input_set != "box":
+            raise SolverNotFoundError("native-daqp handles input_set 'box' only; use native-clarabel")
+        self.daqp, self.shape = daqp, shape
+        self.D = np.ascontiguousarray(_increment_matrix(shape.n_followers, shape.control_horizon).toarray())
+        self.DtD = self.D.T @ self.D
+
+    def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
+        start = time.perf_counter()
+        # the condensed Hessian is small and dense; A^T A is formed sparse when A is sparse
+        AtA = (A.T @ A).toarray() if sp.issparse(A) else A.T @ A
+        H = 2.0 * (q * AtA + r * self.DtD)
+        f = 2.0 * (q * (A.T @ c) - r * (self.D.T @ d0))
+        lo, hi = _bounds(self.shape, v_lim, center, radius)
+        x, _, flag, info = self.daqp.solve(H, f, self.D, np.concatenate([hi, d0 + rate]),
+                                           np.concatenate([lo, d0 - rate]), primal_tol=1e-12, dual_tol=1e-12,
+                                           iter_limit=2000)
+        wall = time.perf_counter() - start
+        status = _DAQP_STATUS.get(int(flag), "solver_error")
+        z = np.array(x) if status in ("optimal", "max_iterations") else None
+        return QPResult(z, status, int(info["iterations"]), float(info["solve_time"]) + float(info["setup_time"]),
+                        "" if status == "optimal" else f"exitflag {flag}", wall_time=wall)

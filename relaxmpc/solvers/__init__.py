@@ -15,8 +15,16 @@ from ..errors import InvalidInputError, SolverNotFoundError
 from ..problems import CentroidMPC, DistanceMPC, MPCProblem
 from .qp import QPSettings, solve_qp
 from .result import SolveResult
-from .scp import (ConvexifiedSCPSettings, MultiStartSCPSettings, SCPSettings, solve_scp, solve_scp_convexified,
-                  solve_scp_multistart)
+from .scp import (
+    ConvexifiedSCPSettings,
+    MultiStartSCPSettings,
+    NewtonSCPSettings,
+    SCPSettings,
+    solve_scp,
+    solve_scp_convexified,
+    solve_scp_multistart,
+    solve_scp_newton,
+)
 from .slsqp import SLSQPSettings, solve_slsqp
 
 
@@ -40,6 +48,8 @@ register(Method("scp", solve_scp, SCPSettings, ("distance", "centroid"),
                 "trust-region sequential convex programming (Gauss-Newton QPs)"))
 register(Method("scp-convex", solve_scp_convexified, ConvexifiedSCPSettings, ("distance",),
                 "SCP with Gauss-Newton plus the PSD part of the exact Hessian (convexified SQP)"))
+register(Method("scp-newton", solve_scp_newton, NewtonSCPSettings, ("distance",),
+                "SCP with the eigenvalue-clipped exact Hessian (an SQP step); dense, small problems"))
 register(Method("scp-multistart", solve_scp_multistart, MultiStartSCPSettings, ("distance",),
                 "SCP from the given start, zero, the held inputs and seeded random starts; the best"))
 register(Method("qp", solve_qp, QPSettings, ("centroid",), "the centroid MPC as one exact QP"))

@@ -27,7 +27,7 @@ def solve_qp(problem: CentroidMPC, backend: str | None = None,
              settings: QPSettings | None = None, workspace: dict | None = None) -> SolveResult:
     """Solve the centroid QP exactly: the residual is affine, so one QP is the whole problem."""
     start = time.perf_counter()
-    backend = backend or default_backend(problem.input_set)
+    backend = backend or default_backend(problem.input_set, problem.n_vars)
     qp = get_qp(residual_qp_shape(problem, trust_region=False), backend, workspace)
     z_free = np.zeros(problem.n_vars)
     A = problem.residual_jacobian_sparse(z_free)

@@ -25,7 +25,27 @@ from ..problems import DistanceMPC, MPCProblem
 from .qp import QPShape, residual_qp_shape
 from .result import SolveResult
 
-MODELS = ("gauss-newton", "convexified")
+MODELS = ("gauss-newton", "convexified", "newton")
+
+
+def newton_rows(problem: DistanceMPC, X: np.ndarray, res: np.ndarray, A: np.ndarray, floor: float = 1e-9):
+    """Residual form ``(B, c_B)`` of the eigenvalue-clipped exact Hessian of the tracking term.
+
+    The tracking term's Hessian is ``2q (AᵀA - 2 Te² Σ_a r_a G_aᵀ G_a)`` (G_a the rows of the unit
+    prediction map for residual a). Clipping its eigenvalues to ``floor * max`` gives
+    ``BᵀB``; with ``c_B = B⁻ᵀ Aᵀ r - B z`` the model ``q ||c_B + B z'||²`` has the exact gradient
+    and the clipped Hessian at z (so it is exact Newton near a strict local minimum).
+    """
+    G3 = problem._structure_data.jacobian_dense_map
+    Te = problem.sample_time
+    G2 = G3.reshape(-1, G3.shape[2])
+    curvature = (G2 * np.repeat(res, 2)[:, None]).T @ G2
+    H = A.T @ A - 2.0 * Te**2 * curvature
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    w = np.maximum(w, floor * max(float(w[-1]), 1e-12))
+    sqrt_w = np.sqrt(w)
+    B = sqrt_w[:, None] * V.T
+    return B, (V.T @ (A.T @ res)) / sqrt_w
 
 
 def curvature_rows(problem: DistanceMPC, residuals: np.ndarray) -> sp.csr_matrix:
@@ -56,10 +76,11 @@ class SCPSettings:
     ``tol_decrease`` is relative to ``max(1, J)``: the method stops as optimal when the QP
     predicts less decrease than that and the step is shorter than ``tol_step`` (m/s).
     ``initial_radius``/``max_radius`` default to v_lim and 2 v_lim (the whole box).
-    ``model`` is "gauss-newton" (linearized squared distances, the default) or "convexified"
+    ``model`` is "gauss-newton" (linearized squared distances, the default), "convexified"
     (Gauss-Newton plus the positive-semidefinite part of the residual curvature: the exact
     Hessian of the edges that are too long, which Gauss-Newton leaves out; see
-    :func:`curvature_rows`).
+    :func:`curvature_rows`) or "newton" (the exact Hessian with its eigenvalues clipped to be
+    positive, :func:`newton_rows`; dense, so small problems only).
     """
 
     model: str = "gauss-newton"
@@ -92,53 +113,64 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     problem's :meth:`~relaxmpc.problems.MPCProblem.default_guess`)."""
     start = time.perf_counter()
     settings = settings or SCPSettings()
-    backend = backend or default_backend(problem.input_set)
+    backend = backend or default_backend(problem.input_set, problem.n_vars)
     shape = residual_qp_shape(problem, trust_region=True)
-    convexified = settings.model == "convexified" and isinstance(problem, DistanceMPC)
+    distance = isinstance(problem, DistanceMPC)
+    convexified = settings.model == "convexified" and distance
+    newton = settings.model == "newton" and distance and problem._structure_data.jacobian_dense_map is not None
     if convexified:
         shape = QPShape(**{**asdict(shape), "n_residuals": 3 * shape.n_residuals})
+    elif newton:
+        shape = QPShape(**{**asdict(shape), "n_residuals": shape.n_vars})
     qp = get_qp(shape, backend, workspace)
     z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1)
-    D, d0 = problem.increment_matrix, problem.increment_offset
+    D, d0, q, r = problem._D, problem.increment_offset, problem.q, problem.r
     radius = settings.initial_radius or problem.v_lim
     max_radius = settings.max_radius or 2.0 * problem.v_lim
     # From an infeasible start the first QP only has to restore feasibility: no trust region,
     # and its step is accepted whatever J does.
     feasible = problem.constraint_violation(z) <= 1e-9
-    J = problem.objective(z)
+    X = problem.features(z)  # features of the current iterate, reused for residual and Jacobian
+    res = problem.residuals_from_features(X)
+    inc = D @ z - d0
+    J = float(q * res @ res + r * inc @ inc)
     history: list[dict] = [dict(iteration=0, objective=J, predicted=np.nan, actual=np.nan,
                                 radius=radius, step=0.0, accepted=True)]
     qp_iterations, qp_time = 0, 0.0
     status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
     for iteration in range(1, settings.max_iterations + 1):
-        res = problem.residuals(z)
-        A = problem.residual_jacobian_sparse(z)
+        A = problem.jacobian_from_features(X)
         c = res - A @ z
         if convexified:
             B = curvature_rows(problem, res)
-            A = _stack_rows(A, B)
+            A = _stack_rows(sp.csr_matrix(A), B)
             c = np.concatenate([c, -(B @ z)])
+        elif newton:
+            A, shifted = newton_rows(problem, X, res, A)
+            c = shifted - A @ z
+        lin_old = c + A @ z
+        model_old = float(q * lin_old @ lin_old + r * inc @ inc)  # = J unless the model is Newton's
         used_radius = radius if feasible else 1e6
-        out = qp.solve(A, c, d0, problem.q, problem.r, problem.v_lim, problem.rate_limit,
-                       center=z, radius=used_radius)
+        out = qp.solve(A, c, d0, q, r, problem.v_lim, problem.rate_limit, center=z, radius=used_radius)
         qp_iterations += out.iterations
         qp_time += out.solve_time
         if not out.success:
             status = "infeasible" if out.status == "infeasible" else "solver_error"
             message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
             break
-        z_new = problem.repair(out.z)
+        z_new = out.z if problem.constraint_violation(out.z) == 0.0 else problem.repair(out.z)
         lin = c + A @ z_new
-        inc = D @ z_new - d0
-        model_new = problem.q * lin @ lin + problem.r * inc @ inc
-        predicted = J - model_new
+        inc_new = D @ z_new - d0
+        predicted = model_old - float(q * lin @ lin + r * inc_new @ inc_new)
         step = float(np.max(np.abs(z_new - z)))
         if feasible and predicted <= settings.tol_decrease * max(1.0, J) and step <= settings.tol_step:
             status, message = "optimal", "predicted decrease and step below tolerance"
             history.append(dict(iteration=iteration, objective=J, predicted=predicted,
                                 actual=np.nan, radius=used_radius, step=step, accepted=False))
             break
-        J_new = problem.objective(z_new)
+        X_new = problem.features(z_new)
+        res_new = problem.residuals_from_features(X_new)
+        J_new = float(q * res_new @ res_new + r * inc_new @ inc_new)
         actual = J - J_new
         rho = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -np.inf)
         accepted = (not feasible) or rho >= settings.rho0
@@ -151,7 +183,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
                             predicted=predicted, actual=actual, radius=used_radius, step=step,
                             accepted=accepted))
         if accepted:
-            z, J = z_new, J_new
+            z, X, res, J, inc = z_new, X_new, res_new, J_new, inc_new
             feasible = True
         if radius < settings.min_radius:
             status, message = "optimal", "trust region collapsed: no further decrease possible"
@@ -160,7 +192,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     n_iter = len(history) - 1
     return SolveResult(status, problem.objective(U), U, n_iter, qp_time, method="scp", solver=backend,
                        qp_iterations=qp_iterations, wall_time=time.perf_counter() - start,
-                       message=message, history=history, stats={"settings": asdict(settings)})
+                       message=message, history=history, stats={"settings": settings})
 
 
 @dataclass(frozen=True)
@@ -177,6 +209,22 @@ def solve_scp_convexified(problem: MPCProblem, backend: str | None = None,
     """:func:`solve_scp` with the convexified-Hessian model, reported as ``scp-convex``."""
     result = solve_scp(problem, backend, settings or ConvexifiedSCPSettings(), initial_guess, workspace)
     result.method = "scp-convex"
+    return result
+
+
+@dataclass(frozen=True)
+class NewtonSCPSettings(SCPSettings):
+    """SCP with the eigenvalue-clipped exact Hessian (``model="newton"``): an SQP step, quadratic
+    convergence near strict minima; problems too large for dense Hessians use Gauss-Newton."""
+
+    model: str = "newton"
+
+
+def solve_scp_newton(problem: MPCProblem, backend: str | None = None, settings: NewtonSCPSettings | None = None,
+                     initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
+    """:func:`solve_scp` with the convexified exact Hessian, reported as ``scp-newton``."""
+    result = solve_scp(problem, backend, settings or NewtonSCPSettings(), initial_guess, workspace)
+    result.method = "scp-newton"
     return result
 
 

@@ -1,0 +1,167 @@
+"""Performance benchmark: every method on the same closed-loop instances, in one process.
+
+For each fleet size (minimally rigid graphs; complete graphs up to N = 10) the states of a short
+closed loop driven by the default SCP are taken as instances, each with the warm start the loop
+used. Every method solves each instance from that start; step times are wall-clock times of the
+whole ``relaxmpc.solve`` call (median of repeats), and gaps are relative to IPOPT's objective.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .formation import Formation, Graph
+from .instances import atomic_write_text
+from .sim import paper_scenario, simulate
+from .sim.loop import mpc_problem
+from .solvers import solve
+
+BENCH_COLUMNS = ["n_robots", "graph", "method", "backend", "instances", "median_ms", "p90_ms", "speedup_vs_ipopt",
+                 "median_gap", "worst_gap", "worse_than_ipopt", "median_iterations"]
+
+
+def bench_instances(n_robots: int, graph: str, count: int, seed: int = 0) -> list:
+    """Closed-loop states (with their warm starts) for a fleet of ``n_robots``."""
+    if n_robots == 3 and graph == "complete":
+        scenarios = [paper_scenario(v_lim=v) for v in (5.0, 2.3)]
+    else:
+        edges = None if graph == "complete" else Graph.minimally_rigid(n_robots).edges
+        formation = Formation.regular_polygon(n_robots, side=1.5, edges=edges)
+        rng = np.random.default_rng(seed + n_robots)
+        start = formation.positions + np.array([0.0, 1.0]) + rng.uniform(-0.5, 0.5, (n_robots, 2))
+        start[0] = [0.0, 1.0]
+        scenarios = [paper_scenario(formation=formation, initial_positions=start)]
+    per = int(np.ceil(count / len(scenarios)))
+    problems = []
+    for sc in scenarios:
+        steps = max(2 * per + 1, 8)
+        log = simulate(sc.with_(duration=steps * sc.sample_time), "distance")
+        for k in np.linspace(1, steps - 1, per).astype(int):
+            plan = np.concatenate([log.plans[k - 1][1:], log.plans[k - 1][-1:]])
+            problem, _ = mpc_problem(sc, "distance", k * sc.sample_time, log.positions[k], log.inputs[k - 1], plan)
+            problems.append(problem)
+    return problems[:count]
+
+
+def _timed(problem, method, backend, repeats, **options):
+    solve(problem, method=method, backend=backend, **options)  # warm caches (compiled QPs, NLPs)
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = solve(problem, method=method, backend=backend, **options)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)), result
+
+
+def methods_for(n_robots: int, n_vars: int) -> list[tuple[str, str | None, dict]]:
+    entries = [("scp", None, {})]
+    if n_vars <= 200:
+        entries.append(("scp-newton", None, {}))
+    if n_robots <= 10:
+        entries += [("scp", "cvxpy-clarabel", {}), ("scp", "cvxpy-piqp", {}), ("scp", "cvxpy-osqp", {}),
+                    ("slsqp", None, {})]
+    elif n_robots <= 20:
+        entries.append(("scp", "cvxpy-clarabel", {}))
+    entries.append(("ipopt", None, {"tol": 1e-8}))
+    return entries
+
+
+def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
+    """Benchmark rows, one per (size, graph, method, backend)."""
+    cases = []
+    for n in sizes:
+        for graph in ("minimally-rigid", "complete"):
+            if graph == "complete" and n > 10:
+                continue
+            if graph == "minimally-rigid" and n == 3:
+                continue  # the triangle is both
+            count = 20 if n <= 5 else (8 if n <= 10 else 4)
+            cases.append((n, graph, count))
+    rows = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cases), desc="bench", unit="size")
+    for n, graph, count in cases:
+        problems = bench_instances(n, graph, count)
+        repeats = 5 if n <= 5 else (3 if n <= 10 else 1)
+        results = {}
+        for method, backend, options in methods_for(n, problems[0].n_vars):
+            results[(method, backend)] = [_timed(p, method, backend, repeats, **options) for p in problems]
+        ipopt = results[("ipopt", None)]
+        ipopt_time = np.median([t for t, _ in ipopt])
+        for (method, backend), outs in results.items():
+            times = np.array([t for t, _ in outs])
+            gaps = np.array([(r.objective - i.objective) / max(1.0, i.objective) for (_, r), (_, i) in zip(outs, ipopt)])
+            rows.append({
+                "n_robots": n, "graph": graph, "method": method,
+                "backend": backend or outs[0][1].solver, "instances": len(outs),
+                "median_ms": 1e3 * float(np.median(times)), "p90_ms": 1e3 * float(np.percentile(times, 90)),
+                "speedup_vs_ipopt": float(ipopt_time / np.median(times)),
+                "median_gap": float(np.median(gaps)), "worst_gap": float(np.max(gaps)),
+                "worse_than_ipopt": int(np.sum(gaps > 1e-6)),
+                "median_iterations": float(np.median([r.iterations for _, r in outs])),
+            })
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+    return rows
+
+
+def simulation_timing(repeats: int = 3) -> dict:
+    """Wall time of the 200-step paper simulation per strategy (median of repeats)."""
+    out = {}
+    for strategy in ("distance", "centroid"):
+        simulate(paper_scenario(duration=0.5), strategy)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            simulate(paper_scenario(), strategy)
+            times.append(time.perf_counter() - start)
+        out[strategy] = float(np.median(times))
+    return out
+
+
+def write_bench(rows: list[dict], sim: dict, out: Path) -> str:
+    """bench.csv, scaling.png and the printed table (returned)."""
+    from . import plotting
+
+    out = Path(out)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, BENCH_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(out / "bench.csv", buffer.getvalue())
+    plt = plotting.plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), constrained_layout=True)
+    for (method, backend) in dict.fromkeys((r["method"], r["backend"]) for r in rows):
+        for graph, style in (("minimally-rigid", "-o"), ("complete", "--s")):
+            pts = sorted((r["n_robots"], r["median_ms"]) for r in rows if r["method"] == method
+                         and r["backend"] == backend and (r["graph"] == graph or r["n_robots"] == 3))
+            if len(pts) > 1:
+                ax.loglog(*zip(*pts), style, ms=4, lw=1, label=f"{method}:{backend} ({graph})")
+    ax.set_xlabel("number of robots N")
+    ax.set_ylabel("median MPC step time [ms]")
+    ax.axhline(50, color="0.5", lw=0.6, ls=":")
+    ax.legend(fontsize=6, ncol=2)
+    plotting.save_png(fig, out / "scaling.png")
+    lines = [f"machine: {platform.machine()} {platform.processor() or ''}, Python {platform.python_version()}",
+             f"{'N':>3} {'graph':>15} {'method':>11} {'backend':>15} {'median ms':>10} {'x IPOPT':>8} "
+             f"{'worst gap':>10} {'worse':>5} {'iters':>5}"]
+    for r in rows:
+        lines.append(f"{r['n_robots']:>3} {r['graph']:>15} {r['method']:>11} {r['backend']:>15} {r['median_ms']:>10.3f} "
+                     f"{r['speedup_vs_ipopt']:>8.2f} {r['worst_gap']:>10.1e} {r['worse_than_ipopt']:>5} "
+                     f"{r['median_iterations']:>5.0f}")
+    lines.append(f"200-step paper simulation: distance {sim['distance']:.2f} s, centroid {sim['centroid']:.2f} s")
+    text = "\n".join(lines) + "\n"
+    atomic_write_text(out / "bench.txt", text)
+    return text
