@@ -4,11 +4,12 @@ from .errors import InvalidInputError, RelaxmpcError, SolverError, SolverNotFoun
 from .formation import Formation, Graph
 from .instances import load_instance, save_instance
 from .problems import CentroidMPC, DistanceMPC
+from .relaxations import BoundResult, bound
 from .solvers import METHODS, solve
 from .solvers.result import SolveResult
 
 __all__ = [
-    "CentroidMPC", "DistanceMPC", "Formation", "Graph", "InvalidInputError", "METHODS",
+    "BoundResult", "CentroidMPC", "DistanceMPC", "bound", "Formation", "Graph", "InvalidInputError", "METHODS",
     "RelaxmpcError", "SolveResult", "SolverError", "SolverNotFoundError", "load_instance",
     "save_instance", "solve",
 ]

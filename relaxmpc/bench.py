@@ -59,15 +59,19 @@ def _timed(problem, method, backend, repeats, **options):
     return float(np.median(times)), result
 
 
+SLOW = {"cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp"}  # timed once per instance
+
+
 def methods_for(n_robots: int, n_vars: int) -> list[tuple[str, str | None, dict]]:
+    """What runs at each size: everything small; the slow CVXPY routes and SLSQP where they
+    finish in reasonable time (OSQP at 1e-10 needs thousands of iterations per QP)."""
     entries = [("scp", None, {})]
     if n_vars <= 200:
         entries.append(("scp-newton", None, {}))
     if n_robots <= 10:
-        entries += [("scp", "cvxpy-clarabel", {}), ("scp", "cvxpy-piqp", {}), ("scp", "cvxpy-osqp", {}),
-                    ("slsqp", None, {})]
-    elif n_robots <= 20:
-        entries.append(("scp", "cvxpy-clarabel", {}))
+        entries += [("scp", "cvxpy-clarabel", {}), ("scp", "cvxpy-piqp", {}), ("slsqp", None, {})]
+    if n_robots <= 5:
+        entries.append(("scp", "cvxpy-osqp", {}))
     entries.append(("ipopt", None, {"tol": 1e-8}))
     return entries
 
@@ -81,7 +85,7 @@ def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
                 continue
             if graph == "minimally-rigid" and n == 3:
                 continue  # the triangle is both
-            count = 20 if n <= 5 else (8 if n <= 10 else 4)
+            count = 20 if n == 3 else (10 if n <= 5 else (6 if n <= 10 else 4))
             cases.append((n, graph, count))
     rows = []
     bar = None
@@ -94,7 +98,8 @@ def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
         repeats = 5 if n <= 5 else (3 if n <= 10 else 1)
         results = {}
         for method, backend, options in methods_for(n, problems[0].n_vars):
-            results[(method, backend)] = [_timed(p, method, backend, repeats, **options) for p in problems]
+            reps = 1 if backend in SLOW else repeats
+            results[(method, backend)] = [_timed(p, method, backend, reps, **options) for p in problems]
         ipopt = results[("ipopt", None)]
         ipopt_time = np.median([t for t, _ in ipopt])
         for (method, backend), outs in results.items():

@@ -63,10 +63,24 @@ def cmd_simulate(args) -> int:
     log = simulate(scenario, args.strategy, method=args.method, backend=args.backend,
                    progress=not args.json and sys.stderr.isatty())
     metrics = log.metrics()
+    if args.bounds and not args.out:
+        raise InvalidInputError("--bounds", "needs --out DIR for bounds.csv and bounds.png")
     if args.out:
         out = Path(args.out)
         atomic_write_text(out / "log.csv", log.to_csv())
         atomic_write_text(out / "metrics.json", json.dumps(_jsonable(metrics), indent=1) + "\n")
+    if args.bounds:
+        from . import plotting
+        from .relaxations import RELAXATIONS, bounds_along, bounds_figure
+
+        if args.bounds not in RELAXATIONS:
+            raise InvalidInputError("--bounds", f"unknown relaxation {args.bounds!r}; available: {', '.join(RELAXATIONS)}")
+        rows = bounds_along(log, args.bound_every, args.bounds)
+        header = list(rows[0])
+        atomic_write_text(out / "bounds.csv", "\n".join([",".join(header)] + [",".join(str(r[h]) for h in header)
+                                                                              for r in rows]) + "\n")
+        plotting.save_png(bounds_figure(rows, f"{args.strategy}, v_lim = {args.v_lim:g} m/s, {args.bounds}"),
+                          out / "bounds.png")
     if args.json:
         print(json.dumps(_jsonable(metrics)))
     else:
@@ -110,8 +124,13 @@ def cmd_instances(args) -> int:
 def cmd_compare(args) -> int:
     from .compare import compare, parse_methods, summary_table
 
+    if args.bounds:
+        from .relaxations import RELAXATIONS
+
+        if args.bounds not in RELAXATIONS:
+            raise InvalidInputError("--bounds", f"unknown relaxation {args.bounds!r}; available: {', '.join(RELAXATIONS)}")
     rows = compare(Path(args.instances), Path(args.out), parse_methods(args.methods), progress=True,
-                   limit=args.limit)
+                   limit=args.limit, bounds=args.bounds)
     for t in summary_table(rows):
         print(f"{t['method']:>11} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
               f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "
@@ -165,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", default=None, help="write log.csv and metrics.json here")
+    p.add_argument("--bounds", default=None, help="also bound the distance MPC every --bound-every samples")
+    p.add_argument("--bound-every", type=_positive_int, default=10)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("solve", help="solve one relaxmpc-instance/1 file")
@@ -190,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default=None, help="comma list of method[:backend] (default: all)")
     p.add_argument("--out", required=True)
     p.add_argument("--limit", type=_positive_int, default=None, help="only the first K instances")
+    p.add_argument("--bounds", default=None, help="add lower bounds and certified gaps (shor, shor-rlt)")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("bench", help="time every method on closed-loop instances of several fleet sizes")

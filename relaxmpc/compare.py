@@ -93,8 +93,12 @@ def run_entry(problem, entry: Entry) -> tuple[dict, list[float]]:
 
 
 def compare(instances: Path, out: Path, entries: list[Entry] | None = None, progress: bool = True,
-            limit: int | None = None) -> list[dict]:
-    """Run ``entries`` on every instance of ``instances``; resumable; returns the result rows."""
+            limit: int | None = None, bounds: str | None = None) -> list[dict]:
+    """Run ``entries`` on every instance of ``instances``; resumable; returns the result rows.
+
+    With ``bounds`` (a relaxation name) every instance is also bounded from below and each answer
+    gets ``lower_bound`` and ``certified_gap = (J - LB) / max(1, |J|)``.
+    """
     instances, out = Path(instances), Path(out)
     if not instances.is_dir():
         raise InvalidInputError("--instances", f"{str(instances)!r} is not a directory")
@@ -107,6 +111,8 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
     rows = _read_csv(results_path)
     done = {(r["instance"], r["method"], r["backend"]) for r in rows}
     best = {r["instance"]: float(r["best_known"]) for r in _read_csv(best_path)}
+    bounds_path = out / f"bounds_{bounds}.csv" if bounds else None
+    lower = {r["instance"]: r for r in _read_csv(bounds_path)} if bounds else {}
     histories = json.loads(hist_path.read_text()) if hist_path.exists() else {}
     representative = _representatives(manifest)
     iterator = manifest
@@ -122,6 +128,15 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
             best[name] = best_known(problem)
             _write_csv(best_path, [{"instance": k, "best_known": _fmt(v)} for k, v in best.items()],
                        ["instance", "best_known"])
+        if bounds and name not in lower:
+            from .relaxations import bound
+
+            problem = problem or load_instance(instances / item["file"])
+            b = bound(problem, bounds if problem.input_set == "box" else "shor")
+            lower[name] = {"instance": name, "lower_bound": _fmt(b.lower_bound), "certified": str(b.certified),
+                           "bound_time_s": _fmt(b.solve_time), "n_robots": item.get("n_robots", "")}
+            _write_csv(bounds_path, list(lower.values()), ["instance", "n_robots", "lower_bound", "certified",
+                                                            "bound_time_s"])
         new = []
         for entry in entries:
             backend_label = entry.backend or _solver_label(entry.method)
@@ -138,9 +153,13 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
             done |= {(r["instance"], r["method"], r["backend"]) for r in new}
             _write_csv(results_path, rows, [c for c in RESULT_COLUMNS if c not in ("best_known", "gap")])
             atomic_write_text(hist_path, json.dumps(histories))
-    final = finalize(rows, best)
-    _write_csv(results_path, final, RESULT_COLUMNS)
-    atomic_write_text(out / "summary.md", summary_markdown(final, entries))
+    final = finalize(rows, best, lower)
+    columns = RESULT_COLUMNS + (["lower_bound", "certified_gap"] if bounds else [])
+    _write_csv(results_path, final, columns)
+    text = summary_markdown(final, entries)
+    if bounds:
+        text += bounds_markdown(final, lower, bounds)
+    atomic_write_text(out / "summary.md", text)
     plot_profile(final, out / "profile.png")
     plot_convergence(histories, best, out / "convergence.png")
     return final
@@ -160,8 +179,9 @@ def _representatives(manifest: list[dict], per_source: int = 2) -> set[str]:
     return chosen
 
 
-def finalize(rows: list[dict], best: dict[str, float]) -> list[dict]:
-    """Best known J* = min(IPOPT best-known, every feasible answer); gap = (J - J*) / max(1, J*)."""
+def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None) -> list[dict]:
+    """Best known J* = min(IPOPT best-known, every feasible answer); gap = (J - J*) / max(1, J*);
+    with bounds, certified_gap = (J - LB) / max(1, |J|) (empty when the bound is not certified)."""
     star = dict(best)
     for r in rows:
         if float(r["violation"]) <= 1e-6 and r["status"] != "solver_error":
@@ -170,8 +190,43 @@ def finalize(rows: list[dict], best: dict[str, float]) -> list[dict]:
     for r in rows:
         j_star = star[r["instance"]]
         gap = (float(r["objective"]) - j_star) / max(1.0, j_star)
-        out.append({**r, "best_known": _fmt(j_star), "gap": _fmt(gap)})
+        row = {**r, "best_known": _fmt(j_star), "gap": _fmt(gap)}
+        if lower:
+            b = lower.get(r["instance"])
+            if b is not None:
+                J = float(r["objective"])
+                row["lower_bound"] = b["lower_bound"]
+                row["certified_gap"] = (_fmt((J - float(b["lower_bound"])) / max(1.0, abs(J)))
+                                        if b["certified"] == "True" else "")
+        out.append(row)
     return out
+
+
+CERTIFIED = 1e-4  # certified gap below which an answer is certified globally optimal
+
+
+def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
+    """Certified answers per method, and the relaxation's tightness by fleet size."""
+    lines = ["", f"## Certificates ({relaxation})", "",
+             f"An answer is *certified globally optimal* when its certified gap `(J - LB) / max(1, |J|)` is at most "
+             f"{CERTIFIED:g} and the bound's solve passed the accuracy check.", "",
+             "| method | backend | certified optimal | median certified gap |", "|---|---|---|---|"]
+    for (method, backend) in dict.fromkeys((r["method"], r["backend"]) for r in rows):
+        gaps = [float(r["certified_gap"]) for r in rows if r["method"] == method and r["backend"] == backend
+                and r.get("certified_gap")]
+        n = sum(1 for r in rows if r["method"] == method and r["backend"] == backend)
+        cert = sum(g <= CERTIFIED for g in gaps)
+        lines.append(f"| {method} | {backend} | {cert}/{n} | {np.median(gaps) if gaps else float('nan'):.2e} |")
+    star = {r["instance"]: float(r["best_known"]) for r in rows}
+    lines += ["", "Tightness: relative gap `(J* - LB) / max(1, J*)` between the best known value and the bound.", "",
+              "| fleet size | instances | certified bounds | median gap | worst gap |", "|---|---|---|---|---|"]
+    for n in sorted({b["n_robots"] for b in lower.values()}):
+        bs = [b for b in lower.values() if b["n_robots"] == n and b["instance"] in star]
+        gaps = [(star[b["instance"]] - float(b["lower_bound"])) / max(1.0, star[b["instance"]]) for b in bs]
+        if gaps:
+            lines.append(f"| N = {n} | {len(bs)} | {sum(b['certified'] == 'True' for b in bs)} "
+                         f"| {np.median(gaps):.2e} | {np.max(gaps):.2e} |")
+    return "\n".join(lines) + "\n"
 
 
 def shifted_geomean(times, shift: float = SHIFT) -> float:

@@ -70,6 +70,12 @@ else:
                     "CasADi + FATROP (general NLP structure)"))
 
 
+from ..relaxations import RelaxedSCPSettings, solve_scp_relaxed  # noqa: E402 (needs the registry above)
+
+register(Method("scp-relaxed", solve_scp_relaxed, RelaxedSCPSettings, ("distance",),
+                "SCP started from the candidate of a convex relaxation (shor-rlt by default)"))
+
+
 def default_method(problem: MPCProblem) -> str:
     return "scp" if isinstance(problem, DistanceMPC) else "qp"
 

@@ -1,0 +1,238 @@
+"""Convex relaxations of the distance MPC that bound it from below (CVXPY, SDP solvers).
+
+Every squared distance is quadratic in the inputs, ``y_a(z) = c_a + 2 b_aᵀ z + zᵀ Q_a z`` with
+``x_a = x0_a + G_a z``, ``b_a = G_aᵀ x0_a`` and ``Q_a = G_aᵀ G_a``; with ``Z = z zᵀ`` it is linear in
+``(z, Z)``. Relaxing ``Z = z zᵀ`` to ``W = [1 zᵀ; z Z] ⪰ 0`` (Shor) turns J into a convex quadratic of
+the lifted variables whose minimum is a lower bound on J over the feasible set: any feasible z
+gives the feasible lifted point ``(z, z zᵀ)`` with the same objective.
+
+- ``"shor"``: the lift with the linear input and rate constraints on z (and, for the "norm"
+  input set, ``trace(Z_kf) <= v²`` from ``||u||² <= v²``);
+- ``"shor-rlt"``: plus the reformulation-linearization cuts: for every pair of linear constraints
+  ``g_i = β_i - α_iᵀ z >= 0`` the product ``g_i g_j >= 0``, linear in (z, Z) ("box" input set).
+
+A bound is a certificate only if the solve is accurate: the reported ``lower_bound`` is the
+solver's *dual* objective (plus CVXPY's constant offset), and it is marked ``certified`` only when
+the solver reports optimal with primal and dual residuals and the duality gap below tolerance.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+
+from .errors import InvalidInputError, SolverNotFoundError
+from .problems import DistanceMPC
+
+RELAXATIONS = ("shor", "shor-rlt")
+SDP_SOLVERS = {"clarabel": cp.CLARABEL, "scs": cp.SCS}
+CERTIFY_TOL = 1e-7  # relative duality gap required to call a bound certified
+CERTIFY_RESIDUAL = 1e-8  # primal and dual residuals required
+
+
+@dataclass
+class BoundResult:
+    """A lower bound on the distance MPC's J and the candidate extracted from the relaxation."""
+
+    lower_bound: float
+    status: str
+    solve_time: float
+    certified: bool
+    relaxation: str
+    solver: str
+    primal_objective: float = float("nan")
+    dual_objective: float = float("nan")
+    accuracy: dict = field(default_factory=dict)
+    candidate: np.ndarray | None = None
+    candidate_objective: float = float("nan")
+    message: str = ""
+
+    def certified_gap(self, objective: float) -> float:
+        """``(J - LB) / max(1, |J|)`` for an answer with objective J."""
+        return (objective - self.lower_bound) / max(1.0, abs(objective))
+
+
+def _lifted_outputs(problem: DistanceMPC, z, Z):
+    """Squared distances y_a (all a) as CVXPY expressions linear in (z, Z)."""
+    G3 = problem.prediction_matrix.toarray().reshape(-1, 2, problem.n_vars)  # includes Te
+    X0 = problem.free_features.reshape(-1, 2)
+    G2 = G3.reshape(-1, problem.n_vars)  # rows (a, d)
+    b = np.einsum("ad,adn->an", X0, G3)
+    c = np.sum(X0 * X0, axis=1)
+    quad_rows = cp.sum(cp.multiply(G2 @ Z, G2), axis=1)  # g_(a,d)ᵀ Z g_(a,d)
+    pair = np.kron(np.eye(len(c)), np.ones((1, 2)))  # sums the two coordinates of each residual
+    return c + 2 * b @ z + pair @ quad_rows
+
+
+def _linear_constraints(problem: DistanceMPC):
+    """(α, β) with the box and rate constraints as ``β - α z >= 0``."""
+    n = problem.n_vars
+    D = problem.increment_matrix.toarray()
+    d0, v, rate = problem.increment_offset, problem.v_lim, problem.rate_limit
+    alpha = np.vstack([np.eye(n), -np.eye(n), D, -D])
+    beta = np.concatenate([np.full(n, v), np.full(n, v), rate + d0, rate - d0])
+    return alpha, beta
+
+
+def _project(problem: DistanceMPC, z: np.ndarray) -> np.ndarray:
+    """The feasible point nearest to z (a small QP), for the relaxation's candidate."""
+    var = cp.Variable(problem.n_vars)
+    D = problem.increment_matrix.toarray()
+    inc = D @ var - problem.increment_offset
+    if problem.input_set == "box":
+        cons = [cp.abs(var) <= problem.v_lim, cp.abs(inc) <= problem.rate_limit]
+    else:
+        cons = [cp.norm(cp.reshape(var, (-1, 2), order="C"), 2, axis=1) <= problem.v_lim,
+                cp.norm(cp.reshape(inc, (-1, 2), order="C"), 2, axis=1) <= problem.rate_limit]
+    cp.Problem(cp.Minimize(cp.sum_squares(var - z)), cons).solve(solver=cp.CLARABEL)
+    return problem.repair(np.asarray(var.value))
+
+
+def bound(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str = "clarabel") -> BoundResult:
+    """Lower-bound the distance MPC's J by a convex relaxation; see the module docstring."""
+    if not isinstance(problem, DistanceMPC):
+        raise InvalidInputError("problem", "relaxations bound the (nonconvex) distance MPC only")
+    if relaxation not in RELAXATIONS:
+        raise SolverNotFoundError(f"unknown relaxation {relaxation!r}; available: {', '.join(RELAXATIONS)}")
+    if solver not in SDP_SOLVERS:
+        raise SolverNotFoundError(f"unknown SDP solver {solver!r}; available: {', '.join(SDP_SOLVERS)}")
+    if relaxation == "shor-rlt" and problem.input_set != "box":
+        raise InvalidInputError("relaxation", "shor-rlt cuts need the box input set; use 'shor'")
+    n = problem.n_vars
+    W = cp.Variable((n + 1, n + 1), symmetric=True)
+    z, Z = W[1:, 0], W[1:, 1:]
+    y = _lifted_outputs(problem, z, Z)
+    targets = np.tile(problem.desired_distances**2, problem.prediction_horizon)
+    D = problem.increment_matrix.toarray()
+    increments = D @ z - problem.increment_offset
+    objective = cp.Minimize(problem.q * cp.sum_squares(targets - y) + problem.r * cp.sum_squares(increments))
+    constraints = [W >> 0, W[0, 0] == 1]
+    if problem.input_set == "box":
+        alpha, beta = _linear_constraints(problem)
+        constraints.append(alpha @ z <= beta)
+        if relaxation == "shor-rlt":
+            az = cp.reshape(alpha @ z, (len(beta), 1), order="C")
+            products = (np.outer(beta, beta) - beta[:, None] @ cp.reshape(alpha @ z, (1, len(beta)), order="C")
+                        - az @ beta[None, :] + alpha @ Z @ alpha.T)
+            upper = np.triu_indices(len(beta))
+            constraints.append(products[upper] >= 0)
+    else:
+        for kf in range(n // 2):
+            block = slice(2 * kf, 2 * kf + 2)
+            constraints.append(cp.trace(Z[block, block]) <= problem.v_lim**2)
+            constraints.append(cp.norm(z[block]) <= problem.v_lim)
+        constraints.append(cp.norm(cp.reshape(increments, (-1, 2), order="C"), 2, axis=1) <= problem.rate_limit)
+    prob = cp.Problem(objective, constraints)
+    start = time.perf_counter()
+    accuracy, dual, primal = {}, np.nan, np.nan
+    try:
+        if solver == "clarabel":
+            # solve through the problem data so that Clarabel's own solution (dual objective,
+            # residuals) is kept, then hand it back to CVXPY for the variable values
+            data, chain, inverse = prob.get_problem_data(cp.CLARABEL)
+            options = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400}
+            raw = chain.solve_via_data(prob, data, False, False, options)
+            inverse[-1].solver_options = options
+            with warnings.catch_warnings():  # accuracy is judged below from the residuals
+                warnings.simplefilter("ignore")
+                prob.unpack_results(raw, chain, inverse)
+            primal = float(prob.value) if prob.value is not None else np.nan
+            offset = primal - float(raw.obj_val)  # constants CVXPY keeps outside the conic problem
+            dual = float(raw.obj_val_dual) + offset
+            accuracy = {"primal_residual": float(raw.r_prim), "dual_residual": float(raw.r_dual),
+                        "gap": abs(primal - dual) / max(1.0, abs(primal)), "solver_status": str(raw.status)}
+        else:
+            prob.solve(solver=cp.SCS, eps=1e-9, max_iters=100000)
+            primal = float(prob.value) if prob.value is not None else np.nan
+            accuracy = {"solver_status": prob.status}
+    except (cp.SolverError, ValueError) as exc:
+        return BoundResult(-np.inf, "solver_error", time.perf_counter() - start, False, relaxation, solver,
+                           message=str(exc))
+    elapsed = time.perf_counter() - start
+    if solver == "clarabel":
+        # certified from the measured accuracy, not the status flag: Clarabel's "AlmostSolved"
+        # with residuals ~1e-11 is an accurate dual bound; a dual residual eps moves it by at most
+        # ~eps * max|W| (|z| <= v_lim, |Z| <= v_lim^2), negligible at these tolerances
+        certified = (accuracy["solver_status"] in ("Solved", "AlmostSolved")
+                     and accuracy["primal_residual"] <= CERTIFY_RESIDUAL
+                     and accuracy["dual_residual"] <= CERTIFY_RESIDUAL and accuracy["gap"] <= CERTIFY_TOL)
+        lower = dual if np.isfinite(dual) else -np.inf
+    else:  # SCS: a primal value, not a rigorous bound
+        certified, lower = False, primal
+    status = "optimal" if prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else "solver_error"
+    if status == "optimal" and not certified:
+        status = "inaccurate"
+    candidate = cand_j = None
+    if z.value is not None:
+        candidate = _project(problem, np.asarray(z.value)).reshape(problem.input_shape)
+        cand_j = problem.objective(candidate)
+    return BoundResult(float(max(lower, 0.0)) if np.isfinite(lower) else -np.inf, status, elapsed, certified,
+                       relaxation, solver, primal_objective=primal, dual_objective=dual, accuracy=accuracy,
+                       candidate=candidate, candidate_objective=np.nan if cand_j is None else cand_j,
+                       message="" if certified else "not certified: solve inaccurate or not a dual bound")
+
+
+# ---------------------------------------------------------------------------- methods built on bounds
+@dataclass(frozen=True)
+class RelaxedSCPSettings:
+    """SCP started from a relaxation's candidate (``scp-relaxed``)."""
+
+    relaxation: str = "shor-rlt"
+    solver: str = "clarabel"
+
+
+def solve_scp_relaxed(problem, backend=None, settings: RelaxedSCPSettings | None = None, initial_guess=None,
+                      workspace=None):
+    """Bound the problem, then run the default SCP from the relaxation's (projected) candidate;
+    the result carries the bound in ``stats``. SCP from a feasible start never increases J."""
+    from .solvers.scp import solve_scp
+
+    settings = settings or RelaxedSCPSettings()
+    relaxation = problem.input_set == "box" and settings.relaxation or "shor"
+    b = bound(problem, relaxation, settings.solver)
+    start = b.candidate if b.candidate is not None else problem.default_guess()
+    result = solve_scp(problem, backend, None, start, workspace)
+    result.method = "scp-relaxed"
+    result.solve_time += b.solve_time
+    result.stats = {**result.stats, "lower_bound": b.lower_bound, "certified": b.certified,
+                    "start_objective": problem.objective(start)}
+    return result
+
+
+def bounds_along(log, every: int = 10, relaxation: str = "shor-rlt", solver: str = "clarabel") -> list[dict]:
+    """Lower bounds on the distance MPC at every ``every``-th sample of a closed-loop log, beside
+    the objective the loop's solver reached there."""
+    from .sim.loop import mpc_problem
+
+    rows = []
+    sc = log.scenario
+    for k in range(0, len(log.inputs), every):
+        previous = log.inputs[k - 1] if k else np.zeros_like(log.inputs[0])
+        plan = None if k == 0 else np.concatenate([log.plans[k - 1][1:], log.plans[k - 1][-1:]])
+        problem, _ = mpc_problem(sc, "distance", k * sc.sample_time, log.positions[k], previous, plan)
+        b = bound(problem, relaxation if problem.input_set == "box" else "shor", solver)
+        objective = log.solver[k]["objective"] if log.strategy == "distance" else np.nan
+        rows.append({"k": k, "t": k * sc.sample_time, "objective": objective, "lower_bound": b.lower_bound,
+                     "certified": b.certified, "certified_gap": b.certified_gap(objective)
+                     if np.isfinite(objective) else np.nan, "bound_time_s": b.solve_time})
+    return rows
+
+
+def bounds_figure(rows: list[dict], title: str = ""):
+    from . import plotting
+
+    plt = plotting.plt
+    fig, ax = plt.subplots(figsize=(6.2, 3.4), constrained_layout=True)
+    t = [r["t"] for r in rows]
+    ax.semilogy(t, [max(r["objective"], 1e-12) for r in rows], "o-", color="tab:blue", ms=3, label="J (SCP, closed loop)")
+    ax.semilogy(t, [max(r["lower_bound"], 1e-12) for r in rows], "s--", color="tab:green", ms=3,
+                label="lower bound (relaxation)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("MPC objective")
+    ax.set_title(title)
+    ax.legend()
+    return fig

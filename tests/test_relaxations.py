@@ -1,0 +1,77 @@
+"""Convex relaxations: valid lower bounds, exact on zero-residual problems, feasible candidates."""
+
+import numpy as np
+import pytest
+from conftest import random_problem
+
+import relaxmpc as rm
+from relaxmpc.compare import compare, parse_methods
+from relaxmpc.instance_sets import generate
+
+
+def random_feasible_points(problem, count, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        yield problem.repair(rng.uniform(-problem.v_lim, problem.v_lim, problem.n_vars)).reshape(problem.input_shape)
+
+
+@pytest.mark.parametrize("relaxation", ["shor", "shor-rlt"])
+@pytest.mark.parametrize("seed", range(3))
+def test_lower_bound_below_every_feasible_point_tried(relaxation, seed):
+    problem = random_problem("distance", 70 + seed, prediction_horizon=10, control_horizon=3)
+    b = rm.bound(problem, relaxation)
+    assert b.status in ("optimal", "inaccurate") and np.isfinite(b.lower_bound)
+    answers = [rm.solve(problem).inputs, rm.solve(problem, method="ipopt").inputs,
+               *random_feasible_points(problem, 20, seed)]
+    for U in answers:
+        assert problem.constraint_violation(U) <= 1e-8
+        assert b.lower_bound <= problem.objective(U) + 1e-7 * max(1.0, problem.objective(U))
+
+
+def test_rlt_cuts_tighten_shor(paper_first_problem):
+    shor, rlt = rm.bound(paper_first_problem, "shor"), rm.bound(paper_first_problem, "shor-rlt")
+    assert shor.certified and rlt.certified
+    assert shor.lower_bound <= rlt.lower_bound + 1e-9 <= 49.0153371 + 1e-6
+    assert rlt.lower_bound > 0.95 * 49.0153  # within 5 % of the best known value on the paper's problem
+
+
+def test_zero_residual_problem_bound_is_zero_and_certifies_the_optimum():
+    f = rm.Formation.isosceles()
+    problem = rm.DistanceMPC.from_formation(f, positions=f.positions, previous_inputs=np.zeros((3, 2)),
+                                            leader_inputs=np.zeros((20, 2)))
+    b = rm.bound(problem, "shor-rlt")
+    assert b.certified and b.lower_bound == pytest.approx(0.0, abs=1e-7)
+    assert rm.solve(problem).objective == pytest.approx(0.0, abs=1e-10)
+    assert b.certified_gap(0.0) <= 1e-4
+
+
+@pytest.mark.parametrize("input_set, relaxation", [("box", "shor-rlt"), ("norm", "shor")])
+def test_candidate_is_feasible_and_relaxed_scp_never_worse_than_its_start(input_set, relaxation):
+    problem = random_problem("distance", 9, input_set=input_set, prediction_horizon=10, control_horizon=3)
+    b = rm.bound(problem, relaxation)
+    assert problem.constraint_violation(b.candidate) <= 1e-9
+    assert b.candidate_objective == pytest.approx(problem.objective(b.candidate))
+    result = rm.solve(problem, method="scp-relaxed")
+    assert result.objective <= result.stats["start_objective"] + 1e-12
+    assert result.objective >= b.lower_bound - 1e-7 * max(1.0, result.objective)
+
+
+def test_scs_bound_is_never_called_certified(paper_first_problem):
+    b = rm.bound(paper_first_problem, "shor", solver="scs")
+    assert not b.certified
+
+
+def test_compare_with_bounds_adds_certified_gaps(tmp_path):
+    generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
+    rows = compare(tmp_path / "inst", tmp_path / "out", parse_methods("scp,ipopt"), progress=False, limit=3,
+                   bounds="shor-rlt")
+    for r in rows:
+        assert "lower_bound" in r and float(r["lower_bound"]) <= float(r["objective"]) + 1e-6
+        if r["certified_gap"]:
+            assert float(r["certified_gap"]) >= -1e-7
+    assert "Certificates (shor-rlt)" in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_unknown_relaxation_is_named():
+    with pytest.raises(rm.SolverNotFoundError, match="shor-rlt"):
+        rm.bound(random_problem("distance", 0), "lasserre9")
