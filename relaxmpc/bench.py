@@ -104,7 +104,8 @@ def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
         ipopt_time = np.median([t for t, _ in ipopt])
         for (method, backend), outs in results.items():
             times = np.array([t for t, _ in outs])
-            gaps = np.array([(r.objective - i.objective) / max(1.0, i.objective) for (_, r), (_, i) in zip(outs, ipopt)])
+            gaps = np.array([(r.objective - i.objective) / max(1.0, i.objective)
+                             for (_, r), (_, i) in zip(outs, ipopt)])
             rows.append({
                 "n_robots": n, "graph": graph, "method": method,
                 "backend": backend or outs[0][1].solver, "instances": len(outs),
@@ -163,7 +164,8 @@ def write_bench(rows: list[dict], sim: dict, out: Path) -> str:
              f"{'N':>3} {'graph':>15} {'method':>11} {'backend':>15} {'median ms':>10} {'x IPOPT':>8} "
              f"{'worst gap':>10} {'worse':>5} {'iters':>5}"]
     for r in rows:
-        lines.append(f"{r['n_robots']:>3} {r['graph']:>15} {r['method']:>11} {r['backend']:>15} {r['median_ms']:>10.3f} "
+        lines.append(f"{r['n_robots']:>3} {r['graph']:>15} {r['method']:>11} {r['backend']:>15} "
+                     f"{r['median_ms']:>10.3f} "
                      f"{r['speedup_vs_ipopt']:>8.2f} {r['worst_gap']:>10.1e} {r['worse_than_ipopt']:>5} "
                      f"{r['median_iterations']:>5.0f}")
     lines.append(f"200-step paper simulation: distance {sim['distance']:.2f} s, centroid {sim['centroid']:.2f} s")

@@ -52,6 +52,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _check_relaxation(name: str) -> None:
+    from .relaxations import RELAXATIONS
+
+    if name not in RELAXATIONS:
+        raise InvalidInputError("--bounds", f"unknown relaxation {name!r}; available: {', '.join(RELAXATIONS)}")
+
+
 # ---------------------------------------------------------------------------- commands
 def cmd_simulate(args) -> int:
     from .instances import atomic_write_text
@@ -71,10 +78,9 @@ def cmd_simulate(args) -> int:
         atomic_write_text(out / "metrics.json", json.dumps(_jsonable(metrics), indent=1) + "\n")
     if args.bounds:
         from . import plotting
-        from .relaxations import RELAXATIONS, bounds_along, bounds_figure
+        from .relaxations import bounds_along, bounds_figure
 
-        if args.bounds not in RELAXATIONS:
-            raise InvalidInputError("--bounds", f"unknown relaxation {args.bounds!r}; available: {', '.join(RELAXATIONS)}")
+        _check_relaxation(args.bounds)
         rows = bounds_along(log, args.bound_every, args.bounds)
         header = list(rows[0])
         atomic_write_text(out / "bounds.csv", "\n".join([",".join(header)] + [",".join(str(r[h]) for h in header)
@@ -125,10 +131,7 @@ def cmd_compare(args) -> int:
     from .compare import compare, parse_methods, summary_table
 
     if args.bounds:
-        from .relaxations import RELAXATIONS
-
-        if args.bounds not in RELAXATIONS:
-            raise InvalidInputError("--bounds", f"unknown relaxation {args.bounds!r}; available: {', '.join(RELAXATIONS)}")
+        _check_relaxation(args.bounds)
     rows = compare(Path(args.instances), Path(args.out), parse_methods(args.methods), progress=True,
                    limit=args.limit, bounds=args.bounds)
     for t in summary_table(rows):

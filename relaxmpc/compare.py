@@ -38,9 +38,11 @@ class Entry:
         return self.method if self.backend is None else f"{self.method}:{self.backend}"
 
 
-DEFAULT_ENTRIES = [Entry("scp", "native-daqp"), Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"), Entry("scp", "cvxpy-clarabel"),
+DEFAULT_ENTRIES = [Entry("scp", "native-daqp"), Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"),
+                   Entry("scp", "cvxpy-clarabel"),
                    Entry("scp", "cvxpy-piqp"), Entry("scp", "cvxpy-osqp"), Entry("scp-convex", "native-piqp"),
-                   Entry("scp-newton", "native-daqp"), Entry("scp-multistart", "native-daqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
+                   Entry("scp-newton", "native-daqp"), Entry("scp-multistart", "native-daqp"), Entry("slsqp"),
+                   Entry("ipopt"), Entry("fatrop")]
 
 
 def parse_methods(text: str | None) -> list[Entry]:
@@ -267,7 +269,8 @@ def summary_markdown(rows: list[dict], entries=None) -> str:
     for t in summary_table(rows):
         lines.append(f"| {t['method']} | {t['backend']} | {t['success']:.1%} | {t['reached_best']:.1%} "
                      f"| {t['median_gap']:.1e} | {t['worst_gap']:.2e} | {t['sgm_time_ms']:.2f} "
-                     f"| {t['median_iterations']:.0f} | {t['median_qp_iterations']:.0f} | {t['max_stationarity']:.1e} |")
+                     f"| {t['median_iterations']:.0f} | {t['median_qp_iterations']:.0f} "
+                     f"| {t['max_stationarity']:.1e} |")
     lines += ["", "## Reached the best known value, by instance source", "",
               "| method | backend | " + " | ".join(_sources(rows)) + " |",
               "|---|---|" + "---|" * len(_sources(rows))]

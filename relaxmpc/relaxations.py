@@ -228,7 +228,8 @@ def bounds_figure(rows: list[dict], title: str = ""):
     plt = plotting.plt
     fig, ax = plt.subplots(figsize=(6.2, 3.4), constrained_layout=True)
     t = [r["t"] for r in rows]
-    ax.semilogy(t, [max(r["objective"], 1e-12) for r in rows], "o-", color="tab:blue", ms=3, label="J (SCP, closed loop)")
+    ax.semilogy(t, [max(r["objective"], 1e-12) for r in rows], "o-", color="tab:blue", ms=3,
+                label="J (SCP, closed loop)")
     ax.semilogy(t, [max(r["lower_bound"], 1e-12) for r in rows], "s--", color="tab:green", ms=3,
                 label="lower bound (relaxation)")
     ax.set_xlabel("time [s]")

@@ -72,7 +72,8 @@ def test_scp_accepted_iterates_never_increase_j(backend):
 @pytest.mark.parametrize("seed", range(3))
 def test_native_and_cvxpy_routes_give_the_same_iterates(seed):
     problem = random_problem("distance", 30 + seed, prediction_horizon=20, control_horizon=4)
-    runs = {b: rm.solve(problem, backend=b) for b in ["native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel"]}
+    backends = ["native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel"]
+    runs = {b: rm.solve(problem, backend=b) for b in backends}
     ref = runs["cvxpy-clarabel"]
     for name, run in runs.items():
         assert run.objective == pytest.approx(ref.objective, rel=1e-8), name
