@@ -296,6 +296,7 @@ class DaqpResidualQP:
         self.daqp, self.shape = daqp, shape
         self.D = np.ascontiguousarray(_increment_matrix(shape.n_followers, shape.control_horizon).toarray())
         self.DtD = self.D.T @ self.D
+        self.sense = None  # the last QP's active set: consecutive SCP steps change it little
 
     def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
         start = time.perf_counter()
@@ -304,11 +305,17 @@ class DaqpResidualQP:
         H = 2.0 * (q * AtA + r * self.DtD)
         f = 2.0 * (q * (A.T @ c) - r * (self.D.T @ d0))
         lo, hi = _bounds(self.shape, v_lim, center, radius)
-        x, _, flag, info = self.daqp.solve(H, f, self.D, np.concatenate([hi, d0 + rate]),
-                                           np.concatenate([lo, d0 - rate]), primal_tol=1e-12, dual_tol=1e-12,
-                                           iter_limit=2000)
+        upper, lower = np.concatenate([hi, d0 + rate]), np.concatenate([lo, d0 - rate])
+        sense = self.sense if self.sense is not None else np.zeros(len(upper), dtype=np.int32)
+        x, _, flag, info = self.daqp.solve(H, f, self.D, upper, lower, sense.copy(), primal_tol=1e-12,
+                                           dual_tol=1e-12, iter_limit=2000)
+        if int(flag) < 0 and self.sense is not None:  # a stale active set: solve cold
+            x, _, flag, info = self.daqp.solve(H, f, self.D, upper, lower, primal_tol=1e-12, dual_tol=1e-12,
+                                               iter_limit=2000)
         wall = time.perf_counter() - start
         status = _DAQP_STATUS.get(int(flag), "solver_error")
+        if status == "optimal":
+            self.sense = (np.abs(np.asarray(info["lam"])) > 0).astype(np.int32)
         z = np.array(x) if status in ("optimal", "max_iterations") else None
         return QPResult(z, status, int(info["iterations"]), float(info["solve_time"]) + float(info["setup_time"]),
                         "" if status == "optimal" else f"exitflag {flag}", wall_time=wall)

@@ -150,11 +150,22 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
             c = shifted - A @ z
         lin_old = c + A @ z
         model_old = float(q * lin_old @ lin_old + r * inc @ inc)  # = J unless the model is Newton's
-        used_radius = radius if feasible else 1e6
+        # from an infeasible point: a radius that contains the whole feasible set (non-binding)
+        used_radius = radius if feasible else problem.v_lim + float(np.max(np.abs(z))) + 1.0
         out = qp.solve(A, c, d0, q, r, problem.v_lim, problem.rate_limit, center=z, radius=used_radius)
         qp_iterations += out.iterations
         qp_time += out.solve_time
         if not out.success:
+            if not feasible:  # restart once from a strictly feasible point
+                z = problem.interior_point()
+                X = problem.features(z)
+                res = problem.residuals_from_features(X)
+                inc = D @ z - d0
+                J = float(q * res @ res + r * inc @ inc)
+                feasible = True
+                history.append(dict(iteration=iteration, objective=J, predicted=np.nan, actual=np.nan,
+                                    radius=used_radius, step=np.nan, accepted=True))
+                continue
             status = "infeasible" if out.status == "infeasible" else "solver_error"
             message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
             break
