@@ -89,7 +89,10 @@ def run_entry(problem, entry: Entry) -> tuple[dict, list[float]]:
     row = {"method": entry.method, "backend": entry.backend or result.solver, "status": result.status,
            "objective": result.objective, "violation": problem.constraint_violation(result.inputs),
            "stationarity": stationarity_residual(problem, result.inputs), "iterations": result.iterations,
-           "qp_iterations": result.qp_iterations, "solve_time_s": result.solve_time}
+           "qp_iterations": result.qp_iterations,
+           # wall time of the whole call, the same measure for every method (a method's own
+           # solve_time counts different things: QP time for SCP, the NLP call for IPOPT)
+           "solve_time_s": result.wall_time or result.solve_time}
     history = [h["objective"] for h in result.history if h.get("accepted", True)]
     return row, history
 
@@ -262,7 +265,7 @@ def summary_markdown(rows: list[dict], entries=None) -> str:
     lines = [f"# Solver comparison ({n_inst} instances)", "",
              "Gap to the best known value J* (the best of IPOPT from the given start, zero and 8 random "
              "starts, and of every method's feasible answer): `(J - J*) / max(1, J*)`; *reached* = gap <= 1e-6. "
-             "Time: shifted geometric mean of the solve time (shift 10 ms).", "",
+             "Time: shifted geometric mean (shift 10 ms) of the wall time of the whole `relaxmpc.solve` call.", "",
              "| method | backend | success | reached best | median gap | worst gap | time [ms] (sgm) "
              "| median iterations | median QP iterations | max KKT residual |",
              "|---|---|---|---|---|---|---|---|---|---|"]

@@ -192,12 +192,14 @@ def solve_scp_relaxed(problem, backend=None, settings: RelaxedSCPSettings | None
     from .solvers.scp import solve_scp
 
     settings = settings or RelaxedSCPSettings()
+    start_time = time.perf_counter()
     relaxation = problem.input_set == "box" and settings.relaxation or "shor"
     b = bound(problem, relaxation, settings.solver)
     start = b.candidate if b.candidate is not None else problem.default_guess()
     result = solve_scp(problem, backend, None, start, workspace)
     result.method = "scp-relaxed"
     result.solve_time += b.solve_time
+    result.wall_time = time.perf_counter() - start_time
     result.stats = {**result.stats, "lower_bound": b.lower_bound, "certified": b.certified,
                     "start_objective": problem.objective(start)}
     return result

@@ -21,6 +21,7 @@ from ..errors import SolverNotFoundError
 from . import QPResult
 
 DENSE_MAX_VARS = 120
+DENSE_PRODUCT_MAX = 40_000  # entries of A below which a dense A^T A is faster than a sparse one
 
 
 def _increment_matrix(n_followers: int, control_horizon: int) -> sp.csc_matrix:
@@ -300,7 +301,9 @@ class DaqpResidualQP:
 
     def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
         start = time.perf_counter()
-        # the condensed Hessian is small and dense; A^T A is formed sparse when A is sparse
+        # the condensed Hessian is small and dense; A^T A is formed sparse only for large A
+        if sp.issparse(A) and A.shape[0] * A.shape[1] <= DENSE_PRODUCT_MAX:
+            A = A.toarray()
         AtA = (A.T @ A).toarray() if sp.issparse(A) else A.T @ A
         H = 2.0 * (q * AtA + r * self.DtD)
         f = 2.0 * (q * (A.T @ c) - r * (self.D.T @ d0))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -194,16 +195,21 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
         problem, Rot = mpc_problem(sc, strategy, t, p, previous, shifted_world)
         headings[k] = sc.path.heading(t)
         leader_now = Rot @ problem.leader_inputs[0]
+        started = time.perf_counter()
         try:
             result = solve_fn(problem, method=method, backend=backend, **solver_options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
+            # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent
+            # inside the QP solver is kept beside it
             record = dict(status=status, objective=float(result.objective),
                           iterations=int(result.iterations), qp_iterations=int(result.qp_iterations),
-                          solve_time=float(result.solve_time), fallback=False)
+                          solve_time=time.perf_counter() - started, qp_time=float(result.solve_time),
+                          fallback=False)
         except Exception as exc:  # a crashed solve must not stop the loop
             status, U = "solver_error", np.full((Nc, N - 1, 2), np.nan)
             record = dict(status=status, objective=np.nan, iterations=0, qp_iterations=0,
-                          solve_time=0.0, fallback=False, message=str(exc))
+                          solve_time=time.perf_counter() - started, qp_time=0.0, fallback=False,
+                          message=str(exc))
         unusable = status in FAILED or not np.all(np.isfinite(U))
         if not unusable and status != "optimal":  # e.g. max_iterations: use it only if feasible
             unusable = problem.constraint_violation(U) > 1e-6

@@ -30,8 +30,9 @@ def solve_qp(problem: CentroidMPC, backend: str | None = None,
     backend = backend or default_backend(problem.input_set, problem.n_vars)
     qp = get_qp(residual_qp_shape(problem, trust_region=False), backend, workspace)
     z_free = np.zeros(problem.n_vars)
-    A = problem.residual_jacobian_sparse(z_free)
-    c = problem.residuals(z_free)
+    X = problem.features(z_free)
+    A = problem.jacobian_from_features(X)  # dense for small problems
+    c = problem.residuals_from_features(X)
     out = qp.solve(A, c, problem.increment_offset, problem.q, problem.r, problem.v_lim,
                    problem.rate_limit)
     if out.success:
