@@ -164,3 +164,19 @@ def test_newton_hessian_matches_finite_differences():
     B, shifted = newton_rows(problem, X, res, A)
     # the model's gradient is exact: 2q B^T (c_B + B z) = 2q A^T r
     np.testing.assert_allclose(B.T @ shifted, A.T @ res, rtol=1e-8, atol=1e-8)
+
+
+def test_sparse_condensed_piqp_route_matches_dense_routes():
+    from relaxmpc.backends.native import PiqpResidualQP
+    from relaxmpc.solvers.qp import residual_qp_shape
+
+    problem = random_problem("distance", 77, n_robots=6, prediction_horizon=20, control_horizon=4)
+    shape = residual_qp_shape(problem, trust_region=True)
+    sparse = {(shape, "native-piqp"): PiqpResidualQP(shape, dense=False)}
+    a = rm.solve(problem, backend="native-piqp", workspace=sparse)
+    b = rm.solve(problem, backend="native-daqp")
+    assert a.status == b.status == "optimal"
+    assert a.objective == pytest.approx(b.objective, rel=1e-8)
+    k = min(5, len(a.history), len(b.history))
+    np.testing.assert_allclose([h["objective"] for h in a.history[:k]], [h["objective"] for h in b.history[:k]],
+                               rtol=1e-8)

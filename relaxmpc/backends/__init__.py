@@ -29,14 +29,15 @@ class QPResult:
 
 BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 # The fastest correct route by size (see the benchmark in the README): DAQP's dense active set for
-# small box-constrained QPs, Clarabel on the sparse lifted form beyond; input_set "norm" needs cones.
-SMALL_QP_VARS = 200
+# small box-constrained QPs, PIQP on the condensed QP beyond (dense up to 120 variables, then sparse);
+# input_set "norm" needs cones (Clarabel).
+SMALL_QP_VARS = 64
 
 
 def default_backend(input_set: str, n_vars: int = 0) -> str:
     if input_set != "box":
         return "native-clarabel"
-    return "native-daqp" if n_vars <= SMALL_QP_VARS else "native-clarabel"
+    return "native-daqp" if n_vars <= SMALL_QP_VARS else "native-piqp"
 
 
 DEFAULT_BACKEND = default_backend("box")

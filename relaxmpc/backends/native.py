@@ -91,13 +91,47 @@ def _as_csr(A) -> sp.csr_matrix:
     return A if sp.issparse(A) and A.format == "csr" else sp.csr_matrix(A)
 
 
+class _FixedUpper:
+    """The upper triangle of ``AᵀA + DᵀD`` in a pattern fixed by the Jacobian's structure.
+
+    SciPy drops entries that happen to be zero, but an in-place solver update needs the same
+    pattern every time; values are placed by sorted linear index into the structural pattern.
+    """
+
+    def __init__(self, DtD: sp.csc_matrix):
+        self.DtD_pattern = DtD
+        self.pattern = None
+
+    def _build(self, A: sp.csr_matrix) -> None:
+        ones = sp.csr_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape)
+        structure = sp.triu(sp.csc_matrix(ones.T @ ones + abs(self.DtD_pattern)), format="csc")
+        structure.sort_indices()
+        cols = np.repeat(np.arange(structure.shape[1]), np.diff(structure.indptr))
+        self.keys = cols * structure.shape[0] + structure.indices
+        self.pattern = (structure.indices.copy(), structure.indptr.copy(), structure.shape)
+        self.a_pattern = (A.indptr.copy(), A.indices.copy())
+
+    def values(self, P_full, A: sp.csr_matrix) -> sp.csc_matrix:
+        if self.pattern is None or not (np.array_equal(A.indptr, self.a_pattern[0])
+                                        and np.array_equal(A.indices, self.a_pattern[1])):
+            self._build(A)
+        upper = sp.triu(sp.csc_matrix(P_full), format="csc")
+        upper.sort_indices()
+        cols = np.repeat(np.arange(upper.shape[1]), np.diff(upper.indptr))
+        slots = np.searchsorted(self.keys, cols * upper.shape[0] + upper.indices)
+        data = np.zeros(len(self.keys))
+        data[slots] = upper.data
+        indices, indptr, shape = self.pattern
+        return sp.csc_matrix((data, indices, indptr), shape=shape)
+
+
 # ---------------------------------------------------------------------------- PIQP
 _PIQP_STATUS = {"PIQP_SOLVED": "optimal", "PIQP_MAX_ITER_REACHED": "max_iterations",
                 "PIQP_PRIMAL_INFEASIBLE": "infeasible", "PIQP_DUAL_INFEASIBLE": "infeasible"}
 
 
 class PiqpResidualQP:
-    """PIQP through its own API: dense condensed for small problems, sparse lifted otherwise."""
+    """PIQP through its own API on the condensed QP: dense for small problems, sparse otherwise."""
 
     def __init__(self, shape, dense: bool | None = None):
         import piqp
@@ -108,8 +142,9 @@ class PiqpResidualQP:
         self.dense = shape.n_vars <= DENSE_MAX_VARS if dense is None else dense
         self.D = _increment_matrix(shape.n_followers, shape.control_horizon)
         self.D_dense = self.D.toarray()
+        self._DtD = sp.csc_matrix(self.D.T @ self.D)
+        self._upper = _FixedUpper(self._DtD)
         self.solver = None
-        self.layout: LiftedLayout | None = None
 
     def _settings(self, solver) -> None:
         s = solver.settings
@@ -133,24 +168,17 @@ class PiqpResidualQP:
             else:
                 self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
         else:
+            # condensed with a sparse upper-triangular P (PIQP's sparse interface reads only the
+            # upper triangle; a full P, or the lifted form, stalls at the iteration limit)
             A = _as_csr(A)
-            n, m = self.shape.n_vars, self.shape.n_residuals
-            big = np.full(m, np.inf)
-            x_l, x_u = np.concatenate([lo, -big]), np.concatenate([hi, big])
-            G = sp.hstack([self.D, sp.csc_matrix((n, m))], format="csc")
-            if self.layout is None or not self.layout.same_pattern(A):
-                self.layout = LiftedLayout(self.shape, A, 0, [], [], [], m)
-                P, g = _lifted_cost(self.shape, self.D, q, r, d0)
+            P = self._upper.values(2.0 * (q * (A.T @ A) + r * self._DtD), A)
+            g = 2.0 * (q * (A.T @ c) - r * (self.D.T @ d0))
+            if self.solver is None:
                 self.solver = self.piqp.SparseSolver()
                 self._settings(self.solver)
-                self.solver.setup(P, g, self.layout.update(A), c, G, h_l, h_u, x_l, x_u)
-                self._qr = (q, r)
+                self.solver.setup(P, g, None, None, self.D, h_l, h_u, lo, hi)
             else:
-                P, g = _lifted_cost(self.shape, self.D, q, r, d0)
-                kw = {"P": P} if self._qr != (q, r) else {}
-                self._qr = (q, r)
-                self.solver.update(c=g, A=self.layout.update(A), b=c, h_l=h_l, h_u=h_u, x_l=x_l,
-                                   x_u=x_u, **kw)
+                self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
         status = self.solver.solve()
         result = self.solver.result
         wall = time.perf_counter() - start
