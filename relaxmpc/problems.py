@@ -450,16 +450,16 @@ class DistanceMPC(MPCProblem):
         G3 = self._structure_data.jacobian_dense_map
         if G3 is not None:
             return (-2.0 * self.sample_time) * np.einsum("ad,adn->an", X.reshape(-1, 2), G3)
+        return self._jacobian_csr(X)
+
+    def _jacobian_csr(self, X: np.ndarray) -> sp.csr_matrix:
         indptr, cols, coef, feature_index = self._structure_data.jacobian_pattern
         values = (self.sample_time * coef) * X.reshape(-1)[feature_index]
         return sp.csr_matrix((values, cols, indptr), shape=(self.n_residuals, self.n_vars))
 
     def residual_jacobian_sparse(self, z: np.ndarray) -> sp.csr_matrix:
         """d r / d z as CSR with a pattern fixed by the problem shape (explicit zeros kept)."""
-        indptr, cols, coef, feature_index = self._structure_data.jacobian_pattern
-        X = self.features(z).reshape(-1)
-        values = (self.sample_time * coef) * X[feature_index]
-        return sp.csr_matrix((values, cols, indptr), shape=(self.n_residuals, self.n_vars))
+        return self._jacobian_csr(self.features(z))
 
     def residual_jacobian(self, z: np.ndarray) -> np.ndarray:
         """d r / d z (Np*m x n): row (k, e) is ``-2 x_e(k)^T G_(k,e)``."""

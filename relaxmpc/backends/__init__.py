@@ -40,8 +40,6 @@ def default_backend(input_set: str, n_vars: int = 0) -> str:
     return "native-daqp" if n_vars <= SMALL_QP_VARS else "native-piqp"
 
 
-DEFAULT_BACKEND = default_backend("box")
-
 
 def available_backends() -> list[str]:
     return list(BACKENDS)
