@@ -21,7 +21,7 @@ def robot_color(i: int) -> str:
 
 
 def _corridor(ax, path, x_max: float, radius: float = 1.5) -> None:
-    s = np.linspace(0.0, path.speed * 0.0 + x_max * 1.6, 2000)
+    s = np.linspace(0.0, 1.6 * x_max, 2000)  # arc length >= x: 1.6 x_max covers x <= x_max
     p = path.point(s)
     keep = p[:, 0] <= x_max
     p, t = p[keep], path.tangent(s[keep])

@@ -15,6 +15,7 @@ where ``D z - d0`` stacks the input increments Δu_F(0..Nc-1).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -395,8 +396,6 @@ class MPCProblem:
 
     def replace(self, **changes) -> MPCProblem:
         """A copy with some fields changed (validated again)."""
-        import dataclasses
-
         return dataclasses.replace(self, **changes)
 
 
