@@ -214,13 +214,21 @@ class ConvexifiedSCPSettings(SCPSettings):
     max_iterations: int = 300
 
 
-def solve_scp_convexified(problem: MPCProblem, backend: str | None = None,
-                          settings: ConvexifiedSCPSettings | None = None,
-                          initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
-    """:func:`solve_scp` with the convexified-Hessian model, reported as ``scp-convex``."""
-    result = solve_scp(problem, backend, settings or ConvexifiedSCPSettings(), initial_guess, workspace)
-    result.method = "scp-convex"
-    return result
+def _model_variant(name: str, settings_class: type):
+    """:func:`solve_scp` with another default settings class, reported as method ``name``."""
+
+    def solve_variant(problem: MPCProblem, backend: str | None = None, settings=None,
+                      initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
+        result = solve_scp(problem, backend, settings or settings_class(), initial_guess, workspace)
+        result.method = name
+        return result
+
+    solve_variant.__name__ = f"solve_{name.replace('-', '_')}"
+    solve_variant.__doc__ = f":func:`solve_scp` with :class:`{settings_class.__name__}`, reported as ``{name}``."
+    return solve_variant
+
+
+solve_scp_convexified = _model_variant("scp-convex", ConvexifiedSCPSettings)
 
 
 @dataclass(frozen=True)
@@ -231,12 +239,7 @@ class NewtonSCPSettings(SCPSettings):
     model: str = "newton"
 
 
-def solve_scp_newton(problem: MPCProblem, backend: str | None = None, settings: NewtonSCPSettings | None = None,
-                     initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
-    """:func:`solve_scp` with the convexified exact Hessian, reported as ``scp-newton``."""
-    result = solve_scp(problem, backend, settings or NewtonSCPSettings(), initial_guess, workspace)
-    result.method = "scp-newton"
-    return result
+solve_scp_newton = _model_variant("scp-newton", NewtonSCPSettings)
 
 
 @dataclass(frozen=True)
