@@ -22,14 +22,13 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
-import cvxpy as cp
 import numpy as np
 
 from .errors import InvalidInputError, SolverNotFoundError
 from .problems import DistanceMPC
 
 RELAXATIONS = ("shor", "shor-rlt")
-SDP_SOLVERS = {"clarabel": cp.CLARABEL, "scs": cp.SCS}
+SDP_SOLVERS = ("clarabel", "scs")
 CERTIFY_TOL = 1e-7  # relative duality gap required to call a bound certified
 CERTIFY_RESIDUAL = 1e-8  # primal and dual residuals required
 
@@ -58,6 +57,8 @@ class BoundResult:
 
 def _lifted_outputs(problem: DistanceMPC, z, Z):
     """Squared distances y_a (all a) as CVXPY expressions linear in (z, Z)."""
+    import cvxpy as cp
+
     G3 = problem.prediction_matrix.toarray().reshape(-1, 2, problem.n_vars)  # includes Te
     X0 = problem.free_features.reshape(-1, 2)
     G2 = G3.reshape(-1, problem.n_vars)  # rows (a, d)
@@ -80,6 +81,8 @@ def _linear_constraints(problem: DistanceMPC):
 
 def _project(problem: DistanceMPC, z: np.ndarray) -> np.ndarray:
     """The feasible point nearest to z (a small QP), for the relaxation's candidate."""
+    import cvxpy as cp
+
     var = cp.Variable(problem.n_vars)
     D = problem.increment_matrix.toarray()
     inc = D @ var - problem.increment_offset
@@ -94,6 +97,8 @@ def _project(problem: DistanceMPC, z: np.ndarray) -> np.ndarray:
 
 def bound(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str = "clarabel") -> BoundResult:
     """Lower-bound the distance MPC's J by a convex relaxation; see the module docstring."""
+    import cvxpy as cp  # here, not at import: CVXPY is the slowest part of starting relaxmpc
+
     if not isinstance(problem, DistanceMPC):
         raise InvalidInputError("problem", "relaxations bound the (nonconvex) distance MPC only")
     if relaxation not in RELAXATIONS:

@@ -27,6 +27,18 @@ class QPResult:
         return self.z is not None and self.status in ("optimal", "optimal_inaccurate")
 
 
+@dataclass(frozen=True)
+class QPShape:
+    """What fixes the compiled problem: sizes, the input set and whether there is a trust region."""
+
+    n_residuals: int
+    n_vars: int
+    n_followers: int
+    control_horizon: int
+    input_set: str
+    trust_region: bool
+
+
 BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 # The fastest correct route by size (see the benchmark in the README): DAQP's dense active set for
 # small box-constrained QPs, PIQP on the condensed QP beyond (dense up to 120 variables, then sparse);

@@ -14,14 +14,13 @@ with ``A`` the residual Jacobian (SCP's Gauss-Newton model) or the constant pred
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
 from ..errors import SolverNotFoundError
-from . import QPResult
+from . import QPResult, QPShape
 
 # Tight tolerances: the SCP's stopping test relies on the QP's solution being accurate.
 SOLVER_OPTIONS = {
@@ -44,18 +43,6 @@ _STATUS = {
     cp.INFEASIBLE_INACCURATE: "infeasible",
     cp.USER_LIMIT: "max_iterations",
 }
-
-
-@dataclass(frozen=True)
-class QPShape:
-    """What fixes the compiled problem: sizes, the input set and whether there is a trust region."""
-
-    n_residuals: int
-    n_vars: int
-    n_followers: int
-    control_horizon: int
-    input_set: str
-    trust_region: bool
 
 
 class CvxpyResidualQP:

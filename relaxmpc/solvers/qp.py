@@ -7,8 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backends import default_backend, get_qp
-from ..backends.cvxpy_ import QPShape
+from ..backends import QPShape, default_backend, get_qp
 from ..problems import CentroidMPC
 from .result import SolveResult
 

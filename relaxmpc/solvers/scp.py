@@ -14,7 +14,7 @@ rho0, the radius shrinks below rho1 and grows above rho2.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from ..backends import default_backend, get_qp
 from ..errors import InvalidInputError
 from ..problems import DistanceMPC, MPCProblem
-from .qp import QPShape, residual_qp_shape
+from .qp import residual_qp_shape
 from .result import SolveResult
 
 MODELS = ("gauss-newton", "convexified", "newton")
@@ -119,9 +119,9 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     convexified = settings.model == "convexified" and distance
     newton = settings.model == "newton" and distance and problem._structure_data.jacobian_dense_map is not None
     if convexified:
-        shape = QPShape(**{**asdict(shape), "n_residuals": 3 * shape.n_residuals})
+        shape = replace(shape, n_residuals=3 * shape.n_residuals)
     elif newton:
-        shape = QPShape(**{**asdict(shape), "n_residuals": shape.n_vars})
+        shape = replace(shape, n_residuals=shape.n_vars)
     qp = get_qp(shape, backend, workspace)
     z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1)
     D, d0, q, r = problem._D, problem.increment_offset, problem.q, problem.r
@@ -169,7 +169,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
             status = "infeasible" if out.status == "infeasible" else "solver_error"
             message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
             break
-        z_new = out.z if problem.constraint_violation(out.z) == 0.0 else problem.repair(out.z)
+        z_new = problem.repair(out.z)  # unchanged when already feasible
         lin = c + A @ z_new
         inc_new = D @ z_new - d0
         predicted = model_old - float(q * lin @ lin + r * inc_new @ inc_new)
