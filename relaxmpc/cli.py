@@ -214,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default=None, help="comma list of method[:backend] (default: all)")
     p.add_argument("--out", required=True)
     p.add_argument("--limit", type=_positive_int, default=None, help="only the first K instances")
-    p.add_argument("--bounds", default=None, help="add lower bounds and certified gaps (shor, shor-rlt)")
+    p.add_argument("--bounds", default=None, help="add lower bounds and certified gaps (shor, shor-rlt, moment2)")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("bench", help="time every method on closed-loop instances of several fleet sizes")

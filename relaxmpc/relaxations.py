@@ -9,7 +9,9 @@ gives the feasible lifted point ``(z, z zᵀ)`` with the same objective.
 - ``"shor"``: the lift with the linear input and rate constraints on z (and, for the "norm"
   input set, ``trace(Z_kf) <= v²`` from ``||u||² <= v²``);
 - ``"shor-rlt"``: plus the reformulation-linearization cuts: for every pair of linear constraints
-  ``g_i = β_i - α_iᵀ z >= 0`` the product ``g_i g_j >= 0``, linear in (z, Z) ("box" input set).
+  ``g_i = β_i - α_iᵀ z >= 0`` the product ``g_i g_j >= 0``, linear in (z, Z) ("box" input set);
+- ``"moment2"``: the order-2 moment relaxation of the quartic J with correlative sparsity and a
+  rigorous bound from its SOS dual (:mod:`relaxmpc.moments`; "box" input set).
 
 A bound is a certificate only if the solve is accurate: the reported ``lower_bound`` is the
 solver's *dual* objective (plus CVXPY's constant offset), and it is marked ``certified`` only when
@@ -27,7 +29,7 @@ import numpy as np
 from .errors import InvalidInputError, SolverNotFoundError
 from .problems import DistanceMPC
 
-RELAXATIONS = ("shor", "shor-rlt")
+RELAXATIONS = ("shor", "shor-rlt", "moment2")
 SDP_SOLVERS = ("clarabel", "scs")
 CERTIFY_TOL = 1e-7  # relative duality gap required to call a bound certified
 CERTIFY_RESIDUAL = 1e-8  # primal and dual residuals required
@@ -105,8 +107,10 @@ def bound(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str = "cla
         raise SolverNotFoundError(f"unknown relaxation {relaxation!r}; available: {', '.join(RELAXATIONS)}")
     if solver not in SDP_SOLVERS:
         raise SolverNotFoundError(f"unknown SDP solver {solver!r}; available: {', '.join(SDP_SOLVERS)}")
-    if relaxation == "shor-rlt" and problem.input_set != "box":
-        raise InvalidInputError("relaxation", "shor-rlt cuts need the box input set; use 'shor'")
+    if relaxation in ("shor-rlt", "moment2") and problem.input_set != "box":
+        raise InvalidInputError("relaxation", f"{relaxation} needs the box input set; use 'shor'")
+    if relaxation == "moment2":
+        return _bound_moment2(problem, solver)
     n = problem.n_vars
     W = cp.Variable((n + 1, n + 1), symmetric=True)
     z, Z = W[1:, 0], W[1:, 1:]
@@ -179,6 +183,53 @@ def bound(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str = "cla
                        relaxation, solver, primal_objective=primal, dual_objective=dual, accuracy=accuracy,
                        candidate=candidate, candidate_objective=np.nan if cand_j is None else cand_j,
                        message="" if certified else "not certified: solve inaccurate or not a dual bound")
+
+
+MOMENT_CERTIFY_TOL = 1e-5  # relative cost of making the SOS certificate exact, to call it certified
+
+
+def _bound_moment2(problem: DistanceMPC, solver: str) -> BoundResult:
+    """The sparse order-2 moment bound: solve the SOS dual, then make its certificate exact
+    (:func:`relaxmpc.moments.rigorous_bound`). The bound is valid whatever the solver's accuracy;
+    it is called certified when the solver converged and exactness cost little."""
+    import cvxpy as cp
+
+    from . import moments
+
+    start = time.perf_counter()
+    relaxation = moments.build(problem)
+    prob, lam, grams, local, coefficients = moments.sos_problem(relaxation)
+    options = ({"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200} if solver == "clarabel"
+               else {"eps": 1e-8, "max_iters": 100000})
+    try:
+        with warnings.catch_warnings():  # accuracy is judged below from the exact certificate
+            warnings.simplefilter("ignore")
+            prob.solve(solver=cp.CLARABEL if solver == "clarabel" else cp.SCS, **options)
+    except (cp.SolverError, ValueError) as exc:
+        return BoundResult(-np.inf, "solver_error", time.perf_counter() - start, False, "moment2", solver,
+                           message=str(exc))
+    if lam.value is None or any(Q.value is None for Q in grams + local):
+        return BoundResult(-np.inf, "solver_error", time.perf_counter() - start, False, "moment2", solver,
+                           message=f"SDP solver status {prob.status}")
+    lower, pieces = moments.rigorous_bound(relaxation, [Q.value for Q in grams], [Q.value for Q in local])
+    elapsed = time.perf_counter() - start
+    dual = float(lam.value)
+    converged = prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+    correction = dual - lower
+    certified = converged and correction <= MOMENT_CERTIFY_TOL * max(1.0, abs(dual))
+    candidate = cand_j = None
+    y = coefficients.dual_value
+    if y is not None and abs(y[0]) > 0:
+        w = relaxation.first_moments(np.asarray(y) / y[0])
+        candidate = _project(problem, relaxation.form.inputs(w)).reshape(problem.input_shape)
+        cand_j = problem.objective(candidate)
+    accuracy = {"solver_status": prob.status, "iterations": prob.solver_stats.num_iters, **pieces,
+                "correction": correction, "cliques": [len(c) for c in relaxation.cliques],
+                "moments": relaxation.n_moments}
+    return BoundResult(max(lower, 0.0), "optimal" if certified else "inaccurate", elapsed, certified, "moment2",
+                       solver, primal_objective=np.nan, dual_objective=dual, accuracy=accuracy,
+                       candidate=candidate, candidate_objective=np.nan if cand_j is None else cand_j,
+                       message="" if certified else "not certified: the SOS certificate needed a large correction")
 
 
 # ---------------------------------------------------------------------------- methods built on bounds

@@ -75,3 +75,77 @@ def test_compare_with_bounds_adds_certified_gaps(tmp_path):
 def test_unknown_relaxation_is_named():
     with pytest.raises(rm.SolverNotFoundError, match="shor-rlt"):
         rm.bound(random_problem("distance", 0), "lasserre9")
+
+
+# ---------------------------------------------------------------------------- moment2
+def _monomial_values(relaxation, w):
+    return np.array([np.prod(w[list(m)]) for m in relaxation.monomials.index])
+
+
+def test_moment_cost_is_the_objective_and_feasible_points_lie_in_the_unit_box():
+    from relaxmpc import moments
+
+    problem = random_problem("distance", 31, prediction_horizon=10, control_horizon=3)
+    relaxation = moments.build(problem)
+    rng = np.random.default_rng(0)
+    for w in rng.uniform(-1, 1, (5, relaxation.form.n)):
+        z = relaxation.form.inputs(w)
+        assert relaxation.cost @ _monomial_values(relaxation, w) == pytest.approx(problem.objective(z), rel=1e-12)
+    T = np.linalg.inv(relaxation.form.Z_of_w)
+    for U in random_feasible_points(problem, 20):
+        w = T @ U.reshape(-1)
+        assert np.max(np.abs(w)) <= 1 + 1e-12
+        assert np.all(relaxation.form.constraints @ w <= relaxation.form.constraint_offsets + 1e-12)
+
+
+def test_chordal_cliques_of_a_four_cycle_are_two_triangles():
+    from relaxmpc.moments import chordal_cliques
+
+    cliques = chordal_cliques(4, [(0, 1), (1, 2), (2, 3), (0, 3)])
+    assert len(cliques) == 2 and all(len(c) == 3 for c in cliques)
+    assert chordal_cliques(3, [(0, 1), (1, 2)]) == [(0, 1), (1, 2)]
+
+
+def test_exact_certificate_is_a_valid_bound_whatever_the_duals():
+    """Even zero or random Gram matrices give a bound below J on the feasible set."""
+    from relaxmpc import moments
+
+    problem = random_problem("distance", 32, prediction_horizon=6, control_horizon=2)
+    relaxation = moments.build(problem)
+    rng = np.random.default_rng(1)
+    feasible = [problem.objective(U) for U in random_feasible_points(problem, 30)]
+    for scale in (0.0, 1e-3, 1.0):
+        grams = [scale * (lambda a: a @ a.T)(rng.normal(size=g.shape)) for g in relaxation.moment_grids]
+        local = [scale * (lambda a: a @ a.T)(rng.normal(size=t[0][1].shape)) for t in relaxation.localizers]
+        lower, _ = moments.rigorous_bound(relaxation, grams, local)
+        assert lower <= min(feasible)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_moment2_bound_is_valid_tighter_than_shor_rlt_and_tight_on_small_problems(seed):
+    problem = random_problem("distance", 40 + seed, prediction_horizon=10, control_horizon=2)
+    b = rm.bound(problem, "moment2")
+    assert b.certified and b.status == "optimal"
+    best = rm.solve(problem, method="scp-multistart").objective
+    answers = [rm.solve(problem).inputs, rm.solve(problem, method="ipopt").inputs,
+               *random_feasible_points(problem, 20, seed)]
+    for U in answers:
+        assert b.lower_bound <= problem.objective(U)
+    assert b.lower_bound >= rm.bound(problem, "shor-rlt").lower_bound - 1e-6
+    assert (best - b.lower_bound) / max(1.0, best) <= 1e-4  # certified globally optimal to 1e-4
+    assert problem.constraint_violation(b.candidate) <= 1e-9
+
+
+def test_moment2_zero_residual_problem_bound_is_zero():
+    f = rm.Formation.isosceles()
+    problem = rm.DistanceMPC.from_formation(f, positions=f.positions, previous_inputs=np.zeros((3, 2)),
+                                            leader_inputs=np.zeros((10, 2)), prediction_horizon=10,
+                                            control_horizon=2)
+    b = rm.bound(problem, "moment2")
+    assert b.certified and b.lower_bound == pytest.approx(0.0, abs=1e-5)
+
+
+def test_moment2_needs_the_box_input_set():
+    problem = random_problem("distance", 3, input_set="norm")
+    with pytest.raises(rm.InvalidInputError, match="box"):
+        rm.bound(problem, "moment2")
