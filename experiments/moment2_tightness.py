@@ -54,7 +54,8 @@ def main() -> None:
         "|---|---|---|---|---|---|",
         f"| moment2 | {sum(r['moment2_certified'] for r in rows)}/{len(rows)} | {np.median(gaps):.1e} | "
         f"{gaps.max():.1e} | {int(np.sum(gaps <= 1e-4))}/{len(rows)} | {np.median(times):.1f} |",
-        f"| shor-rlt | | {np.median(rlt_gaps):.1e} | {rlt_gaps.max():.1e} | {int(np.sum(rlt_gaps <= 1e-4))}/{len(rows)} | |",
+        f"| shor-rlt | | {np.median(rlt_gaps):.1e} | {rlt_gaps.max():.1e} | "
+        f"{int(np.sum(rlt_gaps <= 1e-4))}/{len(rows)} | |",
         "", "Gap: `(J* - LB) / max(1, J*)` against the best known J*.", ""])
     atomic_write_text(args.out / "moment2.md", text)
     print(text)

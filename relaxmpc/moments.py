@@ -41,7 +41,7 @@ ZERO = 1e-13  # coefficients below this (relative) are structural zeros
 def displacement_bounds(problem: DistanceMPC) -> np.ndarray:
     """``W``: bound on each follower coordinate's displacement sum_{s<k} u(s) over the feasible set
     (box and rate constraints; the inputs beyond Nc are held and add no new variables)."""
-    Nc, nf = problem.control_horizon, 2 * problem.n_followers
+    Nc = problem.control_horizon
     previous = np.abs(problem.previous_inputs[1:].ravel())
     steps = np.arange(1, Nc + 1)[:, None]
     per_step = np.minimum(problem.v_lim, previous[None, :] + steps * problem.rate_limit)  # |u(s)|, s=0..Nc-1
