@@ -73,7 +73,7 @@ def test_scp_accepted_iterates_never_increase_j(backend):
 def test_native_and_cvxpy_routes_give_the_same_iterates(seed):
     problem = random_problem("distance", 30 + seed, prediction_horizon=20, control_horizon=4)
     backends = ["native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel"]
-    runs = {b: rm.solve(problem, backend=b) for b in backends}
+    runs = {b: rm.solve(problem, backend=b, starts=1) for b in backends}  # one path per route
     ref = runs["cvxpy-clarabel"]
     for name, run in runs.items():
         assert run.objective == pytest.approx(ref.objective, rel=1e-8), name
@@ -132,8 +132,8 @@ def test_unknown_method_and_option_raise_project_errors():
 @pytest.mark.parametrize("seed", range(3))
 def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
     problem = random_problem("distance", 60 + seed, prediction_horizon=20, control_horizon=4)
-    fast = rm.solve(problem, method="scp-newton")
-    reference = rm.solve(problem, method="scp-newton", backend="cvxpy-clarabel")
+    fast = rm.solve(problem, method="scp-newton", starts=1)
+    reference = rm.solve(problem, method="scp-newton", backend="cvxpy-clarabel", starts=1)
     gn = rm.solve(problem)
     assert fast.status == reference.status == "optimal"
     assert fast.objective == pytest.approx(reference.objective, rel=1e-8)
@@ -180,3 +180,23 @@ def test_sparse_condensed_piqp_route_matches_dense_routes():
     k = min(5, len(a.history), len(b.history))
     np.testing.assert_allclose([h["objective"] for h in a.history[:k]], [h["objective"] for h in b.history[:k]],
                                rtol=1e-8)
+
+
+def test_default_scp_escapes_the_paper_problems_worse_stationary_point(paper_first_problem):
+    """SPEC §4 at t = 0: from its own start SCP stops at 59.27, as IPOPT does from zero; the
+    default's extra starts reach the best known 49.0153 (IPOPT's best-of-10 agrees)."""
+    single = rm.solve(paper_first_problem, starts=1)
+    default = rm.solve(paper_first_problem)
+    best = rm.solve(paper_first_problem, method="ipopt", starts="best")
+    ipopt_zero = rm.solve(paper_first_problem, method="ipopt", initial_guess=np.zeros(paper_first_problem.n_vars))
+    assert single.objective == pytest.approx(59.2653, abs=1e-3) == ipopt_zero.objective
+    assert default.objective == pytest.approx(best.objective, rel=1e-8) == pytest.approx(49.0153, abs=1e-3)
+    assert default.stats["starts"] == 3  # given = held = zero at t = 0: two seeded random starts
+
+
+def test_closed_loop_runs_scp_from_its_warm_start_alone():
+    sc = rm.sim.paper_scenario().with_(duration=0.15)
+    default, single = rm.sim.simulate(sc), rm.sim.simulate(sc, solver_options={"starts": 1})
+    multi = rm.sim.simulate(sc, solver_options={"starts": 3})
+    np.testing.assert_array_equal(default.inputs, single.inputs)
+    assert not np.allclose(default.inputs[0], multi.inputs[0])  # t = 0: another basin

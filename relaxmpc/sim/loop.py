@@ -154,13 +154,18 @@ def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarr
     return CentroidMPC.from_formation(sc.formation, **data), Rot
 
 
+WARM_STARTED = ("scp", "scp-convex", "scp-newton")  # single-start in the closed loop
+
+
 def simulate(scenario: Scenario, strategy: str = "distance", method: str | None = None,
              backend: str | None = None, solver_options: dict | None = None,
              progress: bool = False, solve_fn=None) -> SimulationLog:
     """Run the closed loop of SPEC §4 with one MPC solve per sample.
 
     Each MPC is warm-started from the previous plan shifted by one step (rotated into the new
-    frame R). When a solve fails (solver error, infeasible, or non-finite inputs) the loop
+    frame R), and SCP runs from that warm start alone (``starts=1`` unless ``solver_options``
+    says otherwise): the default's extra starts would let the plan jump between the mirror-image
+    basins of the distance objective from one sample to the next. When a solve fails (solver error, infeasible, or non-finite inputs) the loop
     falls back to that shifted plan and records the fallback. ``solve_fn`` replaces
     :func:`relaxmpc.solve` (fault injection in tests).
     """
@@ -169,6 +174,8 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
     solve_fn = solve_fn or solve
     solver_options = dict(solver_options or {})
     solver_options.setdefault("workspace", {})  # this run's own QPs: reproducible runs
+    if strategy == "distance" and (method or "scp") in WARM_STARTED:
+        solver_options.setdefault("starts", 1)
     sc = scenario
     N, K, Te, Nc = sc.formation.graph.n_robots, sc.steps, sc.sample_time, sc.control_horizon
     positions = np.empty((K + 1, N, 2))

@@ -14,7 +14,7 @@ rho0, the radius shrinks below rho1 and grows above rho2.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -81,6 +81,12 @@ class SCPSettings:
     Hessian of the edges that are too long, which Gauss-Newton leaves out; see
     :func:`curvature_rows`) or "newton" (the exact Hessian with its eigenvalues clipped to be
     positive, :func:`newton_rows`; dense, so small problems only).
+
+    ``starts``: SCP runs from ``starts`` distinct points of :func:`start_points` (the given start,
+    zero, the previous inputs held, then seeded random points of the input box) and keeps the
+    best answer. The default, 3, reaches the best known value on 99.6 % of
+    the generated comparison set where the given start alone reaches 87.5 % (README, "Local
+    minima"); the closed loop uses 1, its warm start (see :func:`relaxmpc.sim.simulate`).
     """
 
     model: str = "gauss-newton"
@@ -95,6 +101,8 @@ class SCPSettings:
     grow: float = 2.0
     tol_decrease: float = 1e-12
     tol_step: float = 1e-6
+    starts: int = 3
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if not 0 <= self.rho0 < self.rho1 < self.rho2 <= 1:
@@ -105,14 +113,18 @@ class SCPSettings:
             raise InvalidInputError("scp.model", f"must be one of {MODELS}, got {self.model!r}")
         if self.max_iterations < 1:
             raise InvalidInputError("scp.max_iterations", "must be at least 1")
+        if self.starts < 1:
+            raise InvalidInputError("scp.starts", f"must be at least 1, got {self.starts}")
 
 
 def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSettings | None = None,
               initial_guess: np.ndarray | None = None, workspace: dict | None = None) -> SolveResult:
     """Minimize the problem's J by trust-region SCP from ``initial_guess`` (default: the
     problem's :meth:`~relaxmpc.problems.MPCProblem.default_guess`)."""
-    start = time.perf_counter()
     settings = settings or SCPSettings()
+    if settings.starts > 1:
+        return _best_of_starts(problem, backend, settings, initial_guess, workspace)
+    start = time.perf_counter()
     backend = backend or default_backend(problem.input_set, problem.n_vars)
     shape = residual_qp_shape(problem, trust_region=True)
     distance = isinstance(problem, DistanceMPC)
@@ -244,42 +256,43 @@ solve_scp_newton = _model_variant("scp-newton", NewtonSCPSettings)
 
 @dataclass(frozen=True)
 class MultiStartSCPSettings(SCPSettings):
-    """SCP from several starts, keeping the best answer: the given start, zero, the previous
-    inputs held, then ``starts - 3`` seeded random points of the input box."""
+    """SCP from six starts: the given start, zero, the previous inputs held and three seeded
+    random points of the input box (``scp-multistart``)."""
 
     starts: int = 6
-    seed: int = 0
+
+
+solve_scp_multistart = _model_variant("scp-multistart", MultiStartSCPSettings)
 
 
 def start_points(problem: MPCProblem, given: np.ndarray, count: int, seed: int = 0) -> list[np.ndarray]:
-    """Deterministic starts for multi-start methods (duplicates removed)."""
+    """``count`` distinct deterministic starts: the given one, zero, the previous inputs held,
+    then seeded random points of the input box (a duplicate is replaced by the next point)."""
     held = np.repeat(problem.previous_inputs[1:][None], problem.control_horizon, axis=0).reshape(-1)
-    points = [given.reshape(-1), np.zeros(problem.n_vars), held]
+    candidates = [given.reshape(-1), np.zeros(problem.n_vars), held]
     rng = np.random.default_rng(seed)
-    while len(points) < count:
-        points.append(rng.uniform(-problem.v_lim, problem.v_lim, problem.n_vars))
-    unique = []
-    for p in points[:count]:
+    unique: list[np.ndarray] = []
+    while len(unique) < count:
+        p = candidates.pop(0) if candidates else rng.uniform(-problem.v_lim, problem.v_lim, problem.n_vars)
         if not any(np.array_equal(p, q) for q in unique):
             unique.append(p)
     return unique
 
 
-def solve_scp_multistart(problem: MPCProblem, backend: str | None = None,
-                         settings: MultiStartSCPSettings | None = None, initial_guess: np.ndarray | None = None,
-                         workspace: dict | None = None) -> SolveResult:
-    """Best of :func:`solve_scp` from :func:`start_points`; iterations and times are totals."""
-    settings = settings or MultiStartSCPSettings()
-    single = SCPSettings(**{k: v for k, v in asdict(settings).items() if k not in ("starts", "seed")})
+def _best_of_starts(problem: MPCProblem, backend: str | None, settings: SCPSettings,
+                    initial_guess: np.ndarray | None, workspace: dict | None) -> SolveResult:
+    """Best of single-start SCP runs from :func:`start_points` (ties: the earlier start);
+    iterations and times are totals, the history is the best run's."""
+    single = replace(settings, starts=1)
     given = problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)
     start = time.perf_counter()
     results = [solve_scp(problem, backend, single, z0, workspace)
                for z0 in start_points(problem, given, settings.starts, settings.seed)]
     best = min(results, key=lambda r: (r.status != "optimal", r.objective))
-    best.method = "scp-multistart"
     best.iterations = sum(r.iterations for r in results)
     best.qp_iterations = sum(r.qp_iterations for r in results)
     best.solve_time = sum(r.solve_time for r in results)
     best.wall_time = time.perf_counter() - start
-    best.stats = {**best.stats, "starts": len(results), "objectives": [r.objective for r in results]}
+    best.stats = {**best.stats, "settings": settings, "starts": len(results),
+                  "objectives": [r.objective for r in results]}
     return best
