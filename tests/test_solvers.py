@@ -111,8 +111,8 @@ def test_zero_residual_problem_has_zero_optimum():
 
 
 def test_paper_first_problem_local_minima(paper_first_problem):
-    # SCP from zero and SLSQP from zero end at different stationary points (see README)
-    scp = rm.solve(paper_first_problem)
+    # SCP from zero alone and SLSQP from zero end at different stationary points (see README)
+    scp = rm.solve(paper_first_problem, starts=1)
     assert scp.objective == pytest.approx(59.2653, abs=1e-3)
     assert stationarity_residual(paper_first_problem, scp.inputs) <= 1e-5
     slsqp = rm.solve(paper_first_problem, method="slsqp")
