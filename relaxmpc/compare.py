@@ -38,11 +38,13 @@ class Entry:
         return self.method if self.backend is None else f"{self.method}:{self.backend}"
 
 
-DEFAULT_ENTRIES = [Entry("scp", "native-daqp"), Entry("scp", "native-piqp"), Entry("scp", "native-clarabel"),
-                   Entry("scp", "cvxpy-clarabel"),
-                   Entry("scp", "cvxpy-piqp"), Entry("scp", "cvxpy-osqp"), Entry("scp-convex", "native-piqp"),
-                   Entry("scp-newton", "native-daqp"), Entry("scp-multistart", "native-daqp"), Entry("slsqp"),
-                   Entry("ipopt"), Entry("fatrop")]
+# the default SCP (three starts), then every QP route on one SCP path from the given start
+# ("scp-local", like-for-like with the other local methods), the variants, and the references
+DEFAULT_ENTRIES = [Entry("scp", "native-daqp"),
+                   *(Entry("scp-local", b) for b in ("native-daqp", "native-piqp", "native-clarabel",
+                                                     "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")),
+                   Entry("scp-convex", "native-piqp"), Entry("scp-newton", "native-daqp"),
+                   Entry("scp-multistart", "native-daqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
 
 
 def parse_methods(text: str | None) -> list[Entry]:

@@ -165,8 +165,9 @@ def simulate(scenario: Scenario, strategy: str = "distance", method: str | None 
     Each MPC is warm-started from the previous plan shifted by one step (rotated into the new
     frame R), and SCP runs from that warm start alone (``starts=1`` unless ``solver_options``
     says otherwise): the default's extra starts would let the plan jump between the mirror-image
-    basins of the distance objective from one sample to the next. When a solve fails (solver error, infeasible, or non-finite inputs) the loop
-    falls back to that shifted plan and records the fallback. ``solve_fn`` replaces
+    basins of the distance objective from one sample to the next. When a solve fails (solver
+    error, infeasible, or non-finite inputs) the loop falls back to that shifted plan and records
+    the fallback. ``solve_fn`` replaces
     :func:`relaxmpc.solve` (fault injection in tests).
     """
     if strategy not in STRATEGIES:

@@ -17,11 +17,13 @@ from .qp import QPSettings, solve_qp
 from .result import SolveResult
 from .scp import (
     ConvexifiedSCPSettings,
+    LocalSCPSettings,
     MultiStartSCPSettings,
     NewtonSCPSettings,
     SCPSettings,
     solve_scp,
     solve_scp_convexified,
+    solve_scp_local,
     solve_scp_multistart,
     solve_scp_newton,
 )
@@ -46,6 +48,8 @@ def register(method: Method) -> None:
 
 register(Method("scp", solve_scp, SCPSettings, ("distance", "centroid"),
                 "trust-region sequential convex programming (Gauss-Newton QPs)"))
+register(Method("scp-local", solve_scp_local, LocalSCPSettings, ("distance", "centroid"),
+                "scp from the given start alone (the closed loop's warm-started solve)"))
 register(Method("scp-convex", solve_scp_convexified, ConvexifiedSCPSettings, ("distance",),
                 "SCP with Gauss-Newton plus the PSD part of the exact Hessian (convexified SQP)"))
 register(Method("scp-newton", solve_scp_newton, NewtonSCPSettings, ("distance",),

@@ -122,7 +122,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     """Minimize the problem's J by trust-region SCP from ``initial_guess`` (default: the
     problem's :meth:`~relaxmpc.problems.MPCProblem.default_guess`)."""
     settings = settings or SCPSettings()
-    if settings.starts > 1:
+    if settings.starts > 1 and isinstance(problem, DistanceMPC):  # a convex problem needs one start
         return _best_of_starts(problem, backend, settings, initial_guess, workspace)
     start = time.perf_counter()
     backend = backend or default_backend(problem.input_set, problem.n_vars)
@@ -252,6 +252,17 @@ class NewtonSCPSettings(SCPSettings):
 
 
 solve_scp_newton = _model_variant("scp-newton", NewtonSCPSettings)
+
+
+@dataclass(frozen=True)
+class LocalSCPSettings(SCPSettings):
+    """SCP from the given start alone (``scp-local``): what the closed loop runs, and the
+    like-for-like comparison with other local methods started from the same point."""
+
+    starts: int = 1
+
+
+solve_scp_local = _model_variant("scp-local", LocalSCPSettings)
 
 
 @dataclass(frozen=True)
