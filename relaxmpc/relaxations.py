@@ -243,16 +243,16 @@ class RelaxedSCPSettings:
 
 def solve_scp_relaxed(problem, backend=None, settings: RelaxedSCPSettings | None = None, initial_guess=None,
                       workspace=None):
-    """Bound the problem, then run the default SCP from the relaxation's (projected) candidate;
+    """Bound the problem, then run SCP from the relaxation's (projected) candidate alone;
     the result carries the bound in ``stats``. SCP from a feasible start never increases J."""
-    from .solvers.scp import solve_scp
+    from .solvers.scp import LocalSCPSettings, solve_scp
 
     settings = settings or RelaxedSCPSettings()
     start_time = time.perf_counter()
     relaxation = problem.input_set == "box" and settings.relaxation or "shor"
     b = bound(problem, relaxation, settings.solver)
     start = b.candidate if b.candidate is not None else problem.default_guess()
-    result = solve_scp(problem, backend, None, start, workspace)
+    result = solve_scp(problem, backend, LocalSCPSettings(), start, workspace)  # from the candidate alone
     result.method = "scp-relaxed"
     result.solve_time += b.solve_time
     result.wall_time = time.perf_counter() - start_time
