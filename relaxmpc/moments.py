@@ -210,12 +210,17 @@ def build(problem: DistanceMPC) -> MomentRelaxation:
     bases1 = [_basis(c, 1) for c in cliques]
     grids = [index.grid(b, b) for b in bases2]
     positions = [{m: p for p, m in enumerate(b)} for b in bases2]
+    localizing_grids: dict[tuple[int, tuple], np.ndarray] = {}  # (clique, shift): shared by constraints
+
+    def localizing_grid(k: int, shift: tuple = ()) -> np.ndarray:
+        if (k, shift) not in localizing_grids:
+            localizing_grids[k, shift] = index.grid(bases1[k], bases1[k], shift)
+        return localizing_grids[k, shift]
+
     localizers = []
     for row, beta, s in zip(form.constraints, form.constraint_offsets, constraint_supports):
         k = home(s)
-        terms = [(float(beta), index.grid(bases1[k], bases1[k]))]
-        terms += [(-float(row[i]), index.grid(bases1[k], bases1[k], (i,))) for i in s]
-        localizers.append(terms)
+        localizers.append([(float(beta), localizing_grid(k))] + [(-float(row[i]), localizing_grid(k, (i,))) for i in s])
     # the cost: q Σ_a (ℓ_aᵀ m₂)², each residual written on the basis of its clique, plus r |Δu|²
     cost = np.zeros(len(index))
     for Ra, x0, target, s in zip(form.residual_maps, form.residual_offsets, form.targets, residual_supports):
