@@ -145,36 +145,16 @@ def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
     assert stationarity_residual(problem, fast.inputs) <= 1e-6
 
 
-def test_newton_hessian_matches_finite_differences():
-    from relaxmpc.solvers.scp import newton_rows
-
-    problem = random_problem("distance", 5, prediction_horizon=10)
-    z = np.random.default_rng(2).uniform(-1, 1, problem.n_vars)
-    X = problem.features(z)
-    res = problem.residuals_from_features(X)
-    A = problem.jacobian_from_features(X)
-    G3 = problem._structure_data.jacobian_dense_map
-    G2 = G3.reshape(-1, G3.shape[2])
-    exact = 2 * problem.q * (A.T @ A - 2 * problem.sample_time**2 * (G2 * np.repeat(res, 2)[:, None]).T @ G2)
-    exact += 2 * problem.r * problem.increment_matrix.toarray().T @ problem.increment_matrix.toarray()
-    h = 1e-5
-    fd = np.column_stack([(problem.gradient(z + h * e) - problem.gradient(z - h * e)) / (2 * h)
-                          for e in np.eye(problem.n_vars)])
-    np.testing.assert_allclose(exact, fd, rtol=1e-5, atol=1e-4)
-    B, shifted = newton_rows(problem, X, res, A)
-    # the model's gradient is exact: 2q B^T (c_B + B z) = 2q A^T r
-    np.testing.assert_allclose(B.T @ shifted, A.T @ res, rtol=1e-8, atol=1e-8)
-
-
-def test_sparse_condensed_piqp_route_matches_dense_routes():
-    from relaxmpc.backends.native import PiqpResidualQP
-    from relaxmpc.solvers.qp import residual_qp_shape
+@pytest.mark.parametrize("model", ["gauss-newton", "newton"])
+def test_sparse_piqp_step_route_matches_dense_daqp_route(model):
+    from relaxmpc.solvers import scp_native
 
     problem = random_problem("distance", 77, n_robots=6, prediction_horizon=20, control_horizon=4)
-    shape = residual_qp_shape(problem, trust_region=True)
-    sparse = {(shape, "native-piqp"): PiqpResidualQP(shape, dense=False)}
-    a = rm.solve(problem, backend="native-piqp", workspace=sparse)
-    b = rm.solve(problem, backend="native-daqp")
+    key = scp_native.workspace_key(problem, "native-piqp")
+    sparse = {key: scp_native._Workspace(problem, "native-piqp", dense=False)}
+    assert not sparse[key].layout.dense
+    a = rm.solve(problem, backend="native-piqp", workspace=sparse, model=model, starts=1)
+    b = rm.solve(problem, backend="native-daqp", model=model, starts=1)
     assert a.status == b.status == "optimal"
     assert a.objective == pytest.approx(b.objective, rel=1e-8)
     k = min(5, len(a.history), len(b.history))

@@ -130,6 +130,14 @@ _PIQP_STATUS = {"PIQP_SOLVED": "optimal", "PIQP_MAX_ITER_REACHED": "max_iteratio
                 "PIQP_PRIMAL_INFEASIBLE": "infeasible", "PIQP_DUAL_INFEASIBLE": "infeasible"}
 
 
+def _piqp_settings(solver) -> None:
+    s = solver.settings
+    s.eps_abs, s.eps_rel = 1e-10, 1e-11
+    s.eps_duality_gap_abs, s.eps_duality_gap_rel = 1e-10, 1e-11
+    s.max_iter = 500
+    s.verbose = False
+
+
 class PiqpResidualQP:
     """PIQP through its own API on the condensed QP: dense for small problems, sparse otherwise."""
 
@@ -146,12 +154,6 @@ class PiqpResidualQP:
         self._upper = _FixedUpper(self._DtD)
         self.solver = None
 
-    def _settings(self, solver) -> None:
-        s = solver.settings
-        s.eps_abs, s.eps_rel = 1e-10, 1e-11
-        s.eps_duality_gap_abs, s.eps_duality_gap_rel = 1e-10, 1e-11
-        s.max_iter = 500
-        s.verbose = False
 
     def solve(self, A, c, d0, q, r, v_lim, rate, center=None, radius=None) -> QPResult:
         start = time.perf_counter()
@@ -163,7 +165,7 @@ class PiqpResidualQP:
             g = 2.0 * (q * Ad.T @ c - r * self.D_dense.T @ d0)
             if self.solver is None:
                 self.solver = self.piqp.DenseSolver()
-                self._settings(self.solver)
+                _piqp_settings(self.solver)
                 self.solver.setup(P, g, None, None, np.asfortranarray(self.D_dense), h_l, h_u, lo, hi)
             else:
                 self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
@@ -175,7 +177,7 @@ class PiqpResidualQP:
             g = 2.0 * (q * (A.T @ c) - r * (self.D.T @ d0))
             if self.solver is None:
                 self.solver = self.piqp.SparseSolver()
-                self._settings(self.solver)
+                _piqp_settings(self.solver)
                 self.solver.setup(P, g, None, None, self.D, h_l, h_u, lo, hi)
             else:
                 self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
@@ -350,3 +352,72 @@ class DaqpResidualQP:
         z = np.array(x) if status in ("optimal", "max_iterations") else None
         return QPResult(z, status, int(info["iterations"]), float(info["solve_time"]) + float(info["setup_time"]),
                         "" if status == "optimal" else f"exitflag {flag}", wall_time=wall)
+
+
+# ---------------------------------------------------------------------------- step QPs (P-form)
+class PiqpStepQP:
+    """The SCP step QP in P-form on PIQP (dense, or sparse with H's fixed upper-triangular pattern
+    given by ``pattern = (indices, indptr)``); set up once, updated in place."""
+
+    def __init__(self, shape, pattern=None):
+        import piqp
+
+        self.piqp, self.shape, self.pattern = piqp, shape, pattern
+        D = _increment_matrix(shape.n_followers, shape.control_horizon)
+        self.D = D if pattern is not None else D.toarray()
+        self.solver = None
+
+    def solve(self, H, g, lo, hi, dlo, dhi) -> QPResult:
+        start = time.perf_counter()
+        n = self.shape.n_vars
+        P = (sp.csc_matrix((H, *self.pattern), shape=(n, n)) if self.pattern is not None
+             else np.asfortranarray(H))
+        if self.solver is None:
+            self.solver = self.piqp.SparseSolver() if self.pattern is not None else self.piqp.DenseSolver()
+            _piqp_settings(self.solver)
+            self.solver.setup(P, g, None, None, self.D, dlo, dhi, lo, hi)
+        else:
+            self.solver.update(P=P, c=g, h_l=dlo, h_u=dhi, x_l=lo, x_u=hi)
+        status = self.solver.solve()
+        result = self.solver.result
+        wall = time.perf_counter() - start
+        mapped = _PIQP_STATUS.get(status.name, "solver_error")
+        step = np.array(result.x) if mapped in ("optimal", "max_iterations") else None
+        return QPResult(step, mapped, int(result.info.iter), float(result.info.run_time) or wall,
+                        "" if mapped == "optimal" else status.name, wall_time=wall)
+
+
+class DaqpLeastDistanceQP:
+    """The step QP as a least-distance problem, ``min ½|w|² + fᵀw`` s.t. ``lower <= A w <= upper``
+    (see :func:`relaxmpc.backends.kernels.least_distance`), on a persistent DAQP workspace.
+
+    DAQP works on this form internally; giving it the factorized problem keeps its Hessian
+    constant (I), so an update only replaces A, f and the bounds and starts from the previous
+    active set."""
+
+    def __init__(self, shape):
+        import daqp
+
+        self.daqp, self.n = daqp, shape.n_vars
+        self.model = None
+
+    def _setup(self, A, f, upper, lower):
+        self.model = self.daqp.Model()
+        self.model.setup(np.eye(self.n), f, A, upper, lower)
+        self.model.settings = {"primal_tol": 1e-12, "dual_tol": 1e-12, "iter_limit": 2000}
+
+    def solve(self, A, f, upper, lower) -> QPResult:
+        if self.model is None:
+            self._setup(A, f, upper, lower)
+        else:
+            self.model.update(A=A, f=f, bupper=upper, blower=lower)
+        w, _, flag, info = self.model.solve()
+        if flag < 0:  # a stale active set: solve cold
+            self._setup(A, f, upper, lower)
+            w, _, flag, info = self.model.solve()
+        status = _DAQP_STATUS.get(int(flag), "solver_error")
+        solve_time = info["solve_time"] + info["setup_time"]
+        if status == "optimal":
+            return QPResult(w, status, info["iterations"], solve_time, wall_time=solve_time)
+        w = w if status == "max_iterations" else None
+        return QPResult(w, status, int(info["iterations"]), solve_time, f"exitflag {flag}", wall_time=solve_time)

@@ -7,6 +7,7 @@ settings dataclass; methods whose optional packages are missing are simply not r
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -53,7 +54,7 @@ register(Method("scp-local", solve_scp_local, LocalSCPSettings, ("distance", "ce
 register(Method("scp-convex", solve_scp_convexified, ConvexifiedSCPSettings, ("distance",),
                 "SCP with Gauss-Newton plus the PSD part of the exact Hessian (convexified SQP)"))
 register(Method("scp-newton", solve_scp_newton, NewtonSCPSettings, ("distance",),
-                "SCP with the eigenvalue-clipped exact Hessian (an SQP step); dense, small problems"))
+                "SCP with the exact Hessian (an SQP step; convexified where indefinite)"))
 register(Method("scp-multistart", solve_scp_multistart, MultiStartSCPSettings, ("distance",),
                 "SCP from the given start, zero, the held inputs and seeded random starts; the best"))
 register(Method("qp", solve_qp, QPSettings, ("centroid",), "the centroid MPC as one exact QP"))
@@ -78,6 +79,11 @@ from ..relaxations import RelaxedSCPSettings, solve_scp_relaxed  # noqa: E402 (n
 
 register(Method("scp-relaxed", solve_scp_relaxed, RelaxedSCPSettings, ("distance",),
                 "SCP started from the candidate of a convex relaxation (shor-rlt by default)"))
+
+
+@functools.cache
+def _field_names(settings_class: type) -> frozenset:
+    return frozenset(f.name for f in dataclasses.fields(settings_class))
 
 
 def default_method(problem: MPCProblem) -> str:
@@ -109,7 +115,7 @@ def solve(problem: MPCProblem, method: str | None = None, backend: str | None = 
     extra = {}
     if "initial_guess" in options:
         extra["initial_guess"] = options.pop("initial_guess")
-    fields = {f.name for f in dataclasses.fields(entry.settings)}
+    fields = _field_names(entry.settings)
     unknown = set(options) - fields
     if unknown:
         raise InvalidInputError(

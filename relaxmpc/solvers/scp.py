@@ -18,34 +18,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import solve_triangular
 
 from ..backends import default_backend, get_qp
 from ..errors import InvalidInputError
 from ..problems import DistanceMPC, MPCProblem
+from . import scp_native
 from .qp import residual_qp_shape
 from .result import SolveResult
 
 MODELS = ("gauss-newton", "convexified", "newton")
-
-
-def newton_rows(problem: DistanceMPC, X: np.ndarray, res: np.ndarray, A: np.ndarray, floor: float = 1e-9):
-    """Residual form ``(B, c_B)`` of the eigenvalue-clipped exact Hessian of the tracking term.
-
-    The tracking term's Hessian is ``2q (AᵀA - 2 Te² Σ_a r_a G_aᵀ G_a)`` (G_a the rows of the unit
-    prediction map for residual a). Clipping its eigenvalues to ``floor * max`` gives
-    ``BᵀB``; with ``c_B = B⁻ᵀ Aᵀ r - B z`` the model ``q ||c_B + B z'||²`` has the exact gradient
-    and the clipped Hessian at z (so it is exact Newton near a strict local minimum).
-    """
-    G3 = problem._structure_data.jacobian_dense_map
-    Te = problem.sample_time
-    G2 = G3.reshape(-1, G3.shape[2])
-    curvature = (G2 * np.repeat(res, 2)[:, None]).T @ G2
-    H = A.T @ A - 2.0 * Te**2 * curvature
-    w, V = np.linalg.eigh(0.5 * (H + H.T))
-    w = np.maximum(w, floor * max(float(w[-1]), 1e-12))
-    sqrt_w = np.sqrt(w)
-    B = sqrt_w[:, None] * V.T
-    return B, (V.T @ (A.T @ res)) / sqrt_w
 
 
 def curvature_rows(problem: DistanceMPC, residuals: np.ndarray) -> sp.csr_matrix:
@@ -79,8 +61,13 @@ class SCPSettings:
     ``model`` is "gauss-newton" (linearized squared distances, the default), "convexified"
     (Gauss-Newton plus the positive-semidefinite part of the residual curvature: the exact
     Hessian of the edges that are too long, which Gauss-Newton leaves out; see
-    :func:`curvature_rows`) or "newton" (the exact Hessian with its eigenvalues clipped to be
-    positive, :func:`newton_rows`; dense, so small problems only).
+    :func:`curvature_rows`) or "newton" (the exact Hessian when it is positive definite, else
+    with the constraints tight at the iterate stiffened, else the convexified model; see
+    :func:`relaxmpc.solvers.scp_native.build_model`).
+
+    Distance problems with box inputs on ``native-daqp``/``native-piqp`` (the defaults) run on
+    :mod:`relaxmpc.solvers.scp_native` (compiled model, P-form step QPs); the CVXPY routes and
+    ``native-clarabel`` run the same iteration here, on the residual form of the QP.
 
     ``starts``: SCP runs from ``starts`` distinct points of :func:`start_points` (the given start,
     zero, the previous inputs held, then seeded random points of the input box) and keeps the
@@ -126,10 +113,12 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         return _best_of_starts(problem, backend, settings, initial_guess, workspace)
     start = time.perf_counter()
     backend = backend or default_backend(problem.input_set, problem.n_vars)
+    if scp_native.supports(problem, backend):
+        return scp_native.solve_scp_native(problem, backend, settings, initial_guess, workspace)
     shape = residual_qp_shape(problem, trust_region=True)
     distance = isinstance(problem, DistanceMPC)
     convexified = settings.model == "convexified" and distance
-    newton = settings.model == "newton" and distance and problem._structure_data.jacobian_dense_map is not None
+    newton = settings.model == "newton" and distance
     if convexified:
         shape = replace(shape, n_residuals=3 * shape.n_residuals)
     elif newton:
@@ -157,14 +146,17 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
             B = curvature_rows(problem, res)
             A = _stack_rows(sp.csr_matrix(A), B)
             c = np.concatenate([c, -(B @ z)])
-        elif newton:
-            A, shifted = newton_rows(problem, X, res, A)
-            c = shifted - A @ z
+        elif newton:  # ½ δᵀHδ + gᵀδ as ½ ||Lᵀδ + L⁻¹g||² (H = LLᵀ), with r's term inside H
+            H, g = scp_native.dense_model(problem, z, scp_native.CURVATURE["newton"])
+            L = np.linalg.cholesky(H)
+            A = L.T
+            c = solve_triangular(L, g, lower=True) - A @ z
+        q_model, r_model = (0.5, 0.0) if newton else (q, r)
         lin_old = c + A @ z
-        model_old = float(q * lin_old @ lin_old + r * inc @ inc)  # = J unless the model is Newton's
+        model_old = float(q_model * lin_old @ lin_old + r_model * inc @ inc)  # = J unless Newton's
         # from an infeasible point: a radius that contains the whole feasible set (non-binding)
         used_radius = radius if feasible else problem.v_lim + float(np.max(np.abs(z))) + 1.0
-        out = qp.solve(A, c, d0, q, r, problem.v_lim, problem.rate_limit, center=z, radius=used_radius)
+        out = qp.solve(A, c, d0, q_model, r_model, problem.v_lim, problem.rate_limit, center=z, radius=used_radius)
         qp_iterations += out.iterations
         qp_time += out.solve_time
         if not out.success:
@@ -184,7 +176,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         z_new = problem.repair(out.z)  # unchanged when already feasible
         lin = c + A @ z_new
         inc_new = D @ z_new - d0
-        predicted = model_old - float(q * lin @ lin + r * inc_new @ inc_new)
+        predicted = model_old - float(q_model * lin @ lin + r_model * inc_new @ inc_new)
         step = float(np.max(np.abs(z_new - z)))
         if feasible and predicted <= settings.tol_decrease * max(1.0, J) and step <= settings.tol_step:
             status, message = "optimal", "predicted decrease and step below tolerance"
@@ -245,8 +237,8 @@ solve_scp_convexified = _model_variant("scp-convex", ConvexifiedSCPSettings)
 
 @dataclass(frozen=True)
 class NewtonSCPSettings(SCPSettings):
-    """SCP with the eigenvalue-clipped exact Hessian (``model="newton"``): an SQP step, quadratic
-    convergence near strict minima; problems too large for dense Hessians use Gauss-Newton."""
+    """SCP with the exact Hessian (``model="newton"``): an SQP step, quadratic convergence near
+    minima where the Hessian, stiffened along the tight constraints, is positive definite."""
 
     model: str = "newton"
 

@@ -1,0 +1,373 @@
+"""Compiled (Numba) evaluation of the distance MPC's objective, gradient and Hessian, edge by edge.
+
+The distance problem's structure (SPEC §3) makes every quantity a sum over (step k, edge e):
+edge e = (a, b) sees the follower inputs only through ``v_e(j) = u_b(j) - u_a(j)`` (a leader
+endpoint contributes nothing), and its relative position after k steps is
+
+    x_e(k) = x0_e(k) + Te Σ_j M[k, j] v_e(j),          M the (Np x Nc) input-hold matrix,
+
+so the residual ``r_ke = yd_e - ||x_e(k)||²`` and its derivatives cost O(Np Nc² m) per
+evaluation: linear in the number of edges, with no Jacobian formed. With
+``G_ke = Te (M_k ⊗ s_e ⊗ I2)`` (s_e the edge's row of the incidence matrix, followers only):
+
+    ∇J   = -4 q Σ r_ke G_keᵀ x_e(k) + 2 r Dᵀ(D z - d0)
+    ∇²J  =  q Σ (8 G_keᵀ x xᵀ G_ke - 4 c_ke G_keᵀ G_ke) + 2 r DᵀD
+
+where ``c_ke = 0`` is the Gauss-Newton model (linearized squared distances), ``c_ke = min(r_ke, 0)``
+keeps the positive semidefinite curvature of the edges that are too long (convexified), and
+``c_ke = r_ke`` is the exact Hessian (Newton).
+
+Hessian entries go through ``lookup[row, col]``, the slot of the entry in the output array (-1:
+not stored), so one kernel fills a dense matrix (slots = row-major positions) or the data array of a
+fixed sparse pattern (e.g. the upper triangle in CSC order).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency; plain Python is correct, only slow
+    def njit(*args, **kwargs):
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+GAUSS_NEWTON, CONVEXIFIED, NEWTON = 0, 1, 2
+
+
+@njit(cache=True)
+def objective(z, free, hold, tail, head, targets, previous, q, r, Te, X, res, inc):
+    """J(z) of SPEC §3; fills the features X (Np, m, 2), residuals res (Np, m) and increments inc (n)."""
+    Np, m = free.shape[0], free.shape[1]
+    Nc = hold.shape[1]
+    width = z.size // Nc
+    V = np.zeros((Nc, m, 2))
+    for j in range(Nc):
+        base = j * width
+        for e in range(m):
+            for d in range(2):
+                v = 0.0
+                if head[e] >= 0:
+                    v += z[base + 2 * head[e] + d]
+                if tail[e] >= 0:
+                    v -= z[base + 2 * tail[e] + d]
+                V[j, e, d] = Te * v
+    track = 0.0
+    for k in range(Np):
+        for e in range(m):
+            x0 = free[k, e, 0]
+            x1 = free[k, e, 1]
+            for j in range(Nc):
+                h = hold[k, j]
+                if h != 0.0:
+                    x0 += h * V[j, e, 0]
+                    x1 += h * V[j, e, 1]
+            X[k, e, 0] = x0
+            X[k, e, 1] = x1
+            rr = targets[e] - x0 * x0 - x1 * x1
+            res[k, e] = rr
+            track += rr * rr
+    rate = 0.0
+    for i in range(z.size):
+        before = previous[i] if i < width else z[i - width]
+        inc[i] = z[i] - before
+        rate += inc[i] * inc[i]
+    return q * track + r * rate
+
+
+@njit(cache=True)
+def model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g):
+    """Gradient g (n) and Hessian model (into H through ``lookup``) at the point of X, res, inc.
+
+    ``curvature``: GAUSS_NEWTON, CONVEXIFIED or NEWTON (module docstring). H is zeroed first.
+    """
+    Np, m = X.shape[0], X.shape[1]
+    Nc = hold.shape[1]
+    n = inc.size
+    width = n // Nc
+    H[:] = 0.0
+    for i in range(n):
+        has_next = i + width < n
+        g[i] = 2.0 * r * (inc[i] - (inc[i + width] if has_next else 0.0))
+        s = lookup[i, i]
+        if s >= 0:
+            H[s] += 2.0 * r * (2.0 if has_next else 1.0)
+        if has_next:
+            s = lookup[i, i + width]
+            if s >= 0:
+                H[s] -= 2.0 * r
+            s = lookup[i + width, i]
+            if s >= 0:
+                H[s] -= 2.0 * r
+    W = np.zeros((Nc, m, 2))
+    C = np.zeros((Nc, Nc, m, 3))
+    for k in range(Np):
+        for e in range(m):
+            x0 = X[k, e, 0]
+            x1 = X[k, e, 1]
+            rr = res[k, e]
+            c = 0.0
+            if curvature == 2 or (curvature == 1 and rr < 0.0):
+                c = rr
+            for j in range(Nc):
+                hj = hold[k, j]
+                if hj == 0.0:
+                    continue
+                W[j, e, 0] += hj * rr * x0
+                W[j, e, 1] += hj * rr * x1
+                for l in range(Nc):
+                    w = hj * hold[k, l]
+                    if w == 0.0:
+                        continue
+                    C[j, l, e, 0] += w * (8.0 * x0 * x0 - 4.0 * c)
+                    C[j, l, e, 1] += w * (8.0 * x0 * x1)
+                    C[j, l, e, 2] += w * (8.0 * x1 * x1 - 4.0 * c)
+    scale_g = -4.0 * q * Te
+    scale_h = q * Te * Te
+    ends = np.empty(2, np.int64)
+    signs = np.array([1.0, -1.0])
+    for e in range(m):
+        ends[0] = head[e]
+        ends[1] = tail[e]
+        for a in range(2):
+            fa = ends[a]
+            if fa < 0:
+                continue
+            for j in range(Nc):
+                row = j * width + 2 * fa
+                g[row] += scale_g * signs[a] * W[j, e, 0]
+                g[row + 1] += scale_g * signs[a] * W[j, e, 1]
+            for b in range(2):
+                fb = ends[b]
+                if fb < 0:
+                    continue
+                sign = scale_h * signs[a] * signs[b]
+                for j in range(Nc):
+                    row = j * width + 2 * fa
+                    for l in range(Nc):
+                        col = l * width + 2 * fb
+                        cxx, cxy, cyy = C[j, l, e, 0], C[j, l, e, 1], C[j, l, e, 2]
+                        s = lookup[row, col]
+                        if s >= 0:
+                            H[s] += sign * cxx
+                        s = lookup[row, col + 1]
+                        if s >= 0:
+                            H[s] += sign * cxy
+                        s = lookup[row + 1, col]
+                        if s >= 0:
+                            H[s] += sign * cxy
+                        s = lookup[row + 1, col + 1]
+                        if s >= 0:
+                            H[s] += sign * cyy
+
+
+@njit(cache=True)
+def rate_feasible(step, inc, rate, width, tol):
+    """Whether ``|inc + D step| <= rate`` (D the increment operator, ``width`` = 2 (N-1))."""
+    for i in range(step.size):
+        d = step[i] - (step[i - width] if i >= width else 0.0)
+        value = inc[i] + d
+        if value > rate + tol or value < -rate - tol:
+            return False
+    return True
+
+
+@njit(cache=True)
+def free_step(H, g, lo, hi, inc, rate, width, tol):
+    """The unconstrained minimizer of ``gᵀδ + δᵀHδ/2`` and whether it satisfies the QP's bounds.
+
+    Returns ``(positive_definite, feasible, step, L)`` (L the Cholesky factor of H). When H is
+    positive definite and the step lies in
+    ``lo <= δ <= hi`` and ``|inc + Dδ| <= rate`` (to ``tol``; ``width`` = 2 (N-1)), it is the QP's
+    exact solution.
+    """
+    n = g.size
+    step = np.zeros(n)
+    try:
+        L = np.linalg.cholesky(H)
+    except Exception:  # noqa: BLE001 - numba raises a generic error for an indefinite matrix
+        return False, False, step, np.zeros((n, n))
+    y = np.empty(n)
+    for i in range(n):  # L y = -g
+        s = -g[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):  # Lᵀ δ = y
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * step[k]
+        step[i] = s / L[i, i]
+    for i in range(n):
+        if step[i] < lo[i] - tol or step[i] > hi[i] + tol:
+            return True, False, step, L
+    return True, rate_feasible(step, inc, rate, width, tol), step, L
+
+
+@njit(cache=True)
+def stiffen_active(z, inc, v_lim, rate, width, tol, weight, lookup, H):
+    """Add ``weight * a aᵀ`` to H for every constraint tight at z (normal a: a unit vector for
+    ``|z_i| <= v_lim``, a row of D for ``|inc_i| <= rate``); returns how many.
+
+    While those constraints stay active the step has ``aᵀδ = 0``, so the QP's solution is
+    unchanged; the added curvature only makes the model convex in directions that the
+    constraints block (an exact Hessian is often indefinite at a constrained optimum but
+    positive definite on the free subspace).
+    """
+    count = 0
+    for i in range(z.size):
+        if abs(z[i]) >= v_lim - tol:
+            s = lookup[i, i]
+            if s >= 0:
+                H[s] += weight
+            count += 1
+        if abs(inc[i]) >= rate - tol:
+            s = lookup[i, i]
+            if s >= 0:
+                H[s] += weight
+            if i >= width:
+                j = i - width
+                s = lookup[j, j]
+                if s >= 0:
+                    H[s] += weight
+                s = lookup[i, j]
+                if s >= 0:
+                    H[s] -= weight
+                s = lookup[j, i]
+                if s >= 0:
+                    H[s] -= weight
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def least_distance(L, g, width, A, f):
+    """The step QP as a least-distance problem in ``w = Lᵀδ`` (H = LLᵀ):
+
+        min ½|w|² + fᵀw,   f = L⁻¹g,   subject to the rows of A = [L⁻ᵀ; D L⁻ᵀ] (2n x n),
+
+    which is what a dual active-set solver works on; A and f are written in place.
+    """
+    n = g.size
+    for i in range(n):  # f = L⁻¹ g
+        s = g[i]
+        for k in range(i):
+            s -= L[i, k] * f[k]
+        f[i] = s / L[i, i]
+    # rows of L⁻ᵀ: solve Lᵀ X = I column by column; X = L⁻ᵀ is upper triangular
+    for c in range(n):
+        for i in range(n - 1, -1, -1):
+            s = 1.0 if i == c else 0.0
+            for k in range(i + 1, n):
+                s -= L[k, i] * A[k, c]
+            A[i, c] = s / L[i, i]
+    for i in range(n):
+        for c in range(n):
+            A[n + i, c] = A[i, c] - (A[i - width, c] if i >= width else 0.0)
+
+
+@njit(cache=True)
+def trial_point(z, step, H, g, v_lim, rate, previous, width):
+    """``z + step`` clipped to ``|z| <= v_lim`` (removes rounding outside active bounds); returns
+    ``(z_new, step, predicted decrease -(gᵀδ + ½δᵀHδ), max |δ|, rate violation)``."""
+    n = z.size
+    z_new = np.empty(n)
+    delta = np.empty(n)
+    for i in range(n):
+        value = z[i] + step[i]
+        if value > v_lim:
+            value = v_lim
+        elif value < -v_lim:
+            value = -v_lim
+        z_new[i] = value
+        delta[i] = value - z[i]
+    model = 0.0
+    size = 0.0
+    for i in range(n):
+        hd = 0.0
+        for k in range(n):
+            hd += H[i, k] * delta[k]
+        model += delta[i] * (g[i] + 0.5 * hd)
+        if abs(delta[i]) > size:
+            size = abs(delta[i])
+    violation = 0.0
+    for i in range(n):
+        before = previous[i] if i < width else z_new[i - width]
+        excess = abs(z_new[i] - before) - rate
+        if excess > violation:
+            violation = excess
+    return z_new, delta, -model, size, violation
+
+
+@njit(cache=True)
+def step_bounds(z, inc, v_lim, rate, radius, upper, lower):
+    """Bounds of the step QP: ``upper[:n], lower[:n]`` for δ (input box ∩ trust region),
+    ``upper[n:], lower[n:]`` for Dδ (rate limits about the current increments)."""
+    n = z.size
+    for i in range(n):
+        upper[i] = min(v_lim - z[i], radius)
+        lower[i] = max(-v_lim - z[i], -radius)
+        upper[n + i] = rate - inc[i]
+        lower[n + i] = -rate - inc[i]
+
+
+@njit(cache=True)
+def prepare_dense_step(z, X, res, inc, hold, tail, head, q, r, Te, v_lim, rate, radius, curvature,
+                       lookup, H, g, upper, lower, A, f, tol, active_tol, least_distance_form):
+    """One dense SCP iteration up to the QP: bounds, model, and either the closed-form step or the
+    least-distance data for DAQP.
+
+    The Newton model is used when its Hessian is positive definite, else with the constraints tight
+    at z stiffened (:func:`stiffen_active`), else the convexified model replaces it. Returns
+    ``(curvature used, inside, step)``: with ``inside`` the unconstrained minimizer is feasible and
+    ``step`` is the QP's solution; otherwise, if ``least_distance_form``, ``A``, ``f`` hold the
+    least-distance problem.
+    """
+    n = z.size
+    width = n // hold.shape[1]
+    step_bounds(z, inc, v_lim, rate, radius, upper, lower)
+    lo = lower[:n]
+    hi = upper[:n]
+    Hm = H.reshape((n, n))
+    model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g)
+    used = curvature
+    definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
+    if not definite and curvature == NEWTON:
+        weight = 1.0
+        for i in range(n):
+            weight = max(weight, abs(Hm[i, i]))
+        if stiffen_active(z, inc, v_lim, rate, width, active_tol, weight, lookup, H) > 0:
+            definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
+        if not definite:
+            used = CONVEXIFIED
+            model(X, res, inc, hold, tail, head, q, r, Te, CONVEXIFIED, lookup, H, g)
+            definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
+    if definite and not inside and least_distance_form:
+        least_distance(L, g, width, A, f)
+    return used, definite, inside, step
+
+
+@njit(cache=True)
+def advance(z, step, H, g, v_lim, rate, free, hold, tail, head, targets, previous, q, r, Te,
+            X, res, inc):
+    """The trial point of a step: :func:`trial_point`, then its objective (into X, res, inc).
+    Returns ``(z_new, step, predicted, max |step|, rate violation, J_new)``."""
+    n = z.size
+    width = n // hold.shape[1]
+    z_new, delta, predicted, size, violation = trial_point(z, step, H.reshape((n, n)), g, v_lim, rate,
+                                                           previous, width)
+    J_new = objective(z_new, free, hold, tail, head, targets, previous, q, r, Te, X, res, inc)
+    return z_new, delta, predicted, size, violation, J_new
+
+
+@njit(cache=True)
+def box_violation(z, previous, v_lim, rate, width):
+    """Largest violation of ``|z| <= v_lim`` and ``|Δu| <= rate`` (box input set; 0 when feasible)."""
+    worst = 0.0
+    for i in range(z.size):
+        worst = max(worst, abs(z[i]) - v_lim)
+        before = previous[i] if i < width else z[i - width]
+        worst = max(worst, abs(z[i] - before) - rate)
+    return worst

@@ -1,0 +1,322 @@
+"""The trust-region SCP of :mod:`relaxmpc.solvers.scp` on compiled model evaluations and step QPs
+in P-form (the fast path for distance problems with box inputs).
+
+The iteration is the same as :func:`~relaxmpc.solvers.scp.solve_scp`'s (same model, ratio test,
+radius updates, stopping rule and history), but the model of J at z,
+
+    m(z + δ) = J(z) + gᵀδ + ½ δᵀHδ,
+
+comes from :mod:`relaxmpc.backends.kernels` (edge by edge, no Jacobian formed), and the QP is
+solved in the step δ: first in closed form when H is positive definite and its unconstrained
+minimizer is feasible (then it is the QP's solution), else by DAQP (dense, small problems) or
+PIQP (dense, or sparse with H's fixed pattern) set up once per shape and updated in place.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..backends import kernels
+from ..backends.native import DaqpLeastDistanceQP, PiqpStepQP
+from ..problems import DistanceMPC
+from .result import SolveResult
+
+CURVATURE = {"gauss-newton": kernels.GAUSS_NEWTON, "convexified": kernels.CONVEXIFIED, "newton": kernels.NEWTON}
+NATIVE_STEP_BACKENDS = ("native-daqp", "native-piqp")
+DAQP_MAX_VARS = 64
+DENSE_MAX_VARS = 120
+FEASIBILITY_TOL = 1e-12
+ROUNDING_TOL = 1e-12  # rate-limit excess accepted as rounding (magnitudes are clipped exactly)
+ACTIVE_TOL = 1e-9  # a constraint this close to its bound counts as tight
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Shape-only data of the compiled model: edge endpoints, hold matrix, Hessian slots."""
+
+    tail: np.ndarray  # follower index of each edge's first robot (-1: the leader)
+    head: np.ndarray
+    hold: np.ndarray
+    lookup: np.ndarray  # (n, n) slot of each Hessian entry in the output array, -1: not stored
+    dense: bool
+    pattern: tuple | None  # (indices, indptr) of the stored upper triangle (sparse layouts)
+
+    @property
+    def diagonal(self) -> np.ndarray:
+        """Slots of the diagonal entries."""
+        return np.diagonal(self.lookup)
+
+
+@lru_cache(maxsize=64)
+def layout(structure_key: tuple, dense: bool) -> _Layout:
+    """The compiled model's layout for one problem shape (dense: row-major n x n; sparse: the upper
+    triangle of H's structural pattern in CSC order, followers coupled by an edge or equal)."""
+    from ..problems import _structure
+
+    _, N, edges, Np, Nc = structure_key
+    st = _structure(structure_key)
+    tail = np.array([a - 1 for a, _ in edges], dtype=np.int64)
+    head = np.array([b - 1 for _, b in edges], dtype=np.int64)
+    F = N - 1
+    n = 2 * F * Nc
+    if dense:
+        return _Layout(tail, head, np.ascontiguousarray(st.hold, float), np.arange(n * n).reshape(n, n), True, None)
+    coupled = np.eye(F, dtype=bool)
+    for a, b in edges:
+        if a > 0:
+            coupled[a - 1, b - 1] = coupled[b - 1, a - 1] = True
+    structure = sp.csc_matrix(sp.kron(np.ones((Nc, Nc)), sp.kron(coupled.astype(float), np.ones((2, 2)))))
+    upper = sp.triu(structure, format="csc")
+    upper.sort_indices()
+    rows = upper.indices
+    cols = np.repeat(np.arange(n), np.diff(upper.indptr))
+    lookup = np.full((n, n), -1, dtype=np.int64)
+    lookup[rows, cols] = np.arange(upper.nnz)
+    return _Layout(tail, head, np.ascontiguousarray(st.hold, float), lookup, False,
+                   (upper.indices.astype(np.int64), upper.indptr.astype(np.int64)))
+
+
+def supports(problem, backend: str) -> bool:
+    """Whether the fast path solves this problem on this backend."""
+    return isinstance(problem, DistanceMPC) and problem.input_set == "box" and backend in NATIVE_STEP_BACKENDS
+
+
+class _Workspace:
+    """One shape's layout, buffers and step QP."""
+
+    def __init__(self, problem: DistanceMPC, backend: str, dense: bool | None = None):
+        from .qp import residual_qp_shape
+
+        n = problem.n_vars
+        dense_qp = (backend != "native-piqp" or n <= DENSE_MAX_VARS) if dense is None else dense
+        self.layout = layout(problem._structure_key(), dense_qp)
+        self.H = np.zeros(n * n if self.layout.dense else len(self.layout.pattern[0]))
+        self.g = np.zeros(n)
+        self.n, self.width = n, 2 * problem.n_followers
+        shape = residual_qp_shape(problem, trust_region=True)
+        self.least_distance = backend == "native-daqp"
+        # least-distance data (DAQP only; empty otherwise)
+        self.A = np.zeros((2 * n, n) if self.least_distance else (0, n))
+        self.f = np.zeros(n)
+        if self.least_distance:
+            self.qp = DaqpLeastDistanceQP(shape)
+        elif backend == "native-piqp":
+            self.qp = PiqpStepQP(shape, None if self.layout.dense else self.layout.pattern)
+        else:  # the model alone (dense), for the residual-form QP routes
+            self.qp = None
+
+    def matrix(self) -> np.ndarray:
+        """H as a dense array (view for dense layouts)."""
+        if self.layout.dense:
+            return self.H.reshape(self.n, self.n)
+        indices, indptr = self.layout.pattern
+        upper = sp.csc_matrix((self.H, indices, indptr), shape=(self.n, self.n))
+        return (upper + sp.triu(upper, 1).T).toarray()
+
+    def sparse_full(self) -> sp.csc_matrix:
+        indices, indptr = self.layout.pattern
+        upper = sp.csc_matrix((self.H, indices, indptr), shape=(self.n, self.n))
+        return sp.csc_matrix(upper + sp.triu(upper, 1).T)
+
+    def positive_definite(self) -> bool:
+        """Whether the sparse H is positive definite: an LDLᵀ-like factorization without
+        off-diagonal pivoting (SuperLU in symmetric mode) has a positive diagonal."""
+        try:
+            lu = spla.splu(self.sparse_full(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+        except RuntimeError:  # exactly singular
+            return False
+        return bool(np.array_equal(lu.perm_r, lu.perm_c) and np.all(lu.U.diagonal() > 0))
+
+    def solve_step(self, upper, lower):
+        """The step QP's solution (None on failure) and the QP result; ``upper``, ``lower`` from
+        :func:`~relaxmpc.backends.kernels.step_bounds` (least-distance data already in A, f)."""
+        n = self.n
+        if self.least_distance:
+            out = self.qp.solve(self.A, self.f, upper, lower)
+            return (None if out.z is None else self.A[:n] @ out.z), out
+        H = self.H.reshape(n, n) if self.layout.dense else self.H
+        out = self.qp.solve(H, self.g, lower[:n], upper[:n], lower[n:], upper[n:])
+        return out.z, out
+
+
+def workspace_key(problem: DistanceMPC, backend: str) -> tuple:
+    return ("scp-native", problem.shape_key(), backend)
+
+
+def _workspace(problem: DistanceMPC, backend: str, workspace: dict | None) -> _Workspace:
+    key = workspace_key(problem, backend)
+    store = workspace if workspace is not None else _SHARED
+    if key not in store:
+        if workspace is None and len(_SHARED) >= 64:
+            _SHARED.clear()
+        store[key] = _Workspace(problem, backend)
+    return store[key]
+
+
+_SHARED: dict = {}
+
+
+def build_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int, lo, hi):
+    """Fill ``ws.H``, ``ws.g`` with the model at z; returns ``(definite, inside, free_step, L)``.
+
+    The Newton model is used as is when its Hessian is positive definite; else with the
+    constraints tight at z stiffened (:func:`~relaxmpc.backends.kernels.stiffen_active`), and
+    when that is still indefinite, the convexified model replaces it. ``inside``: the
+    unconstrained minimizer (dense layouts only) is feasible, hence the QP's solution.
+    """
+    lay, H, g, n = ws.layout, ws.H, ws.g, ws.n
+    rate = problem.rate_limit
+    args = (X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time)
+    kernels.model(*args, curvature, lay.lookup, H, g)
+
+    def check():
+        if lay.dense:
+            return kernels.free_step(H.reshape(n, n), g, lo, hi, inc, rate, ws.width, FEASIBILITY_TOL)
+        return ws.positive_definite() if curvature == kernels.NEWTON else True, False, None, None
+
+    result = check()
+    if result[0] or curvature != kernels.NEWTON:
+        return result
+    weight = max(1.0, float(np.max(np.abs(H[lay.diagonal]))))
+    if kernels.stiffen_active(z, inc, problem.v_lim, rate, ws.width, ACTIVE_TOL, weight, lay.lookup, H):
+        result = check()
+        if result[0]:
+            return result
+    kernels.model(*args, kernels.CONVEXIFIED, lay.lookup, H, g)
+    return check()
+
+
+def dense_model(problem: DistanceMPC, z: np.ndarray, curvature: int) -> tuple[np.ndarray, np.ndarray]:
+    """The model's dense Hessian and gradient at z, chosen as in :func:`build_model` (for the QP
+    routes that take the residual form; see :func:`~relaxmpc.solvers.scp.solve_scp`)."""
+    ws = _workspace(problem, "model-only", None)
+    free = np.ascontiguousarray(problem.free_features)
+    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
+    kernels.objective(z, free, ws.layout.hold, ws.layout.tail, ws.layout.head,
+                      np.ascontiguousarray(problem._squared_targets),
+                      np.ascontiguousarray(problem.previous_inputs[1:].reshape(-1)), problem.q, problem.r,
+                      problem.sample_time, X, res, inc)
+    unbounded = np.full(problem.n_vars, np.inf)
+    build_model(ws, problem, z, X, res, inc, curvature, -unbounded, unbounded)
+    return ws.matrix().copy(), ws.g.copy()
+
+
+def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess=None,
+                     workspace: dict | None = None) -> SolveResult:
+    """One SCP run from one start (``settings.starts`` is handled by the caller)."""
+    start = time.perf_counter()
+    ws = _workspace(problem, backend, workspace)
+    lay = ws.layout
+    curvature = CURVATURE[settings.model]
+    n, width = ws.n, ws.width
+    q, r, Te, v, rate = problem.q, problem.r, problem.sample_time, problem.v_lim, problem.rate_limit
+    free = problem.free_features
+    targets = problem._squared_targets
+    previous = problem.previous_inputs[1:].reshape(-1)
+    hold, tail, head = lay.hold, lay.tail, lay.head
+
+    def evaluate(z, X, res, inc):
+        return kernels.objective(z, free, hold, tail, head, targets, previous, q, r, Te, X, res, inc)
+
+    z = (problem.default_guess() if initial_guess is None else np.asarray(initial_guess, float)).reshape(-1).copy()
+    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(n)
+    X_new, res_new, inc_new = np.empty_like(X), np.empty_like(res), np.empty_like(inc)
+    radius = settings.initial_radius or v
+    max_radius = settings.max_radius or 2.0 * v
+    feasible = kernels.box_violation(z, previous, v, rate, width) <= 1e-9
+    J = evaluate(z, X, res, inc)
+    history: list[dict] = [dict(iteration=0, objective=J, predicted=np.nan, actual=np.nan,
+                                radius=radius, step=0.0, accepted=True)]
+    qp_iterations, qp_time, closed_form = 0, 0.0, 0
+    status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
+    H, g = ws.H, ws.g
+    upper, lower = np.empty(2 * n), np.empty(2 * n)
+    lo, hi = lower[:n], upper[:n]
+    for iteration in range(1, settings.max_iterations + 1):
+        used_radius = radius if feasible else v + float(np.max(np.abs(z))) + 1.0
+        if lay.dense:
+            _, definite, inside, step = kernels.prepare_dense_step(
+                z, X, res, inc, hold, tail, head, q, r, Te, v, rate, used_radius, curvature,
+                lay.lookup, H, g, upper, lower, ws.A, ws.f, FEASIBILITY_TOL, ACTIVE_TOL, ws.least_distance)
+        else:
+            kernels.step_bounds(z, inc, v, rate, used_radius, upper, lower)
+            definite, inside, step, _ = build_model(ws, problem, z, X, res, inc, curvature, lo, hi)
+        if inside:
+            closed_form += 1
+        else:
+            step, out = ws.solve_step(upper, lower)
+            qp_iterations += out.iterations
+            qp_time += out.solve_time
+            if step is None:
+                if not feasible:  # restart once from a strictly feasible point
+                    z = problem.interior_point()
+                    J = evaluate(z, X, res, inc)
+                    feasible = True
+                    history.append(dict(iteration=iteration, objective=J, predicted=np.nan, actual=np.nan,
+                                        radius=used_radius, step=np.nan, accepted=True))
+                    continue
+                status = "infeasible" if out.status == "infeasible" else "solver_error"
+                message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
+                break
+        if lay.dense:
+            z_new, step, predicted, step_size, violation, J_new = kernels.advance(
+                z, step, H, g, v, rate, free, hold, tail, head, targets, previous, q, r, Te,
+                X_new, res_new, inc_new)
+        else:
+            z_new = np.clip(z + step, -v, v)
+            step = z_new - z
+            predicted = -float(g @ step + 0.5 * step @ _sparse_product(ws, step))
+            step_size = float(np.max(np.abs(step)))
+            violation = kernels.box_violation(z_new, previous, v, rate, width)
+            J_new = None
+        if violation > ROUNDING_TOL:  # the QP solution left the feasible set by more than rounding
+            z_new = problem.repair(z_new)
+            step = z_new - z
+            Hs = ws.matrix() @ step if lay.dense else _sparse_product(ws, step)
+            predicted = -float(g @ step + 0.5 * step @ Hs)
+            step_size = float(np.max(np.abs(step)))
+            J_new = None
+        if feasible and predicted <= settings.tol_decrease * max(1.0, J) and step_size <= settings.tol_step:
+            status, message = "optimal", "predicted decrease and step below tolerance"
+            history.append(dict(iteration=iteration, objective=J, predicted=predicted,
+                                actual=np.nan, radius=used_radius, step=step_size, accepted=False))
+            break
+        if J_new is None:
+            J_new = evaluate(z_new, X_new, res_new, inc_new)
+        actual = J - J_new
+        rho = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -np.inf)
+        accepted = (not feasible) or rho >= settings.rho0
+        if feasible:
+            if rho < settings.rho1:
+                radius = settings.shrink * min(radius, step_size)
+            elif rho > settings.rho2:
+                radius = min(max_radius, max(radius, settings.grow * step_size))
+        history.append(dict(iteration=iteration, objective=J_new if accepted else J,
+                            predicted=predicted, actual=actual, radius=used_radius, step=step_size,
+                            accepted=accepted))
+        if accepted:
+            z, J = z_new, J_new
+            X, X_new, res, res_new, inc, inc_new = X_new, X, res_new, res, inc_new, inc
+            feasible = True
+        if radius < settings.min_radius:
+            status, message = "optimal", "trust region collapsed: no further decrease possible"
+            break
+    U = z.reshape(problem.input_shape)
+    return SolveResult(status, float(J), U, len(history) - 1, qp_time, method="scp", solver=backend,
+                       qp_iterations=qp_iterations, wall_time=time.perf_counter() - start, message=message,
+                       history=history, stats={"settings": settings, "closed_form_steps": closed_form})
+
+
+def _sparse_product(ws: _Workspace, step: np.ndarray) -> np.ndarray:
+    """H @ step for a sparse layout (the stored upper triangle; the diagonal is each column's
+    last entry)."""
+    indices, indptr = ws.layout.pattern
+    upper = sp.csc_matrix((ws.H, indices, indptr), shape=(ws.n, ws.n))
+    return upper @ step + upper.T @ step - ws.H[indptr[1:] - 1] * step

@@ -1,0 +1,111 @@
+"""The compiled model evaluation against the NumPy problem code and finite differences."""
+
+import numpy as np
+import pytest
+from conftest import random_problem
+
+from relaxmpc.backends import kernels
+from relaxmpc.formation import Formation, Graph
+from relaxmpc.problems import DistanceMPC
+from relaxmpc.solvers import scp_native
+from relaxmpc.solvers.scp import curvature_rows
+
+
+def _minimally_rigid_problem(seed: int, n_robots: int = 6) -> DistanceMPC:
+    """A distance problem whose graph has edges between followers and edges to the leader."""
+    rng = np.random.default_rng(seed)
+    formation = Formation.regular_polygon(n_robots, side=1.5, edges=Graph.minimally_rigid(n_robots).edges)
+    positions = formation.positions + rng.normal(scale=0.5, size=(n_robots, 2))
+    return DistanceMPC.from_formation(formation, positions=positions,
+                                      previous_inputs=rng.uniform(-1, 1, (n_robots, 2)),
+                                      leader_inputs=np.tile([2.0, 0.3], (10, 1)), prediction_horizon=10,
+                                      control_horizon=3)
+
+
+PROBLEMS = [lambda: random_problem("distance", 3), lambda: random_problem("distance", 4, n_robots=5),
+            lambda: _minimally_rigid_problem(5)]
+
+
+def _model(problem, z, curvature, dense=True):
+    ws = scp_native._Workspace(problem, "model-only", dense=dense)
+    lay = ws.layout
+    free = problem.free_features
+    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
+    J = kernels.objective(z, free, lay.hold, lay.tail, lay.head, problem._squared_targets,
+                          problem.previous_inputs[1:].reshape(-1), problem.q, problem.r, problem.sample_time,
+                          X, res, inc)
+    kernels.model(X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time,
+                  curvature, lay.lookup, ws.H, ws.g)
+    return J, ws.g.copy(), ws.matrix().copy(), res
+
+
+@pytest.mark.parametrize("make", PROBLEMS)
+def test_kernel_objective_and_gradient_match_the_problem(make):
+    problem = make()
+    z = np.random.default_rng(0).uniform(-2, 2, problem.n_vars)
+    J, g, _, res = _model(problem, z, kernels.GAUSS_NEWTON)
+    assert J == pytest.approx(problem.objective(z), rel=1e-12)
+    np.testing.assert_allclose(res.reshape(-1), problem.residuals(z), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(g, problem.gradient(z), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("make", PROBLEMS)
+def test_kernel_hessians_match_jacobian_products_and_finite_differences(make):
+    problem = make()
+    z = np.random.default_rng(1).uniform(-2, 2, problem.n_vars)
+    q, r = problem.q, problem.r
+    A = problem.residual_jacobian(z)
+    D = problem.increment_matrix.toarray()
+    gauss_newton = 2 * q * A.T @ A + 2 * r * D.T @ D
+    _, _, H, _ = _model(problem, z, kernels.GAUSS_NEWTON)
+    np.testing.assert_allclose(H, gauss_newton, rtol=1e-10, atol=1e-10)
+    B = curvature_rows(problem, problem.residuals(z)).toarray()  # q ||B δ||²: the PSD curvature
+    _, _, H, _ = _model(problem, z, kernels.CONVEXIFIED)
+    np.testing.assert_allclose(H, gauss_newton + 2 * q * B.T @ B, rtol=1e-10, atol=1e-10)
+    h = 1e-5
+    fd = np.column_stack([(problem.gradient(z + h * e) - problem.gradient(z - h * e)) / (2 * h)
+                          for e in np.eye(problem.n_vars)])
+    _, _, H, _ = _model(problem, z, kernels.NEWTON)
+    np.testing.assert_allclose(H, fd, rtol=1e-6, atol=1e-5 * np.abs(fd).max())
+
+
+def test_sparse_layout_holds_the_dense_hessian():
+    problem = _minimally_rigid_problem(7, n_robots=8)
+    z = np.random.default_rng(2).uniform(-2, 2, problem.n_vars)
+    _, _, dense, _ = _model(problem, z, kernels.NEWTON, dense=True)
+    _, _, sparse, _ = _model(problem, z, kernels.NEWTON, dense=False)
+    np.testing.assert_allclose(sparse, dense, rtol=1e-13, atol=1e-13)
+    # the pattern is structural: followers not joined by an edge are not coupled
+    assert np.count_nonzero(dense) < dense.size
+
+
+def test_least_distance_form_is_the_same_qp():
+    problem = random_problem("distance", 9)
+    z = problem.default_guess().reshape(-1)
+    _, g, H, _ = _model(problem, z, kernels.GAUSS_NEWTON)
+    n, width = problem.n_vars, 2 * problem.n_followers
+    L = np.linalg.cholesky(H)
+    A, f = np.zeros((2 * n, n)), np.zeros(n)
+    kernels.least_distance(L, g, width, A, f)
+    w = np.random.default_rng(3).normal(size=n)
+    step = A[:n] @ w  # δ = L⁻ᵀ w
+    D = problem.increment_matrix.toarray()
+    np.testing.assert_allclose(A[n:] @ w, D @ step, atol=1e-12)
+    assert 0.5 * w @ w + f @ w == pytest.approx(0.5 * step @ H @ step + g @ step, rel=1e-10)
+
+
+def test_stiffening_adds_curvature_only_along_tight_constraints():
+    problem = random_problem("distance", 11, v_lim=2.0)
+    n, width = problem.n_vars, 2 * problem.n_followers
+    z = np.clip(np.random.default_rng(4).uniform(-3, 3, n), -2.0, 2.0)  # some inputs at the box
+    inc = problem.increment_matrix @ z - problem.increment_offset
+    lookup = np.arange(n * n).reshape(n, n)
+    H = np.zeros(n * n)
+    count = kernels.stiffen_active(z, inc, problem.v_lim, problem.rate_limit, width, 1e-9, 3.0, lookup, H)
+    H = H.reshape(n, n)
+    D = problem.increment_matrix.toarray()
+    tight_u = np.abs(z) >= problem.v_lim - 1e-9
+    tight_du = np.abs(inc) >= problem.rate_limit - 1e-9
+    expected = 3.0 * (np.diag(tight_u.astype(float)) + D[tight_du].T @ D[tight_du])
+    assert count == tight_u.sum() + tight_du.sum() > 0
+    np.testing.assert_allclose(H, expected, atol=1e-15)
