@@ -371,3 +371,25 @@ def box_violation(z, previous, v_lim, rate, width):
         before = previous[i] if i < width else z[i - width]
         worst = max(worst, abs(z[i] - before) - rate)
     return worst
+
+
+def warm_up() -> None:
+    """Compile (first run) or load (cached) every kernel on a tiny problem, so that the first
+    solve of a process is not charged for it (~0.2 s from the cache)."""
+    Np, Nc, m, n = 2, 1, 1, 2
+    z, inc, g, f = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    free, X = np.ones((Np, m, 2)), np.zeros((Np, m, 2))
+    res = np.zeros((Np, m))
+    hold = np.ones((Np, Nc))
+    tail, head = np.array([-1], dtype=np.int64), np.array([0], dtype=np.int64)
+    lookup = np.arange(n * n, dtype=np.int64).reshape(n, n)
+    H = np.zeros(n * n)
+    upper, lower, A = np.zeros(2 * n), np.zeros(2 * n), np.zeros((2 * n, n))
+    objective(z, free, hold, tail, head, np.ones(m), z, 1.0, 1.0, 0.1, X, res, inc)
+    model(X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, NEWTON, lookup, H, g)
+    prepare_dense_step(z, X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, 1.0, 1.0, 1.0, NEWTON, lookup, H, g,
+                       upper, lower, A, f, 1e-12, 1e-9, True)
+    advance(z, z, H, g, 1.0, 1.0, free, hold, tail, head, np.ones(m), z, 1.0, 1.0, 0.1, X, res, inc)
+    step_bounds(z, inc, 1.0, 1.0, 1.0, upper, lower)
+    stiffen_active(z, inc, 1.0, 1.0, n, 1e-9, 1.0, lookup, H)
+    box_violation(z, z, 1.0, 1.0, n)
