@@ -23,7 +23,7 @@ from scipy.linalg import solve_triangular
 from ..backends import default_backend, get_qp
 from ..errors import InvalidInputError
 from ..problems import DistanceMPC, MPCProblem
-from . import scp_native
+from . import scp_native, trust_region
 from .qp import residual_qp_shape
 from .result import SolveResult
 
@@ -178,7 +178,7 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         inc_new = D @ z_new - d0
         predicted = model_old - float(q_model * lin @ lin + r_model * inc_new @ inc_new)
         step = float(np.max(np.abs(z_new - z)))
-        if feasible and predicted <= settings.tol_decrease * max(1.0, J) and step <= settings.tol_step:
+        if trust_region.converged(settings, feasible, predicted, step, J):
             status, message = "optimal", "predicted decrease and step below tolerance"
             history.append(dict(iteration=iteration, objective=J, predicted=predicted,
                                 actual=np.nan, radius=used_radius, step=step, accepted=False))
@@ -187,13 +187,8 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         res_new = problem.residuals_from_features(X_new)
         J_new = float(q * res_new @ res_new + r * inc_new @ inc_new)
         actual = J - J_new
-        rho = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -np.inf)
-        accepted = (not feasible) or rho >= settings.rho0
-        if feasible:
-            if rho < settings.rho1:
-                radius = settings.shrink * min(radius, step)
-            elif rho > settings.rho2:
-                radius = min(max_radius, max(radius, settings.grow * step))
+        accepted, radius = trust_region.ratio_test(settings, feasible, predicted, actual, radius, step,
+                                                   max_radius)
         history.append(dict(iteration=iteration, objective=J_new if accepted else J,
                             predicted=predicted, actual=actual, radius=used_radius, step=step,
                             accepted=accepted))

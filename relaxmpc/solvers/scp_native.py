@@ -25,6 +25,7 @@ import scipy.sparse.linalg as spla
 from ..backends import kernels
 from ..backends.native import DaqpLeastDistanceQP, PiqpStepQP
 from ..problems import DistanceMPC
+from . import trust_region
 from .result import SolveResult
 
 CURVATURE = {"gauss-newton": kernels.GAUSS_NEWTON, "convexified": kernels.CONVEXIFIED, "newton": kernels.NEWTON}
@@ -284,7 +285,7 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
             predicted = -float(g @ step + 0.5 * step @ Hs)
             step_size = float(np.max(np.abs(step)))
             J_new = None
-        if feasible and predicted <= settings.tol_decrease * max(1.0, J) and step_size <= settings.tol_step:
+        if trust_region.converged(settings, feasible, predicted, step_size, J):
             status, message = "optimal", "predicted decrease and step below tolerance"
             history.append(dict(iteration=iteration, objective=J, predicted=predicted,
                                 actual=np.nan, radius=used_radius, step=step_size, accepted=False))
@@ -292,13 +293,8 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
         if J_new is None:
             J_new = evaluate(z_new, X_new, res_new, inc_new)
         actual = J - J_new
-        rho = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -np.inf)
-        accepted = (not feasible) or rho >= settings.rho0
-        if feasible:
-            if rho < settings.rho1:
-                radius = settings.shrink * min(radius, step_size)
-            elif rho > settings.rho2:
-                radius = min(max_radius, max(radius, settings.grow * step_size))
+        accepted, radius = trust_region.ratio_test(settings, feasible, predicted, actual, radius, step_size,
+                                                   max_radius)
         history.append(dict(iteration=iteration, objective=J_new if accepted else J,
                             predicted=predicted, actual=actual, radius=used_radius, step=step_size,
                             accepted=accepted))
