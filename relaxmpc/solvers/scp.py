@@ -63,7 +63,7 @@ class SCPSettings:
     Hessian of the edges that are too long, which Gauss-Newton leaves out; see
     :func:`curvature_rows`) or "newton" (the exact Hessian when it is positive definite, else
     with the constraints tight at the iterate stiffened, else the convexified model; see
-    :func:`relaxmpc.solvers.scp_native.build_model`).
+    :func:`relaxmpc.backends.kernels.prepare_dense_step`).
 
     Distance problems with box inputs on ``native-daqp``/``native-piqp`` (the defaults) run on
     :mod:`relaxmpc.solvers.scp_native` (compiled model, P-form step QPs); the CVXPY routes and

@@ -116,11 +116,10 @@ class _Workspace:
         """H as a dense array (view for dense layouts)."""
         if self.layout.dense:
             return self.H.reshape(self.n, self.n)
-        indices, indptr = self.layout.pattern
-        upper = sp.csc_matrix((self.H, indices, indptr), shape=(self.n, self.n))
-        return (upper + sp.triu(upper, 1).T).toarray()
+        return self.sparse_full().toarray()
 
     def sparse_full(self) -> sp.csc_matrix:
+        """H (sparse layout) as a full symmetric CSC matrix."""
         indices, indptr = self.layout.pattern
         upper = sp.csc_matrix((self.H, indices, indptr), shape=(self.n, self.n))
         return sp.csc_matrix(upper + sp.triu(upper, 1).T)
@@ -165,48 +164,37 @@ _SHARED: dict = {}
 kernels.warm_up()  # at import: the first timed solve should not load the compiled kernels
 
 
-def build_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int, lo, hi):
-    """Fill ``ws.H``, ``ws.g`` with the model at z; returns ``(definite, inside, free_step, L)``.
-
-    The Newton model is used as is when its Hessian is positive definite; else with the
-    constraints tight at z stiffened (:func:`~relaxmpc.backends.kernels.stiffen_active`), and
-    when that is still indefinite, the convexified model replaces it. ``inside``: the
-    unconstrained minimizer (dense layouts only) is feasible, hence the QP's solution.
-    """
-    lay, H, g, n = ws.layout, ws.H, ws.g, ws.n
-    rate = problem.rate_limit
+def sparse_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int) -> None:
+    """Fill ``ws.H``, ``ws.g`` (sparse layout) with the model at z, chosen as
+    :func:`~relaxmpc.backends.kernels.prepare_dense_step` chooses it for dense layouts: the Newton
+    model when its Hessian is positive definite, else with the constraints tight at z stiffened,
+    else the convexified model."""
+    lay, H, g = ws.layout, ws.H, ws.g
     args = (X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time)
     kernels.model(*args, curvature, lay.lookup, H, g)
-
-    def check():
-        if lay.dense:
-            return kernels.free_step(H.reshape(n, n), g, lo, hi, inc, rate, ws.width, FEASIBILITY_TOL)
-        return ws.positive_definite() if curvature == kernels.NEWTON else True, False, None, None
-
-    result = check()
-    if result[0] or curvature != kernels.NEWTON:
-        return result
+    if curvature != kernels.NEWTON or ws.positive_definite():
+        return
     weight = max(1.0, float(np.max(np.abs(H[lay.diagonal]))))
-    if kernels.stiffen_active(z, inc, problem.v_lim, rate, ws.width, ACTIVE_TOL, weight, lay.lookup, H):
-        result = check()
-        if result[0]:
-            return result
+    if kernels.stiffen_active(z, inc, problem.v_lim, problem.rate_limit, ws.width, ACTIVE_TOL, weight,
+                              lay.lookup, H) and ws.positive_definite():
+        return
     kernels.model(*args, kernels.CONVEXIFIED, lay.lookup, H, g)
-    return check()
 
 
 def dense_model(problem: DistanceMPC, z: np.ndarray, curvature: int) -> tuple[np.ndarray, np.ndarray]:
-    """The model's dense Hessian and gradient at z, chosen as in :func:`build_model` (for the QP
+    """The model's dense Hessian and gradient at z, chosen as the fast path chooses it (for the QP
     routes that take the residual form; see :func:`~relaxmpc.solvers.scp.solve_scp`)."""
     ws = _workspace(problem, "model-only", None)
-    free = np.ascontiguousarray(problem.free_features)
-    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
-    kernels.objective(z, free, ws.layout.hold, ws.layout.tail, ws.layout.head,
-                      np.ascontiguousarray(problem._squared_targets),
-                      np.ascontiguousarray(problem.previous_inputs[1:].reshape(-1)), problem.q, problem.r,
-                      problem.sample_time, X, res, inc)
-    unbounded = np.full(problem.n_vars, np.inf)
-    build_model(ws, problem, z, X, res, inc, curvature, -unbounded, unbounded)
+    lay, n = ws.layout, problem.n_vars
+    free = problem.free_features
+    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(n)
+    q, r, Te = problem.q, problem.r, problem.sample_time
+    kernels.objective(z, free, lay.hold, lay.tail, lay.head, problem._squared_targets,
+                      problem.previous_inputs[1:].reshape(-1), q, r, Te, X, res, inc)
+    upper, lower = np.empty(2 * n), np.empty(2 * n)
+    kernels.prepare_dense_step(z, X, res, inc, lay.hold, lay.tail, lay.head, q, r, Te, problem.v_lim,
+                               problem.rate_limit, np.inf, curvature, lay.lookup, ws.H, ws.g, upper, lower,
+                               ws.A, ws.f, FEASIBILITY_TOL, ACTIVE_TOL, False)
     return ws.matrix().copy(), ws.g.copy()
 
 
@@ -240,16 +228,16 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
     status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
     H, g = ws.H, ws.g
     upper, lower = np.empty(2 * n), np.empty(2 * n)
-    lo, hi = lower[:n], upper[:n]
     for iteration in range(1, settings.max_iterations + 1):
         used_radius = radius if feasible else v + float(np.max(np.abs(z))) + 1.0
         if lay.dense:
-            _, definite, inside, step = kernels.prepare_dense_step(
+            _, _, inside, step = kernels.prepare_dense_step(
                 z, X, res, inc, hold, tail, head, q, r, Te, v, rate, used_radius, curvature,
                 lay.lookup, H, g, upper, lower, ws.A, ws.f, FEASIBILITY_TOL, ACTIVE_TOL, ws.least_distance)
         else:
             kernels.step_bounds(z, inc, v, rate, used_radius, upper, lower)
-            definite, inside, step, _ = build_model(ws, problem, z, X, res, inc, curvature, lo, hi)
+            sparse_model(ws, problem, z, X, res, inc, curvature)
+            inside = False
         if inside:
             closed_form += 1
         else:
