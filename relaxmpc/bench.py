@@ -62,7 +62,7 @@ def _timed(problem, method, backend, repeats, **options):
 SLOW = {"cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp"}  # timed once per instance
 
 
-def methods_for(n_robots: int, n_vars: int) -> list[tuple[str, str | None, dict]]:
+def methods_for(n_robots: int) -> list[tuple[str, str | None, dict]]:
     """What runs at each size: everything small; the slow CVXPY routes and SLSQP where they
     finish in reasonable time (OSQP at 1e-10 needs thousands of iterations per QP)."""
     one = {"starts": 1}  # from the same start as IPOPT: the closed loop's warm-started step
@@ -96,7 +96,7 @@ def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
         problems = bench_instances(n, graph, count)
         repeats = 5 if n <= 5 else (3 if n <= 10 else 1)
         results = {}
-        for method, backend, options in methods_for(n, problems[0].n_vars):
+        for method, backend, options in methods_for(n):
             reps = 1 if backend in SLOW else repeats
             results[(method, backend)] = [_timed(p, method, backend, reps, **options) for p in problems]
         ipopt = results[("ipopt", None)]

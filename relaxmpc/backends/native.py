@@ -138,6 +138,17 @@ def _piqp_settings(solver) -> None:
     s.verbose = False
 
 
+def _piqp_solve(solver, start: float, n_vars: int) -> QPResult:
+    """Solve a set-up PIQP solver and map its result (the first ``n_vars`` entries of x)."""
+    status = solver.solve()
+    result = solver.result
+    wall = time.perf_counter() - start
+    mapped = _PIQP_STATUS.get(status.name, "solver_error")
+    z = np.array(result.x[:n_vars]) if mapped in ("optimal", "max_iterations") else None
+    return QPResult(z, mapped, int(result.info.iter), float(result.info.run_time) or wall,
+                    "" if mapped == "optimal" else status.name, wall_time=wall)
+
+
 class PiqpResidualQP:
     """PIQP through its own API on the condensed QP: dense for small problems, sparse otherwise."""
 
@@ -181,13 +192,7 @@ class PiqpResidualQP:
                 self.solver.setup(P, g, None, None, self.D, h_l, h_u, lo, hi)
             else:
                 self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
-        status = self.solver.solve()
-        result = self.solver.result
-        wall = time.perf_counter() - start
-        mapped = _PIQP_STATUS.get(status.name, "solver_error")
-        z = np.array(result.x[: self.shape.n_vars]) if mapped in ("optimal", "max_iterations") else None
-        return QPResult(z, mapped, int(result.info.iter), float(result.info.run_time) or wall,
-                        "" if mapped == "optimal" else status.name, wall_time=wall)
+        return _piqp_solve(self.solver, start, self.shape.n_vars)
 
 
 # ---------------------------------------------------------------------------- Clarabel
@@ -378,13 +383,7 @@ class PiqpStepQP:
             self.solver.setup(P, g, None, None, self.D, dlo, dhi, lo, hi)
         else:
             self.solver.update(P=P, c=g, h_l=dlo, h_u=dhi, x_l=lo, x_u=hi)
-        status = self.solver.solve()
-        result = self.solver.result
-        wall = time.perf_counter() - start
-        mapped = _PIQP_STATUS.get(status.name, "solver_error")
-        step = np.array(result.x) if mapped in ("optimal", "max_iterations") else None
-        return QPResult(step, mapped, int(result.info.iter), float(result.info.run_time) or wall,
-                        "" if mapped == "optimal" else status.name, wall_time=wall)
+        return _piqp_solve(self.solver, start, self.shape.n_vars)
 
 
 class DaqpLeastDistanceQP:
