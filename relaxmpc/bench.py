@@ -66,7 +66,7 @@ def methods_for(n_robots: int) -> list[tuple[str, str | None, dict]]:
     """What runs at each size: everything small; the slow CVXPY routes and SLSQP where they
     finish in reasonable time (OSQP at 1e-10 needs thousands of iterations per QP)."""
     one = {"starts": 1}  # from the same start as IPOPT: the closed loop's warm-started step
-    entries = [("scp", None, one), ("scp-newton", None, one)]
+    entries = [("scp", None, one), ("scp-gn", None, one)]
     if n_robots <= 10:
         entries += [("scp", "cvxpy-clarabel", one), ("scp", "cvxpy-piqp", one), ("slsqp", None, {})]
     if n_robots <= 5:

@@ -43,7 +43,7 @@ class Entry:
 DEFAULT_ENTRIES = [Entry("scp", "native-daqp"),
                    *(Entry("scp-local", b) for b in ("native-daqp", "native-piqp", "native-clarabel",
                                                      "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")),
-                   Entry("scp-convex", "native-piqp"), Entry("scp-newton", "native-daqp"),
+                   Entry("scp-convex", "native-piqp"), Entry("scp-gn", "native-daqp"),
                    Entry("scp-multistart", "native-daqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
 
 

@@ -132,9 +132,10 @@ def test_unknown_method_and_option_raise_project_errors():
 @pytest.mark.parametrize("seed", range(3))
 def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
     problem = random_problem("distance", 60 + seed, prediction_horizon=20, control_horizon=4)
-    fast = rm.solve(problem, method="scp-newton", starts=1)
+    fast = rm.solve(problem, starts=1)  # the default model
+    assert fast.stats["settings"].model == "newton"
     reference = rm.solve(problem, method="scp-newton", backend="cvxpy-clarabel", starts=1)
-    gn = rm.solve(problem)
+    gn = rm.solve(problem, method="scp-gn")
     assert fast.status == reference.status == "optimal"
     assert fast.objective == pytest.approx(reference.objective, rel=1e-8)
     k = min(4, len(fast.history), len(reference.history))

@@ -154,7 +154,7 @@ def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarr
     return CentroidMPC.from_formation(sc.formation, **data), Rot
 
 
-WARM_STARTED = ("scp", "scp-convex", "scp-newton")  # single-start in the closed loop
+WARM_STARTED = ("scp", "scp-gn", "scp-convex", "scp-newton")  # single-start in the closed loop
 
 
 def simulate(scenario: Scenario, strategy: str = "distance", method: str | None = None,

@@ -18,12 +18,14 @@ from .qp import QPSettings, solve_qp
 from .result import SolveResult
 from .scp import (
     ConvexifiedSCPSettings,
+    GaussNewtonSCPSettings,
     LocalSCPSettings,
     MultiStartSCPSettings,
     NewtonSCPSettings,
     SCPSettings,
     solve_scp,
     solve_scp_convexified,
+    solve_scp_gauss_newton,
     solve_scp_local,
     solve_scp_multistart,
     solve_scp_newton,
@@ -48,13 +50,15 @@ def register(method: Method) -> None:
 
 
 register(Method("scp", solve_scp, SCPSettings, ("distance", "centroid"),
-                "trust-region sequential convex programming (Gauss-Newton QPs)"))
+                "trust-region sequential convex programming (Newton QPs, convexified where indefinite)"))
+register(Method("scp-gn", solve_scp_gauss_newton, GaussNewtonSCPSettings, ("distance", "centroid"),
+                "scp on the Gauss-Newton model alone (squared distances linearized)"))
 register(Method("scp-local", solve_scp_local, LocalSCPSettings, ("distance", "centroid"),
                 "scp from the given start alone (the closed loop's warm-started solve)"))
 register(Method("scp-convex", solve_scp_convexified, ConvexifiedSCPSettings, ("distance",),
                 "SCP with Gauss-Newton plus the PSD part of the exact Hessian (convexified SQP)"))
 register(Method("scp-newton", solve_scp_newton, NewtonSCPSettings, ("distance",),
-                "SCP with the exact Hessian (an SQP step; convexified where indefinite)"))
+                "scp's default model by name: the exact Hessian, convexified where indefinite"))
 register(Method("scp-multistart", solve_scp_multistart, MultiStartSCPSettings, ("distance",),
                 "SCP from the given start, zero, the held inputs and seeded random starts; the best"))
 register(Method("qp", solve_qp, QPSettings, ("centroid",), "the centroid MPC as one exact QP"))

@@ -1,11 +1,13 @@
-"""Sequential convex programming for the distance MPC: Gauss-Newton QPs in a trust region.
+"""Sequential convex programming for the distance MPC: convex QP models of J in a trust region.
 
 At the iterate z, the squared distances are linearized, ``r(z + δ) ≈ r(z) + J_r(z) δ``, so
-that the model of J,
+that the Gauss-Newton model of J,
 
     m(z') = q ||r(z) + J_r(z)(z' - z)||^2 + r ||D z' - d0||^2,
 
-is a convex quadratic, exact at z' = z. Each iteration minimizes m over the input constraints
+is a convex quadratic, exact at z' = z. The default model adds the residuals' curvature (the
+exact Hessian of J) wherever that keeps the QP convex (see :class:`SCPSettings`); the
+Gauss-Newton model alone is method ``scp-gn``. Each iteration minimizes m over the input constraints
 and the box ``|z' - z| <= Δ``, then compares the actual decrease ``J(z) - J(z')`` with the
 predicted one ``m(z) - m(z')`` (SCvx-style): the step is rejected when their ratio is below
 rho0, the radius shrinks below rho1 and grows above rho2.
@@ -58,12 +60,16 @@ class SCPSettings:
     ``tol_decrease`` is relative to ``max(1, J)``: the method stops as optimal when the QP
     predicts less decrease than that and the step is shorter than ``tol_step`` (m/s).
     ``initial_radius``/``max_radius`` default to v_lim and 2 v_lim (the whole box).
-    ``model`` is "gauss-newton" (linearized squared distances, the default), "convexified"
-    (Gauss-Newton plus the positive-semidefinite part of the residual curvature: the exact
-    Hessian of the edges that are too long, which Gauss-Newton leaves out; see
-    :func:`curvature_rows`) or "newton" (the exact Hessian when it is positive definite, else
+    ``model`` is "newton" (the default: the exact Hessian when it is positive definite, else
     with the constraints tight at the iterate stiffened, else the convexified model; see
-    :func:`relaxmpc.backends.kernels.prepare_dense_step`).
+    :func:`relaxmpc.backends.kernels.prepare_dense_step`), "gauss-newton" (linearized squared
+    distances alone, method ``scp-gn``; it converges linearly on large-residual steps, 3x more
+    iterations on the closed loop's problems) or "convexified" (Gauss-Newton plus the
+    positive-semidefinite part of the residual curvature: the exact Hessian of the edges that
+    are too long, which Gauss-Newton leaves out; see :func:`curvature_rows`). Every model gives
+    a convex QP in the trust region, and the ratio test is on the true J, so all three are SCP
+    with the same acceptance rule and stopping test; they differ in speed, not in the answer's
+    optimality conditions.
 
     Distance problems with box inputs on ``native-daqp``/``native-piqp`` (the defaults) run on
     :mod:`relaxmpc.solvers.scp_native` (compiled model, P-form step QPs); the CVXPY routes and
@@ -76,7 +82,7 @@ class SCPSettings:
     minima"); the closed loop uses 1, its warm start (see :func:`relaxmpc.sim.simulate`).
     """
 
-    model: str = "gauss-newton"
+    model: str = "newton"
     max_iterations: int = 1000
     initial_radius: float | None = None
     max_radius: float | None = None
@@ -232,13 +238,25 @@ solve_scp_convexified = _model_variant("scp-convex", ConvexifiedSCPSettings)
 
 @dataclass(frozen=True)
 class NewtonSCPSettings(SCPSettings):
-    """SCP with the exact Hessian (``model="newton"``): an SQP step, quadratic convergence near
-    minima where the Hessian, stiffened along the tight constraints, is positive definite."""
+    """SCP with the exact Hessian (``model="newton"``, the default model; ``scp-newton`` names it
+    explicitly): an SQP step, quadratic convergence near minima where the Hessian, stiffened
+    along the tight constraints, is positive definite."""
 
     model: str = "newton"
 
 
 solve_scp_newton = _model_variant("scp-newton", NewtonSCPSettings)
+
+
+@dataclass(frozen=True)
+class GaussNewtonSCPSettings(SCPSettings):
+    """SCP on the Gauss-Newton model alone (``scp-gn``): the squared distances linearized about
+    the iterate, the paper-style SCP (slower: linear convergence on large residuals)."""
+
+    model: str = "gauss-newton"
+
+
+solve_scp_gauss_newton = _model_variant("scp-gn", GaussNewtonSCPSettings)
 
 
 @dataclass(frozen=True)
