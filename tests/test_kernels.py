@@ -109,3 +109,72 @@ def test_stiffening_adds_curvature_only_along_tight_constraints():
     expected = 3.0 * (np.diag(tight_u.astype(float)) + D[tight_du].T @ D[tight_du])
     assert count == tight_u.sum() + tight_du.sum() > 0
     np.testing.assert_allclose(H, expected, atol=1e-15)
+
+
+def test_band_layout_holds_the_dense_hessian_in_a_narrow_band():
+    problem = _minimally_rigid_problem(11, n_robots=14)
+    ws = scp_native._Workspace(problem, "model-only", dense=False)
+    assert ws.band is not None
+    band = ws.layout.band
+    assert band.kd == 2 * problem.control_horizon * 3 - 1  # a triangle strip: 3 followers wide, any N
+    z = np.random.default_rng(4).uniform(-2, 2, problem.n_vars)
+    _, g_dense, dense, _ = _model(problem, z, kernels.NEWTON, dense=True)
+    _, g_band, banded, _ = _model(problem, z, kernels.NEWTON, dense=False)
+    np.testing.assert_allclose(banded, dense, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(g_band, g_dense, rtol=1e-13, atol=1e-13)
+    rows, cols = np.nonzero(band.lookup >= 0)
+    ws.H[band.lookup[rows, cols]] = dense[rows, cols]
+    x = np.random.default_rng(5).normal(size=problem.n_vars)
+    np.testing.assert_allclose(ws.band.product(ws.H, x), dense @ x, rtol=1e-12, atol=1e-12)
+
+
+def test_predicted_active_set_step_is_the_qp_solution():
+    """The band step on the active set of an independent solve (CVXPY + Clarabel) reproduces
+    that solution; a wrong active set is refused."""
+    import cvxpy as cp
+
+    problem = _minimally_rigid_problem(12, n_robots=14)
+    n = problem.n_vars
+    rng = np.random.default_rng(6)
+    z = rng.uniform(-0.5, 0.5, n)
+    ws_h = scp_native._Workspace(problem, "model-only", dense=False)
+    _, g, H, _ = _model(problem, z, kernels.CONVEXIFIED, dense=False)
+    H = H + np.eye(n)  # strictly convex
+    ws_h.H[:] = 0.0
+    rows, cols = np.nonzero(ws_h.layout.lookup >= 0)
+    ws_h.H[ws_h.layout.lookup[rows, cols]] = H[rows, cols]
+    g = g + rng.normal(scale=20.0, size=n)  # push the step onto the bounds
+    lo, hi = -np.full(n, 0.3), np.full(n, 0.3)
+    dlo, dhi = -np.full(n, 0.2), np.full(n, 0.2)
+    D = problem.increment_matrix.toarray()
+    d = cp.Variable(n)
+    cp.Problem(cp.Minimize(g @ d + 0.5 * cp.quad_form(d, cp.psd_wrap(H))),
+               [d >= lo, d <= hi, D @ d >= dlo, D @ d <= dhi]).solve(solver="CLARABEL", tol_gap_abs=1e-12,
+                                                                    tol_gap_rel=1e-12, tol_feas=1e-12)
+    reference = d.value
+    solver = ws_h.band
+    solver.remember(reference, lo, hi, dlo, dhi)
+    n_active = int(solver.active[0].sum() + solver.active[1].sum())
+    assert 10 < n_active < 2 * n  # a real test: bounds and rate rows active, not all
+    step = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+    assert step is not None
+    np.testing.assert_allclose(step, reference, atol=1e-7)
+    # drop one active bound from the prediction: the result is refused or still optimal
+    upper, lower = solver.active
+    k = int(np.flatnonzero(upper | lower)[0])
+    upper[k] = lower[k] = False
+    wrong = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+    assert wrong is None or np.allclose(wrong, reference, atol=1e-7)
+
+
+def test_band_route_matches_the_dense_route():
+    import relaxmpc as rm
+
+    problem = _minimally_rigid_problem(13, n_robots=14)
+    band = rm.solve(problem, backend="native-piqp", starts=1)
+    dense = rm.solve(problem, backend="native-daqp", starts=1)
+    assert band.status == dense.status == "optimal"
+    assert band.objective == pytest.approx(dense.objective, rel=1e-8)
+    k = min(5, len(band.history), len(dense.history))
+    np.testing.assert_allclose([h["objective"] for h in band.history[:k]],
+                               [h["objective"] for h in dense.history[:k]], rtol=1e-8)

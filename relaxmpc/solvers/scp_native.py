@@ -10,10 +10,16 @@ comes from :mod:`relaxmpc.backends.kernels` (edge by edge, no Jacobian formed), 
 solved in the step δ: first in closed form when H is positive definite and its unconstrained
 minimizer is feasible (then it is the QP's solution), else by DAQP (dense, small problems) or
 PIQP (dense, or sparse with H's fixed pattern) set up once per shape and updated in place.
+
+Large fleets whose coupling graph has a narrow band (minimally rigid strips: the half-bandwidth
+does not grow with N) keep H in band storage (:mod:`relaxmpc.backends.banded`): the definiteness
+test and the free step are band Cholesky solves, and before calling PIQP the step is tried on the
+previous QP's active set, kept when it satisfies the QP's optimality conditions.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -23,6 +29,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..backends import kernels
+from ..backends.banded import BandLayout, BandStepSolver, band_layout
 from ..backends.native import DaqpLeastDistanceQP, PiqpStepQP
 from ..problems import DistanceMPC
 from . import trust_region
@@ -32,6 +39,7 @@ CURVATURE = {"gauss-newton": kernels.GAUSS_NEWTON, "convexified": kernels.CONVEX
 NATIVE_STEP_BACKENDS = ("native-daqp", "native-piqp")
 DAQP_MAX_VARS = 64
 DENSE_MAX_VARS = 120
+BAND_MAX_FRACTION = 0.25  # band storage when the half-bandwidth is at most this fraction of n
 FEASIBILITY_TOL = 1e-12
 ROUNDING_TOL = 1e-12  # rate-limit excess accepted as rounding (magnitudes are clipped exactly)
 ACTIVE_TOL = 1e-9  # a constraint this close to its bound counts as tight
@@ -47,6 +55,7 @@ class _Layout:
     lookup: np.ndarray  # (n, n) slot of each Hessian entry in the output array, -1: not stored
     dense: bool
     pattern: tuple | None  # (indices, indptr) of the stored upper triangle (sparse layouts)
+    band: BandLayout | None = None  # band storage (sparse layouts with a narrow band)
 
     @property
     def diagonal(self) -> np.ndarray:
@@ -72,6 +81,9 @@ def layout(structure_key: tuple, dense: bool) -> _Layout:
     for a, b in edges:
         if a > 0:
             coupled[a - 1, b - 1] = coupled[b - 1, a - 1] = True
+    band = band_layout(coupled, Nc)
+    if band.kd + 1 <= BAND_MAX_FRACTION * n:
+        return _Layout(tail, head, np.array(st.hold, dtype=float), band.lookup, False, band.pattern, band)
     structure = sp.csc_matrix(sp.kron(np.ones((Nc, Nc)), sp.kron(coupled.astype(float), np.ones((2, 2)))))
     upper = sp.triu(structure, format="csc")
     upper.sort_indices()
@@ -97,7 +109,9 @@ class _Workspace:
         n = problem.n_vars
         dense_qp = (backend != "native-piqp" or n <= DENSE_MAX_VARS) if dense is None else dense
         self.layout = layout(problem._structure_key(), dense_qp)
-        self.H = np.zeros(n * n if self.layout.dense else len(self.layout.pattern[0]))
+        band = self.layout.band
+        self.H = np.zeros(n * n if self.layout.dense else band.size if band else len(self.layout.pattern[0]))
+        self.band = BandStepSolver(band, 2 * problem.n_followers) if band else None
         self.g = np.zeros(n)
         self.n, self.width = n, 2 * problem.n_followers
         shape = residual_qp_shape(problem, trust_region=True)
@@ -118,15 +132,22 @@ class _Workspace:
             return self.H.reshape(self.n, self.n)
         return self.sparse_full().toarray()
 
+    def sparse_data(self) -> np.ndarray:
+        """H's values on the sparse upper pattern (``layout.pattern``)."""
+        return self.H[self.layout.band.gather] if self.band else self.H
+
     def sparse_full(self) -> sp.csc_matrix:
         """H (sparse layout) as a full symmetric CSC matrix."""
         indices, indptr = self.layout.pattern
-        upper = sp.csc_matrix((self.H, indices, indptr), shape=(self.n, self.n))
+        upper = sp.csc_matrix((self.sparse_data(), indices, indptr), shape=(self.n, self.n))
         return sp.csc_matrix(upper + sp.triu(upper, 1).T)
 
     def positive_definite(self) -> bool:
-        """Whether the sparse H is positive definite: an LDLᵀ-like factorization without
-        off-diagonal pivoting (SuperLU in symmetric mode) has a positive diagonal."""
+        """Whether the sparse H is positive definite: its band Cholesky factorization succeeds
+        (band layouts, factor kept), or an LDLᵀ-like factorization without off-diagonal pivoting
+        (SuperLU in symmetric mode) has a positive diagonal."""
+        if self.band:
+            return self.band.positive_definite(self.H)
         try:
             lu = spla.splu(self.sparse_full(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                            options={"SymmetricMode": True})
@@ -141,9 +162,29 @@ class _Workspace:
         if self.least_distance:
             out = self.qp.solve(self.A, self.f, upper, lower)
             return (None if out.z is None else self.A[:n] @ out.z), out
-        H = self.H.reshape(n, n) if self.layout.dense else self.H
+        H = self.H.reshape(n, n) if self.layout.dense else self.sparse_data()
         out = self.qp.solve(H, self.g, lower[:n], upper[:n], lower[n:], upper[n:])
+        if self.band and out.z is not None:
+            self.band.remember(out.z, lower[:n], upper[:n], lower[n:], upper[n:])
         return out.z, out
+
+    def band_step(self, definite: bool, upper, lower):
+        """Band layouts: the QP's solution without PIQP when H is positive definite and either
+        its unconstrained minimizer is feasible or the previous active set is optimal (None
+        otherwise)."""
+        if not definite:
+            return None
+        n, g = self.n, self.g
+        lo, hi, dlo, dhi = lower[:n], upper[:n], lower[n:], upper[n:]
+        step = self.band.free_step(g)
+        Dstep = step.copy()
+        Dstep[self.width:] -= step[:-self.width]
+        tol = FEASIBILITY_TOL
+        if np.all(step <= hi + tol) and np.all(step >= lo - tol) and np.all(Dstep <= dhi + tol) and \
+                np.all(Dstep >= dlo - tol):
+            self.band.active = None
+            return step
+        return self.band.predicted_step(self.H, g, lo, hi, dlo, dhi)
 
 
 def workspace_key(problem: DistanceMPC, backend: str) -> tuple:
@@ -164,21 +205,25 @@ _SHARED: dict = {}
 kernels.warm_up()  # at import: the first timed solve should not load the compiled kernels
 
 
-def sparse_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int) -> None:
+def sparse_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int) -> bool:
     """Fill ``ws.H``, ``ws.g`` (sparse layout) with the model at z, chosen as
     :func:`~relaxmpc.backends.kernels.prepare_dense_step` chooses it for dense layouts: the Newton
     model when its Hessian is positive definite, else with the constraints tight at z stiffened,
-    else the convexified model."""
+    else the convexified model. Returns whether the H left is known to be positive definite
+    (band layouts: its factor is then kept)."""
     lay, H, g = ws.layout, ws.H, ws.g
     args = (X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time)
     kernels.model(*args, curvature, lay.lookup, H, g)
-    if curvature != kernels.NEWTON or ws.positive_definite():
-        return
+    if curvature != kernels.NEWTON:
+        return bool(ws.band) and ws.positive_definite()
+    if ws.positive_definite():
+        return True
     weight = max(1.0, float(np.max(np.abs(H[lay.diagonal]))))
     if kernels.stiffen_active(z, inc, problem.v_lim, problem.rate_limit, ws.width, ACTIVE_TOL, weight,
                               lay.lookup, H) and ws.positive_definite():
-        return
+        return True
     kernels.model(*args, kernels.CONVEXIFIED, lay.lookup, H, g)
+    return bool(ws.band) and ws.positive_definite()
 
 
 def dense_model(problem: DistanceMPC, z: np.ndarray, curvature: int) -> tuple[np.ndarray, np.ndarray]:
@@ -198,9 +243,26 @@ def dense_model(problem: DistanceMPC, z: np.ndarray, curvature: int) -> tuple[np
     return ws.matrix().copy(), ws.g.copy()
 
 
+@functools.cache
+def _blas_controller():
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
 def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess=None,
                      workspace: dict | None = None) -> SolveResult:
-    """One SCP run from one start (``settings.starts`` is handled by the caller)."""
+    """One SCP run from one start (``settings.starts`` is handled by the caller).
+
+    Above ``DAQP_MAX_VARS`` variables the run holds BLAS to one thread: its factorizations are
+    small, and OpenBLAS waking its threads for each one made them 10x slower on two cores."""
+    if problem.n_vars <= DAQP_MAX_VARS:
+        return _solve(problem, backend, settings, initial_guess, workspace)
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        return _solve(problem, backend, settings, initial_guess, workspace)
+
+
+def _solve(problem: DistanceMPC, backend: str, settings, initial_guess, workspace) -> SolveResult:
     start = time.perf_counter()
     ws = _workspace(problem, backend, workspace)
     lay = ws.layout
@@ -228,6 +290,7 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
     status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
     H, g = ws.H, ws.g
     upper, lower = np.empty(2 * n), np.empty(2 * n)
+    verified_before = ws.band.verified if ws.band else 0
     for iteration in range(1, settings.max_iterations + 1):
         used_radius = radius if feasible else v + float(np.max(np.abs(z))) + 1.0
         if lay.dense:
@@ -236,8 +299,9 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
                 lay.lookup, H, g, upper, lower, ws.A, ws.f, FEASIBILITY_TOL, ACTIVE_TOL, ws.least_distance)
         else:
             kernels.step_bounds(z, inc, v, rate, used_radius, upper, lower)
-            sparse_model(ws, problem, z, X, res, inc, curvature)
-            inside = False
+            definite = sparse_model(ws, problem, z, X, res, inc, curvature)
+            step = ws.band_step(definite, upper, lower) if ws.band else None
+            inside = step is not None
         if inside:
             closed_form += 1
         else:
@@ -296,12 +360,17 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
     U = z.reshape(problem.input_shape)
     return SolveResult(status, float(J), U, len(history) - 1, qp_time, method="scp", solver=backend,
                        qp_iterations=qp_iterations, wall_time=time.perf_counter() - start, message=message,
-                       history=history, stats={"settings": settings, "closed_form_steps": closed_form})
+                       history=history, stats={"settings": settings, "closed_form_steps": closed_form,
+                                                        "active_set_steps": (ws.band.verified - verified_before
+                                                                             if ws.band else 0)})
 
 
 def _sparse_product(ws: _Workspace, step: np.ndarray) -> np.ndarray:
     """H @ step for a sparse layout (the stored upper triangle; the diagonal is each column's
-    last entry)."""
+    last entry; band layouts: one band product)."""
+    if ws.band:
+        return ws.band.product(ws.H, step)
     indices, indptr = ws.layout.pattern
-    upper = sp.csc_matrix((ws.H, indices, indptr), shape=(ws.n, ws.n))
-    return upper @ step + upper.T @ step - ws.H[indptr[1:] - 1] * step
+    data = ws.sparse_data()
+    upper = sp.csc_matrix((data, indices, indptr), shape=(ws.n, ws.n))
+    return upper @ step + upper.T @ step - data[indptr[1:] - 1] * step
