@@ -134,7 +134,7 @@ def test_predicted_active_set_step_is_the_qp_solution():
     import cvxpy as cp
 
     problem = _minimally_rigid_problem(12, n_robots=14)
-    n = problem.n_vars
+    n, width = problem.n_vars, 2 * problem.n_followers
     rng = np.random.default_rng(6)
     z = rng.uniform(-0.5, 0.5, n)
     ws_h = scp_native._Workspace(problem, "model-only", dense=False)
@@ -154,15 +154,14 @@ def test_predicted_active_set_step_is_the_qp_solution():
     reference = d.value
     solver = ws_h.band
     solver.remember(reference, lo, hi, dlo, dhi)
-    n_active = int(solver.active[0].sum() + solver.active[1].sum())
-    assert 10 < n_active < 2 * n  # a real test: bounds and rate rows active, not all
+    n_active = int(np.count_nonzero(solver.active))
+    assert np.count_nonzero(solver.active[:n]) > 5 and np.count_nonzero(solver.active[n + width:]) > 5
+    assert n_active < n  # a real test: bounds, first-step and later rate rows active, not all
     step = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
     assert step is not None
     np.testing.assert_allclose(step, reference, atol=1e-7)
     # drop one active bound from the prediction: the result is refused or still optimal
-    upper, lower = solver.active
-    k = int(np.flatnonzero(upper | lower)[0])
-    upper[k] = lower[k] = False
+    solver.active[int(np.flatnonzero(solver.active)[0])] = 0
     wrong = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
     assert wrong is None or np.allclose(wrong, reference, atol=1e-7)
 
@@ -178,3 +177,33 @@ def test_band_route_matches_the_dense_route():
     k = min(5, len(band.history), len(dense.history))
     np.testing.assert_allclose([h["objective"] for h in band.history[:k]],
                                [h["objective"] for h in dense.history[:k]], rtol=1e-8)
+
+
+def test_band_cholesky_and_solve_match_lapack():
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+
+    from relaxmpc.backends import banded
+
+    rng = np.random.default_rng(8)
+    n, kd = 40, 7
+    dense = np.zeros((n, n))
+    for d in range(kd + 1):
+        v = rng.normal(size=n - d)
+        dense += np.diag(v, d) + (np.diag(v, -d) if d else 0)
+    dense += (np.abs(dense).sum(axis=1).max() + 1.0) * np.eye(n)  # diagonally dominant: PD
+    ab = np.zeros((kd + 1, n))
+    for d in range(kd + 1):
+        ab[kd - d, d:] = np.diag(dense, d)
+    flat = ab.reshape(-1).copy()
+    assert banded.band_cholesky(flat, kd, n)
+    np.testing.assert_allclose(flat.reshape(kd + 1, n), cholesky_banded(ab), rtol=1e-12, atol=1e-12)
+    b = rng.normal(size=n)
+    x = b.copy()
+    banded.band_solve(flat, kd, n, x)
+    np.testing.assert_allclose(x, cho_solve_banded((cholesky_banded(ab), False), b), rtol=1e-12)
+    out = np.empty(n)
+    banded.band_product(ab.reshape(-1), kd, n, b, out)
+    np.testing.assert_allclose(out, dense @ b, rtol=1e-12)
+    indefinite = ab.copy()
+    indefinite[kd, 5] = -1.0
+    assert not banded.band_cholesky(indefinite.reshape(-1).copy(), kd, n)

@@ -11,11 +11,11 @@ The step QP
     min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi
 
 (D the increment operator) is solved here on a predicted active set W (the previous SCP
-iteration's, which rarely changes near a solution): the fixed inputs are eliminated (their rows
-and columns of H replaced by the identity, which keeps the band), the active rate rows enter
-through a Schur complement, and the solution is returned only if it is primal feasible and its
-multipliers have the right signs. For a convex QP those conditions are sufficient, so it is the
-QP's exact solution; otherwise the caller solves the QP with PIQP.
+iteration's, which rarely changes near a solution): the fixed inputs and the steps tied together
+by active rate rows are eliminated (:func:`active_set_step`; the reduced Hessian keeps the band),
+and the solution is returned only if it is primal feasible and its multipliers have the right
+signs. For a convex QP those conditions are sufficient, so it is the QP's exact solution;
+otherwise the caller solves the QP with PIQP.
 """
 
 from __future__ import annotations
@@ -24,12 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import blas, lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from .kernels import njit
 
 PRIMAL_TOL = 1e-10  # feasibility of the inactive constraints at the predicted solution
 DUAL_TOL = 1e-10  # multiplier sign tolerance, relative to max(1, |g|_inf)
 ACTIVE_TOL = 1e-8  # a constraint this close to its bound at a QP solution is predicted active
+CORRECTIONS = 10  # primal-dual active-set corrections of a wrong prediction before PIQP
 
 
 @dataclass(frozen=True)
@@ -85,154 +87,305 @@ def band_layout(coupled: np.ndarray, control_horizon: int) -> BandLayout:
         lookup[perm[i], perm[j]] = slots
         slot_row[slots], slot_col[slots] = i, j
     structure = sp.csc_matrix(sp.kron(np.ones((Nc, Nc)), sp.kron(coupled.astype(float), np.ones((2, 2)))))
+    structure.eliminate_zeros()  # kron of block formats stores the zero blocks
     upper = sp.triu(structure, format="csc")
     upper.sort_indices()
     r = upper.indices.astype(np.int64)
     c = np.repeat(np.arange(n), np.diff(upper.indptr))
     gather = np.where(lookup[r, c] >= 0, lookup[r, c], lookup[c, r])
+    assert np.all(gather >= 0), "a coupled pair outside the band"
     return BandLayout(n, kd, perm, position, lookup, slot_row, slot_col,
                       (r, upper.indptr.astype(np.int64)), gather)
 
 
 class BandStepSolver:
-    """Cholesky test, free step and predicted-active-set step for one band layout (all in the
-    original variable order at the interface)."""
+    """Cholesky test, free step and active-set step for one band layout (original variable
+    order at the interface; the compiled kernels below work in band positions)."""
 
     def __init__(self, layout: BandLayout, width: int):
         self.layout, self.width = layout, width
-        n, kd = layout.n, layout.kd
-        self.factor = None
-        self.active = None  # (upper, lower) boolean masks over the 2n constraints
-        # band positions of each rate row's two variables (the first step has one: -1)
-        i = np.arange(n)
-        self._rate_a = layout.position[i]
-        self._rate_b = layout.position[np.maximum(i - width, 0)]  # used for i >= width only
-        self._diag_slots = kd * n + np.arange(n)
+        self.factor = np.empty(layout.size)
+        self.factored = False
+        self.active = None  # int8 (2n): +1 upper, -1 lower, 0 inactive; bounds then rate rows
         self.verified = 0  # steps found on the predicted active set
-
-    def band(self, H: np.ndarray) -> np.ndarray:
-        return H.reshape(self.layout.kd + 1, self.layout.n)
 
     def positive_definite(self, H: np.ndarray) -> bool:
         """Cholesky-factorize the band H (kept for :meth:`free_step`); False when it fails."""
-        c, info = lapack.dpbtrf(self.band(H), lower=0)
-        self.factor = c if info == 0 else None
-        return info == 0
+        self.factor[:] = H
+        self.factored = band_cholesky(self.factor, self.layout.kd, self.layout.n)
+        return self.factored
 
     def free_step(self, g: np.ndarray) -> np.ndarray:
         """The unconstrained minimizer ``-H⁻¹g`` (after a successful :meth:`positive_definite`)."""
         lay = self.layout
-        x, _ = lapack.dpbtrs(self.factor, -g[lay.perm], lower=0)
+        x = -g[lay.perm]
+        band_solve(self.factor, lay.kd, lay.n, x)
         step = np.empty(lay.n)
         step[lay.perm] = x
         return step
 
-    def _product(self, H: np.ndarray, x_band: np.ndarray) -> np.ndarray:
-        return blas.dsbmv(self.layout.kd, 1.0, self.band(H), x_band, lower=0)
-
     def product(self, H: np.ndarray, x: np.ndarray) -> np.ndarray:
         """H @ x in the original variable order."""
-        out = np.empty(self.layout.n)
-        out[self.layout.perm] = self._product(H, x[self.layout.perm])
-        return out
+        lay = self.layout
+        out = np.empty(lay.n)
+        band_product(H, lay.kd, lay.n, x[lay.perm], out)
+        result = np.empty(lay.n)
+        result[lay.perm] = out
+        return result
 
     def remember(self, step, lo, hi, dlo, dhi) -> None:
         """Predict the next QP's active set from this QP's solution."""
-        n = self.layout.n
         Dstep = step.copy()
         Dstep[self.width:] -= step[:-self.width]
         scale_b = np.maximum(1.0, np.abs(hi - lo))
         scale_r = np.maximum(1.0, np.abs(dhi - dlo))
         upper = np.concatenate([step >= hi - ACTIVE_TOL * scale_b, Dstep >= dhi - ACTIVE_TOL * scale_r])
         lower = np.concatenate([step <= lo + ACTIVE_TOL * scale_b, Dstep <= dlo + ACTIVE_TOL * scale_r])
-        lower &= ~upper
-        self.active = (upper, lower) if len(upper) == 2 * n else None
+        self.active = np.where(upper, 1, np.where(lower, -1, 0)).astype(np.int8)
 
     def predicted_step(self, H, g, lo, hi, dlo, dhi):
-        """The QP's solution on the predicted active set, or None when the prediction does not
-        satisfy the optimality conditions (or there is none).
+        """The QP's solution from the predicted active set, or None.
 
-        Fixed inputs are the active bounds and the active first-step rate rows (``D``'s first
-        2F rows act on one input each); the other active rate rows enter through the Schur
-        complement ``S = A H_r⁻¹ Aᵀ`` (one band triangular solve with the reduced factor).
-        """
+        :func:`active_set_step` on the prediction; while its answer is not optimal (and at most
+        ``CORRECTIONS`` times) the active set is corrected in one primal-dual active-set step:
+        constraints with wrong-signed multipliers leave, violated ones enter. Each answer is
+        kept only if it passes the optimality test, so a wrong prediction costs time, never
+        accuracy."""
         if self.active is None:
             return None
-        lay, n, w = self.layout, self.layout.n, self.width
-        up, low = self.active
-        box_up, box_low = up[:n], low[:n]
-        first_up, first_low = np.zeros(n, bool), np.zeros(n, bool)
-        first_up[:w], first_low[:w] = up[n:n + w], low[n:n + w]
-        box = box_up | box_low
-        first = first_up | first_low
-        if np.any(box & first):  # two active constraints on one input: degenerate
-            return None
-        fixed = box | first
-        rate_up, rate_low = up[n:], low[n:]
-        rates = np.flatnonzero(rate_up[w:] | rate_low[w:]) + w
-        if np.any(fixed[rates] & fixed[rates - w]):  # a rate row on fixed inputs only: degenerate
-            return None
-        perm = lay.perm
-        value = np.select([box_up, box_low, first_up, first_low], [hi, lo, dhi, dlo], 0.0)
-        fixed_b, value_b = fixed[perm], value[perm]
-        # reduced system: H with the fixed rows/columns replaced by the identity (band kept)
-        reduced = self.band(H).copy()
-        flat = reduced.reshape(-1)
-        used = lay.slot_row >= 0
-        touched = used & (fixed_b[np.maximum(lay.slot_row, 0)] | fixed_b[np.maximum(lay.slot_col, 0)])
-        flat[touched] = 0.0
-        flat[self._diag_slots[fixed_b]] = 1.0
-        rhs = -g[perm] - self._product(H, value_b)
-        rhs[fixed_b] = value_b[fixed_b]
-        factor, info = lapack.dpbtrf(reduced, lower=0)
-        if info != 0:
-            return None
-        step_b, _ = lapack.dpbtrs(factor, rhs, lower=0)
-        Dt_lam = np.zeros(n)
-        if len(rates):
-            # the active rows of D (band positions) on the free inputs, and their right-hand sides
-            a, b = self._rate_a[rates], self._rate_b[rates]
-            k = np.arange(len(rates))
-            A = np.zeros((len(rates), n))
-            A[k, a] = np.where(fixed_b[a], 0.0, 1.0)
-            A[k, b] = np.where(fixed_b[b], 0.0, -1.0)
-            target = np.where(rate_up[rates], dhi[rates], dlo[rates])
-            target -= np.where(fixed_b[a], value_b[a], 0.0) - np.where(fixed_b[b], value_b[b], 0.0)
-            W, info = lapack.dtbtrs(factor, A.T, uplo="U", trans="T", diag="N")  # U⁻ᵀAᵀ
-            if info != 0:
+        lay, w = self.layout, self.width
+        act = self.active
+        tol = PRIMAL_TOL * max(1.0, float(np.max(np.abs(g))))
+        dual = DUAL_TOL * max(1.0, float(np.max(np.abs(g))))
+        for _ in range(CORRECTIONS + 1):
+            status, step, mult = active_set_step(H, lay.kd, lay.perm, lay.position, g, lo, hi, dlo, dhi, act,
+                                                 w, PRIMAL_TOL, DUAL_TOL)
+            if status == 1:
+                self.active = act
+                self.verified += 1
+                return step
+            if status < 0:
                 return None
-            try:
-                multipliers = np.linalg.solve(W.T @ W, A @ step_b - target)
-            except np.linalg.LinAlgError:
+            Dstep = step.copy()
+            Dstep[w:] -= step[:-w]
+            new = act.copy()
+            new[((act > 0) & (mult < -dual)) | ((act < 0) & (mult > dual))] = 0
+            value = np.concatenate([step, Dstep])
+            new[(act == 0) & (value > np.concatenate([hi, dhi]) + tol)] = 1
+            new[(act == 0) & (value < np.concatenate([lo, dlo]) - tol)] = -1
+            if np.array_equal(new, act):
                 return None
-            correction, _ = lapack.dtbtrs(factor, W @ multipliers, uplo="U", trans="N", diag="N")
-            step_b = step_b - correction
-            scale = max(1.0, float(np.max(np.abs(g))))
-            if np.any(multipliers[rate_up[rates]] < -DUAL_TOL * scale) or \
-                    np.any(multipliers[rate_low[rates]] > DUAL_TOL * scale):
-                return None
-            lam = np.zeros(n)
-            lam[rates] = multipliers
-            Dt_lam = lam.copy()
-            Dt_lam[:-w] -= lam[w:]
-        step = np.empty(n)
-        step[perm] = step_b
-        # optimality: Hδ + g + Dᵀλ + ν = 0 with ν the fixed inputs' multipliers, >= 0 on upper
-        # bounds and <= 0 on lower ones
-        scale = max(1.0, float(np.max(np.abs(g))))
-        gradient = np.empty(n)
-        gradient[perm] = self._product(H, step_b)
-        gradient += g + Dt_lam
-        nu = -gradient
-        if np.any(nu[box_up | first_up] < -DUAL_TOL * scale) or np.any(nu[box_low | first_low] > DUAL_TOL * scale):
-            return None
-        if np.max(np.abs(gradient[~fixed]), initial=0.0) > 1e-8 * scale:  # lost accuracy
-            return None
-        Dstep = step.copy()
-        Dstep[w:] -= step[:-w]
-        tol = PRIMAL_TOL * scale
-        if np.any(step > hi + tol) or np.any(step < lo - tol) or np.any(Dstep > dhi + tol) or \
-                np.any(Dstep < dlo - tol):
-            return None
-        self.verified += 1
-        return step
+            act = new
+        return None
+
+
+# ------------------------------------------------------------------ compiled band linear algebra
+# LAPACK's band Cholesky (dpbtrf) takes its unblocked path at these sizes (kd ~ 24), one level-2
+# call per column: ~150 µs at n = 152, where the loops below take ~25 µs (tests compare them).
+@njit(cache=True)
+def band_cholesky(ab, kd, n):
+    """In-place upper band Cholesky ``H = UᵀU`` of ``ab`` (flat, ``ab[(kd + i - j) n + j] =
+    H[i, j]`` for i <= j); returns False (ab partly overwritten) if H is not positive definite."""
+    for j in range(n):
+        first = max(0, j - kd)
+        for i in range(first, j + 1):
+            s = ab[(kd + i - j) * n + j]
+            for k in range(max(first, i - kd), i):
+                s -= ab[(kd + k - i) * n + i] * ab[(kd + k - j) * n + j]
+            if i < j:
+                ab[(kd + i - j) * n + j] = s / ab[kd * n + i]
+            elif s <= 0.0 or not np.isfinite(s):
+                return False
+            else:
+                ab[kd * n + j] = np.sqrt(s)
+    return True
+
+
+@njit(cache=True)
+def band_solve(U, kd, n, b):
+    """Solve ``UᵀU x = b`` in place (U from :func:`band_cholesky`)."""
+    for i in range(n):  # Uᵀ y = b
+        s = b[i]
+        for k in range(max(0, i - kd), i):
+            s -= U[(kd + k - i) * n + i] * b[k]
+        b[i] = s / U[kd * n + i]
+    for i in range(n - 1, -1, -1):  # U x = y
+        s = b[i]
+        for j in range(i + 1, min(n, i + kd + 1)):
+            s -= U[(kd + i - j) * n + j] * b[j]
+        b[i] = s / U[kd * n + i]
+
+
+@njit(cache=True)
+def band_product(ab, kd, n, x, out):
+    """``out = H x`` for the symmetric band H stored (upper) in ab."""
+    for i in range(n):
+        out[i] = ab[kd * n + i] * x[i]
+    for j in range(n):
+        for i in range(max(0, j - kd), j):
+            h = ab[(kd + i - j) * n + j]
+            out[i] += h * x[j]
+            out[j] += h * x[i]
+
+
+@njit(cache=True)
+def active_set_step(ab, kd, perm, position, g, lo, hi, dlo, dhi, act, width, primal_tol, dual_tol):
+    """The step QP's solution on the active set ``act`` (2n: +1 upper, -1 lower, 0 inactive; the
+    first n for the bounds on δ, the last n for the rate rows Dδ).
+
+    Returns ``(status, step, multipliers)``: status 1 when the step is optimal, 0 when some
+    inactive constraint is violated or some multiplier (``multipliers``, 2n, of the active
+    constraints) has the wrong sign, -1 when the active set is degenerate.
+
+    Each input coordinate's steps form a chain linked by the rate rows ``δ_i - δ_{i-w}``: the
+    active rows split it into groups that move together (``δ = y + offset``); a group holding a
+    fixed input (an active bound, or an active first-step rate row, which bounds δ_i alone) is
+    fixed whole. The group representatives stay in their follower's block of the band ordering,
+    so the reduced Hessian ``TᵀHT`` keeps the band. After one band solve, the multipliers follow
+    along each chain from the stationarity rows; the answer is returned only if the inactive
+    constraints hold and every multiplier has its sign (sufficient for a convex QP).
+    """
+    n = g.size
+    w = width
+    steps = n // w
+    known = np.zeros(n, np.bool_)  # value fixed (own constraint or through a fixed group)
+    own = np.zeros(n, np.int64)  # 0: none, 1: bound, 2: first-step rate row
+    value = np.zeros(n)
+    rep = np.full(n, -1, np.int64)  # representative (original index) of a free group member
+    step = np.zeros(n)
+    mult = np.zeros(2 * n)
+    for i in range(n):
+        if act[i] != 0:
+            own[i] = 1
+            value[i] = hi[i] if act[i] > 0 else lo[i]
+        if i < w and act[n + i] != 0:
+            if own[i] != 0:
+                return -1, step, mult
+            own[i] = 2
+            value[i] = dhi[i] if act[n + i] > 0 else dlo[i]
+    for b in range(w):
+        s = 0
+        while s < steps:
+            end = s
+            while end + 1 < steps and act[n + b + (end + 1) * w] != 0:
+                end += 1
+            fixed_at = -1
+            for t in range(s, end + 1):
+                if own[b + t * w] != 0:
+                    if fixed_at >= 0:
+                        return -1, step, mult  # two fixed inputs in one group
+                    fixed_at = t
+            if fixed_at >= 0:
+                for t in range(fixed_at + 1, end + 1):
+                    i = b + t * w
+                    value[i] = value[i - w] + (dhi[i] if act[n + i] > 0 else dlo[i])
+                for t in range(fixed_at - 1, s - 1, -1):
+                    i = b + t * w
+                    value[i] = value[i + w] - (dhi[i + w] if act[n + i + w] > 0 else dlo[i + w])
+                for t in range(s, end + 1):
+                    known[b + t * w] = True
+            else:
+                r0 = b + s * w
+                value[r0] = 0.0  # offsets within the group
+                rep[r0] = r0
+                for t in range(s + 1, end + 1):
+                    i = b + t * w
+                    value[i] = value[i - w] + (dhi[i] if act[n + i] > 0 else dlo[i])
+                    rep[i] = r0
+            s = end + 1
+    # reduced band system in band positions: representatives carry TᵀHT and -Tᵀ(g + H t0)
+    t0 = np.empty(n)
+    for k in range(n):
+        t0[k] = value[perm[k]]
+    Ht0 = np.empty(n)
+    band_product(ab, kd, n, t0, Ht0)
+    reduced = np.zeros(ab.size)
+    rhs = np.zeros(n)
+    for k in range(n):
+        i = perm[k]
+        if rep[i] >= 0:
+            rhs[position[rep[i]]] -= g[i] + Ht0[k]
+        if rep[i] != i:
+            reduced[kd * n + k] = 1.0  # identity row (fixed input or non-representative): y = 0
+    for j in range(n):
+        rj = rep[perm[j]]
+        if rj < 0:
+            continue
+        Q = position[rj]
+        for i in range(max(0, j - kd), j + 1):
+            ri = rep[perm[i]]
+            if ri < 0:
+                continue
+            P = position[ri]
+            h = ab[(kd + i - j) * n + j]
+            if h == 0.0:
+                continue
+            lo_, hi_ = (P, Q) if P <= Q else (Q, P)
+            if hi_ - lo_ > kd:  # (cannot happen for coupled followers) the band would not hold it
+                return -1, step, mult
+            if P == Q and i != j:
+                h *= 2.0
+            reduced[(kd + lo_ - hi_) * n + hi_] += h
+    if not band_cholesky(reduced, kd, n):
+        return -1, step, mult
+    band_solve(reduced, kd, n, rhs)
+    for i in range(n):
+        if rep[i] >= 0:
+            step[i] = rhs[position[rep[i]]] + value[i]
+        else:
+            step[i] = value[i]
+    # stationarity G + Dᵀλ + ν = 0 along each chain (G = Hδ + g); signs and primal feasibility
+    x = np.empty(n)
+    for k in range(n):
+        x[k] = step[perm[k]]
+    Hx = np.empty(n)
+    band_product(ab, kd, n, x, Hx)
+    G = np.empty(n)
+    scale = 1.0
+    for i in range(n):
+        scale = max(scale, abs(g[i]))
+    for k in range(n):
+        G[perm[k]] = Hx[k] + g[perm[k]]
+    optimal = True
+    for b in range(w):
+        s = 0
+        while s < steps:
+            end = s
+            while end + 1 < steps and act[n + b + (end + 1) * w] != 0:
+                end += 1
+            fixed_at = -1
+            for t in range(s, end + 1):
+                if own[b + t * w] != 0:
+                    fixed_at = t
+            # lam[t]: multiplier of the rate row at step t of this chain (t in s+1..end)
+            lam_next = 0.0  # the row after the group is inactive
+            stop = fixed_at if fixed_at >= 0 else s
+            for t in range(end, stop, -1):  # backward: G_t + lam_t - lam_{t+1} = 0
+                i = b + t * w
+                lam = lam_next - G[i]
+                mult[n + i] = lam
+                lam_next = lam
+            if fixed_at < 0:
+                if abs(G[b + s * w] - lam_next) > 1e-8 * scale:  # the representative's stationarity
+                    return -1, step, mult
+            else:
+                lam_prev = 0.0  # forward from the group's start: lam_{t+1} = G_t + lam_t
+                for t in range(s, fixed_at):
+                    i = b + t * w
+                    lam = G[i] + lam_prev
+                    mult[n + i + w] = lam
+                    lam_prev = lam
+                i = b + fixed_at * w
+                mult[i if own[i] == 1 else n + i] = -(G[i] + lam_prev - lam_next)
+            s = end + 1
+    tol = primal_tol * scale
+    for k in range(2 * n):
+        if (act[k] > 0 and mult[k] < -dual_tol * scale) or (act[k] < 0 and mult[k] > dual_tol * scale):
+            optimal = False
+    for i in range(n):
+        if step[i] > hi[i] + tol or step[i] < lo[i] - tol:
+            optimal = False
+        d = step[i] - (step[i - w] if i >= w else 0.0)
+        if d > dhi[i] + tol or d < dlo[i] - tol:
+            optimal = False
+    return (1 if optimal else 0), step, mult

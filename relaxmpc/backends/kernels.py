@@ -350,12 +350,15 @@ def prepare_dense_step(z, X, res, inc, hold, tail, head, q, r, Te, v_lim, rate, 
 
 
 @njit(cache=True)
-def advance(z, step, H, g, v_lim, rate, free, hold, tail, head, targets, previous, q, r, Te,
+def advance(z, step, basis, H, g, v_lim, rate, free, hold, tail, head, targets, previous, q, r, Te,
             X, res, inc):
     """The trial point of a step: :func:`trial_point`, then its objective (into X, res, inc).
+    ``basis`` (2n x n, else 0 x n) maps a least-distance solution w to the step ``basis[:n] w``.
     Returns ``(z_new, step, predicted, max |step|, rate violation, J_new)``."""
     n = z.size
     width = n // hold.shape[1]
+    if basis.shape[0] > 0:
+        step = basis[:n] @ step
     z_new, delta, predicted, size, violation = trial_point(z, step, H.reshape((n, n)), g, v_lim, rate,
                                                            previous, width)
     J_new = objective(z_new, free, hold, tail, head, targets, previous, q, r, Te, X, res, inc)
@@ -389,7 +392,7 @@ def warm_up() -> None:
     model(X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, NEWTON, lookup, H, g)
     prepare_dense_step(z, X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, 1.0, 1.0, 1.0, NEWTON, lookup, H, g,
                        upper, lower, A, f, 1e-12, 1e-9, True)
-    advance(z, z, H, g, 1.0, 1.0, free, hold, tail, head, np.ones(m), z, 1.0, 1.0, 0.1, X, res, inc)
+    advance(z, z, A, H, g, 1.0, 1.0, free, hold, tail, head, np.ones(m), z, 1.0, 1.0, 0.1, X, res, inc)
     step_bounds(z, inc, 1.0, 1.0, 1.0, upper, lower)
     stiffen_active(z, inc, 1.0, 1.0, n, 1e-9, 1.0, lookup, H)
     box_violation(z, z, 1.0, 1.0, n)

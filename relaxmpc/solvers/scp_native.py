@@ -7,26 +7,26 @@ radius updates, stopping rule and history), but the model of J at z,
     m(z + δ) = J(z) + gᵀδ + ½ δᵀHδ,
 
 comes from :mod:`relaxmpc.backends.kernels` (edge by edge, no Jacobian formed), and the QP is
-solved in the step δ: first in closed form when H is positive definite and its unconstrained
-minimizer is feasible (then it is the QP's solution), else by DAQP (dense, small problems) or
-PIQP (dense, or sparse with H's fixed pattern) set up once per shape and updated in place.
+solved in the step δ, first in closed form when H is positive definite and its unconstrained
+minimizer is feasible (then it is the QP's solution). Otherwise:
 
-Large fleets whose coupling graph has a narrow band (minimally rigid strips: the half-bandwidth
-does not grow with N) keep H in band storage (:mod:`relaxmpc.backends.banded`): the definiteness
-test and the free step are band Cholesky solves, and before calling PIQP the step is tried on the
-previous QP's active set, kept when it satisfies the QP's optimality conditions.
+* ``native-daqp`` (the default up to 64 variables): H dense, the QP in least-distance form on a
+  persistent DAQP workspace;
+* ``native-piqp`` (the default above): H in band storage, followers in reverse Cuthill-McKee
+  order (:mod:`relaxmpc.backends.banded`; for minimally rigid strips the bandwidth does not grow
+  with N). The step is tried on the previous QP's active set, corrected by a few primal-dual
+  active-set steps, and kept when it satisfies the QP's optimality conditions; only when that
+  fails is PIQP called (sparse, H's fixed pattern, set up once per shape, updated in place).
 """
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..backends import kernels
 from ..backends.banded import BandLayout, BandStepSolver, band_layout
@@ -37,9 +37,6 @@ from .result import SolveResult
 
 CURVATURE = {"gauss-newton": kernels.GAUSS_NEWTON, "convexified": kernels.CONVEXIFIED, "newton": kernels.NEWTON}
 NATIVE_STEP_BACKENDS = ("native-daqp", "native-piqp")
-DAQP_MAX_VARS = 64
-DENSE_MAX_VARS = 120
-BAND_MAX_FRACTION = 0.25  # band storage when the half-bandwidth is at most this fraction of n
 FEASIBILITY_TOL = 1e-12
 ROUNDING_TOL = 1e-12  # rate-limit excess accepted as rounding (magnitudes are clipped exactly)
 ACTIVE_TOL = 1e-9  # a constraint this close to its bound counts as tight
@@ -54,8 +51,8 @@ class _Layout:
     hold: np.ndarray
     lookup: np.ndarray  # (n, n) slot of each Hessian entry in the output array, -1: not stored
     dense: bool
-    pattern: tuple | None  # (indices, indptr) of the stored upper triangle (sparse layouts)
-    band: BandLayout | None = None  # band storage (sparse layouts with a narrow band)
+    pattern: tuple | None  # (indices, indptr): H's structural upper triangle (band layouts, for PIQP)
+    band: BandLayout | None = None  # band storage (non-dense layouts)
 
     @property
     def diagonal(self) -> np.ndarray:
@@ -65,8 +62,8 @@ class _Layout:
 
 @lru_cache(maxsize=64)
 def layout(structure_key: tuple, dense: bool) -> _Layout:
-    """The compiled model's layout for one problem shape (dense: row-major n x n; sparse: the upper
-    triangle of H's structural pattern in CSC order, followers coupled by an edge or equal)."""
+    """The compiled model's layout for one problem shape: dense (row-major n x n) or band storage
+    (:func:`relaxmpc.backends.banded.band_layout`, followers coupled by an edge or equal)."""
     from ..problems import _structure
 
     _, N, edges, Np, Nc = structure_key
@@ -75,24 +72,15 @@ def layout(structure_key: tuple, dense: bool) -> _Layout:
     head = np.array([b - 1 for _, b in edges], dtype=np.int64)
     F = N - 1
     n = 2 * F * Nc
+    hold = np.array(st.hold, dtype=float)
     if dense:
-        return _Layout(tail, head, np.array(st.hold, dtype=float), np.arange(n * n).reshape(n, n), True, None)
+        return _Layout(tail, head, hold, np.arange(n * n).reshape(n, n), True, None)
     coupled = np.eye(F, dtype=bool)
     for a, b in edges:
         if a > 0:
             coupled[a - 1, b - 1] = coupled[b - 1, a - 1] = True
     band = band_layout(coupled, Nc)
-    if band.kd + 1 <= BAND_MAX_FRACTION * n:
-        return _Layout(tail, head, np.array(st.hold, dtype=float), band.lookup, False, band.pattern, band)
-    structure = sp.csc_matrix(sp.kron(np.ones((Nc, Nc)), sp.kron(coupled.astype(float), np.ones((2, 2)))))
-    upper = sp.triu(structure, format="csc")
-    upper.sort_indices()
-    rows = upper.indices
-    cols = np.repeat(np.arange(n), np.diff(upper.indptr))
-    lookup = np.full((n, n), -1, dtype=np.int64)
-    lookup[rows, cols] = np.arange(upper.nnz)
-    return _Layout(tail, head, np.array(st.hold, dtype=float), lookup, False,
-                   (upper.indices.astype(np.int64), upper.indptr.astype(np.int64)))
+    return _Layout(tail, head, hold, band.lookup, False, band.pattern, band)
 
 
 def supports(problem, backend: str) -> bool:
@@ -107,10 +95,12 @@ class _Workspace:
         from .qp import residual_qp_shape
 
         n = problem.n_vars
-        dense_qp = (backend != "native-piqp" or n <= DENSE_MAX_VARS) if dense is None else dense
-        self.layout = layout(problem._structure_key(), dense_qp)
+        key = problem._structure_key()
+        if dense is None:  # DAQP (least-distance form) and the model alone: dense; PIQP: band
+            dense = backend != "native-piqp"
+        self.layout = layout(key, dense)
         band = self.layout.band
-        self.H = np.zeros(n * n if self.layout.dense else band.size if band else len(self.layout.pattern[0]))
+        self.H = np.zeros(n * n if self.layout.dense else band.size)
         self.band = BandStepSolver(band, 2 * problem.n_followers) if band else None
         self.g = np.zeros(n)
         self.n, self.width = n, 2 * problem.n_followers
@@ -126,6 +116,11 @@ class _Workspace:
         else:  # the model alone (dense), for the residual-form QP routes
             self.qp = None
 
+    @property
+    def basis(self) -> np.ndarray:
+        """What maps :meth:`solve_step`'s solution to the step (least-distance form; else empty)."""
+        return self.A
+
     def matrix(self) -> np.ndarray:
         """H as a dense array (view for dense layouts)."""
         if self.layout.dense:
@@ -133,35 +128,27 @@ class _Workspace:
         return self.sparse_full().toarray()
 
     def sparse_data(self) -> np.ndarray:
-        """H's values on the sparse upper pattern (``layout.pattern``)."""
-        return self.H[self.layout.band.gather] if self.band else self.H
+        """H's values on the sparse upper pattern (``layout.pattern``; band layouts)."""
+        return self.H[self.layout.band.gather]
 
     def sparse_full(self) -> sp.csc_matrix:
-        """H (sparse layout) as a full symmetric CSC matrix."""
+        """H (band layout) as a full symmetric CSC matrix."""
         indices, indptr = self.layout.pattern
         upper = sp.csc_matrix((self.sparse_data(), indices, indptr), shape=(self.n, self.n))
         return sp.csc_matrix(upper + sp.triu(upper, 1).T)
 
     def positive_definite(self) -> bool:
-        """Whether the sparse H is positive definite: its band Cholesky factorization succeeds
-        (band layouts, factor kept), or an LDLᵀ-like factorization without off-diagonal pivoting
-        (SuperLU in symmetric mode) has a positive diagonal."""
-        if self.band:
-            return self.band.positive_definite(self.H)
-        try:
-            lu = spla.splu(self.sparse_full(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                           options={"SymmetricMode": True})
-        except RuntimeError:  # exactly singular
-            return False
-        return bool(np.array_equal(lu.perm_r, lu.perm_c) and np.all(lu.U.diagonal() > 0))
+        """Whether the band H is positive definite (its Cholesky factor is then kept)."""
+        return self.band.positive_definite(self.H)
 
     def solve_step(self, upper, lower):
         """The step QP's solution (None on failure) and the QP result; ``upper``, ``lower`` from
-        :func:`~relaxmpc.backends.kernels.step_bounds` (least-distance data already in A, f)."""
+        :func:`~relaxmpc.backends.kernels.step_bounds` (least-distance data already in A, f;
+        the solution is then w, and the step ``A[:n] w``: see :attr:`basis`)."""
         n = self.n
         if self.least_distance:
             out = self.qp.solve(self.A, self.f, upper, lower)
-            return (None if out.z is None else self.A[:n] @ out.z), out
+            return out.z, out
         H = self.H.reshape(n, n) if self.layout.dense else self.sparse_data()
         out = self.qp.solve(H, self.g, lower[:n], upper[:n], lower[n:], upper[n:])
         if self.band and out.z is not None:
@@ -170,8 +157,9 @@ class _Workspace:
 
     def band_step(self, definite: bool, upper, lower):
         """Band layouts: the QP's solution without PIQP when H is positive definite and either
-        its unconstrained minimizer is feasible or the previous active set is optimal (None
-        otherwise)."""
+        its unconstrained minimizer is feasible or an active set predicted from the previous QP
+        (the first time: the constraints tight at z) is optimal after at most a few
+        corrections (None otherwise)."""
         if not definite:
             return None
         n, g = self.n, self.g
@@ -184,6 +172,8 @@ class _Workspace:
                 np.all(Dstep >= dlo - tol):
             self.band.active = None
             return step
+        if self.band.active is None:  # no QP solved yet: start from the constraints tight at z
+            self.band.remember(np.zeros(n), lo, hi, dlo, dhi)
         return self.band.predicted_step(self.H, g, lo, hi, dlo, dhi)
 
 
@@ -205,17 +195,17 @@ _SHARED: dict = {}
 kernels.warm_up()  # at import: the first timed solve should not load the compiled kernels
 
 
-def sparse_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int) -> bool:
-    """Fill ``ws.H``, ``ws.g`` (sparse layout) with the model at z, chosen as
+def band_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int) -> bool:
+    """Fill ``ws.H``, ``ws.g`` (band layout) with the model at z, chosen as
     :func:`~relaxmpc.backends.kernels.prepare_dense_step` chooses it for dense layouts: the Newton
     model when its Hessian is positive definite, else with the constraints tight at z stiffened,
-    else the convexified model. Returns whether the H left is known to be positive definite
-    (band layouts: its factor is then kept)."""
+    else the convexified model. Returns whether the H left is positive definite (its Cholesky
+    factor is then kept)."""
     lay, H, g = ws.layout, ws.H, ws.g
     args = (X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time)
     kernels.model(*args, curvature, lay.lookup, H, g)
     if curvature != kernels.NEWTON:
-        return bool(ws.band) and ws.positive_definite()
+        return ws.positive_definite()
     if ws.positive_definite():
         return True
     weight = max(1.0, float(np.max(np.abs(H[lay.diagonal]))))
@@ -223,7 +213,7 @@ def sparse_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature
                               lay.lookup, H) and ws.positive_definite():
         return True
     kernels.model(*args, kernels.CONVEXIFIED, lay.lookup, H, g)
-    return bool(ws.band) and ws.positive_definite()
+    return ws.positive_definite()
 
 
 def dense_model(problem: DistanceMPC, z: np.ndarray, curvature: int) -> tuple[np.ndarray, np.ndarray]:
@@ -243,26 +233,9 @@ def dense_model(problem: DistanceMPC, z: np.ndarray, curvature: int) -> tuple[np
     return ws.matrix().copy(), ws.g.copy()
 
 
-@functools.cache
-def _blas_controller():
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
-
-
 def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess=None,
                      workspace: dict | None = None) -> SolveResult:
-    """One SCP run from one start (``settings.starts`` is handled by the caller).
-
-    Above ``DAQP_MAX_VARS`` variables the run holds BLAS to one thread: its factorizations are
-    small, and OpenBLAS waking its threads for each one made them 10x slower on two cores."""
-    if problem.n_vars <= DAQP_MAX_VARS:
-        return _solve(problem, backend, settings, initial_guess, workspace)
-    with _blas_controller().limit(limits=1, user_api="blas"):
-        return _solve(problem, backend, settings, initial_guess, workspace)
-
-
-def _solve(problem: DistanceMPC, backend: str, settings, initial_guess, workspace) -> SolveResult:
+    """One SCP run from one start (``settings.starts`` is handled by the caller)."""
     start = time.perf_counter()
     ws = _workspace(problem, backend, workspace)
     lay = ws.layout
@@ -291,6 +264,9 @@ def _solve(problem: DistanceMPC, backend: str, settings, initial_guess, workspac
     H, g = ws.H, ws.g
     upper, lower = np.empty(2 * n), np.empty(2 * n)
     verified_before = ws.band.verified if ws.band else 0
+    no_basis = ws.A[:0]
+    if ws.band:  # no active set carried over from another solve: each call stands alone
+        ws.band.active = None
     for iteration in range(1, settings.max_iterations + 1):
         used_radius = radius if feasible else v + float(np.max(np.abs(z))) + 1.0
         if lay.dense:
@@ -299,8 +275,8 @@ def _solve(problem: DistanceMPC, backend: str, settings, initial_guess, workspac
                 lay.lookup, H, g, upper, lower, ws.A, ws.f, FEASIBILITY_TOL, ACTIVE_TOL, ws.least_distance)
         else:
             kernels.step_bounds(z, inc, v, rate, used_radius, upper, lower)
-            definite = sparse_model(ws, problem, z, X, res, inc, curvature)
-            step = ws.band_step(definite, upper, lower) if ws.band else None
+            definite = band_model(ws, problem, z, X, res, inc, curvature)
+            step = ws.band_step(definite, upper, lower)
             inside = step is not None
         if inside:
             closed_form += 1
@@ -321,8 +297,8 @@ def _solve(problem: DistanceMPC, backend: str, settings, initial_guess, workspac
                 break
         if lay.dense:
             z_new, step, predicted, step_size, violation, J_new = kernels.advance(
-                z, step, H, g, v, rate, free, hold, tail, head, targets, previous, q, r, Te,
-                X_new, res_new, inc_new)
+                z, step, no_basis if inside else ws.basis, H, g, v, rate, free, hold, tail, head, targets,
+                previous, q, r, Te, X_new, res_new, inc_new)
         else:
             z_new = np.clip(z + step, -v, v)
             step = z_new - z
@@ -366,11 +342,5 @@ def _solve(problem: DistanceMPC, backend: str, settings, initial_guess, workspac
 
 
 def _sparse_product(ws: _Workspace, step: np.ndarray) -> np.ndarray:
-    """H @ step for a sparse layout (the stored upper triangle; the diagonal is each column's
-    last entry; band layouts: one band product)."""
-    if ws.band:
-        return ws.band.product(ws.H, step)
-    indices, indptr = ws.layout.pattern
-    data = ws.sparse_data()
-    upper = sp.csc_matrix((data, indices, indptr), shape=(ws.n, ws.n))
-    return upper @ step + upper.T @ step - data[indptr[1:] - 1] * step
+    """H @ step for a band layout."""
+    return ws.band.product(ws.H, step)
