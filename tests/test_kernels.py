@@ -160,10 +160,22 @@ def test_predicted_active_set_step_is_the_qp_solution():
     step = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
     assert step is not None
     np.testing.assert_allclose(step, reference, atol=1e-7)
-    # drop one active bound from the prediction: the result is refused or still optimal
-    solver.active[int(np.flatnonzero(solver.active)[0])] = 0
-    wrong = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
-    assert wrong is None or np.allclose(wrong, reference, atol=1e-7)
+    right = solver.active.copy()
+    # one active bound left out of the prediction: a primal-dual correction puts it back
+    dropped = int(np.flatnonzero(solver.active)[0])
+    solver.active[dropped] = 0
+    corrected = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+    assert corrected is not None
+    np.testing.assert_allclose(corrected, reference, atol=1e-7)
+    assert solver.active[dropped] == right[dropped]
+    # badly wrong predictions: refused (the caller then solves the QP) or still the optimum
+    for seed in range(5):
+        wrong_set = right.copy()
+        pick = np.random.default_rng(seed).choice(2 * n, 12, replace=False)
+        wrong_set[pick] = np.where(wrong_set[pick] == 0, 1, 0)
+        solver.active = wrong_set
+        answer = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+        assert answer is None or np.allclose(answer, reference, atol=1e-7)
 
 
 def test_band_route_matches_the_dense_route():

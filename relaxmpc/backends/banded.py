@@ -14,8 +14,12 @@ The step QP
 iteration's, which rarely changes near a solution): the fixed inputs and the steps tied together
 by active rate rows are eliminated (:func:`active_set_step`; the reduced Hessian keeps the band),
 and the solution is returned only if it is primal feasible and its multipliers have the right
-signs. For a convex QP those conditions are sufficient, so it is the QP's exact solution;
-otherwise the caller solves the QP with PIQP.
+signs. For a convex QP those conditions are sufficient, so it is the QP's exact solution. A wrong
+prediction is corrected by a few primal-dual active-set steps (:meth:`BandStepSolver.predicted_step`);
+if that does not end at an optimal set, the caller solves the QP with PIQP.
+
+The band Cholesky, solve and product are compiled loops: at these sizes (kd ~ 24) LAPACK's
+``dpbtrf`` runs its unblocked path, one level-2 call per column, and took 2x longer.
 """
 
 from __future__ import annotations
@@ -49,8 +53,6 @@ class BandLayout:
     perm: np.ndarray
     position: np.ndarray
     lookup: np.ndarray
-    slot_row: np.ndarray  # band position of each slot's row and column (-1: unused corner)
-    slot_col: np.ndarray
     pattern: tuple  # (indices, indptr): the structural upper triangle (CSC, original order)
     gather: np.ndarray  # slot of each entry of ``pattern`` (the sparse QP's P data)
 
@@ -79,13 +81,9 @@ def band_layout(coupled: np.ndarray, control_horizon: int) -> BandLayout:
     fa, fb = np.nonzero(coupled)
     kd = int(2 * Nc * (np.max(np.abs(rank[fa] - rank[fb])) + 1) - 1)
     lookup = np.full((n, n), -1, dtype=np.int64)
-    slot_row = np.full((kd + 1) * n, -1, dtype=np.int64)
-    slot_col = np.full((kd + 1) * n, -1, dtype=np.int64)
     for j in range(n):
         i = np.arange(max(0, j - kd), j + 1)
-        slots = (kd + i - j) * n + j
-        lookup[perm[i], perm[j]] = slots
-        slot_row[slots], slot_col[slots] = i, j
+        lookup[perm[i], perm[j]] = (kd + i - j) * n + j
     structure = sp.csc_matrix(sp.kron(np.ones((Nc, Nc)), sp.kron(coupled.astype(float), np.ones((2, 2)))))
     structure.eliminate_zeros()  # kron of block formats stores the zero blocks
     upper = sp.triu(structure, format="csc")
@@ -94,8 +92,7 @@ def band_layout(coupled: np.ndarray, control_horizon: int) -> BandLayout:
     c = np.repeat(np.arange(n), np.diff(upper.indptr))
     gather = np.where(lookup[r, c] >= 0, lookup[r, c], lookup[c, r])
     assert np.all(gather >= 0), "a coupled pair outside the band"
-    return BandLayout(n, kd, perm, position, lookup, slot_row, slot_col,
-                      (r, upper.indptr.astype(np.int64)), gather)
+    return BandLayout(n, kd, perm, position, lookup, (r, upper.indptr.astype(np.int64)), gather)
 
 
 class BandStepSolver:
@@ -154,7 +151,7 @@ class BandStepSolver:
         if self.active is None:
             return None
         lay, w = self.layout, self.width
-        act = self.active
+        act, previous = self.active, None
         tol = PRIMAL_TOL * max(1.0, float(np.max(np.abs(g))))
         dual = DUAL_TOL * max(1.0, float(np.max(np.abs(g))))
         for _ in range(CORRECTIONS + 1):
@@ -173,15 +170,14 @@ class BandStepSolver:
             value = np.concatenate([step, Dstep])
             new[(act == 0) & (value > np.concatenate([hi, dhi]) + tol)] = 1
             new[(act == 0) & (value < np.concatenate([lo, dlo]) - tol)] = -1
-            if np.array_equal(new, act):
-                return None
-            act = new
+            if np.array_equal(new, act) or (previous is not None and np.array_equal(new, previous)):
+                return None  # no progress, or cycling between two sets
+            previous, act = act, new
         return None
 
 
 # ------------------------------------------------------------------ compiled band linear algebra
-# LAPACK's band Cholesky (dpbtrf) takes its unblocked path at these sizes (kd ~ 24), one level-2
-# call per column: ~150 µs at n = 152, where the loops below take ~25 µs (tests compare them).
+# (LAPACK's dpbtrf: 150-180 µs at n = 152, kd = 23; these loops: ~70 µs; tests compare them)
 @njit(cache=True)
 def band_cholesky(ab, kd, n):
     """In-place upper band Cholesky ``H = UᵀU`` of ``ab`` (flat, ``ab[(kd + i - j) n + j] =
@@ -258,23 +254,32 @@ def active_set_step(ab, kd, perm, position, g, lo, hi, dlo, dhi, act, width, pri
         if act[i] != 0:
             own[i] = 1
             value[i] = hi[i] if act[i] > 0 else lo[i]
-        if i < w and act[n + i] != 0:
-            if own[i] != 0:
-                return -1, step, mult
+        if i < w and act[n + i] != 0:  # the first-step rate row bounds δ_i alone
+            bound = dhi[i] if act[n + i] > 0 else dlo[i]
+            if own[i] != 0:  # both bounds of δ_i active: keep the binding one, else degenerate
+                if act[i] != act[n + i]:
+                    return -1, step, mult
+                if (act[i] > 0 and bound >= value[i]) or (act[i] < 0 and bound <= value[i]):
+                    continue
             own[i] = 2
-            value[i] = dhi[i] if act[n + i] > 0 else dlo[i]
+            value[i] = bound
+    # link[i]: rate row i (i >= w) ties δ_i to δ_{i-w}; a row that would tie two fixed inputs
+    # together is left out (its feasibility is checked at the end, its multiplier is 0)
+    link = np.zeros(n, np.bool_)
+    for i in range(w, n):
+        link[i] = act[n + i] != 0
     for b in range(w):
         s = 0
         while s < steps:
             end = s
-            while end + 1 < steps and act[n + b + (end + 1) * w] != 0:
-                end += 1
-            fixed_at = -1
-            for t in range(s, end + 1):
-                if own[b + t * w] != 0:
+            fixed_at = s if own[b + s * w] != 0 else -1
+            while end + 1 < steps and link[b + (end + 1) * w]:
+                if own[b + (end + 1) * w] != 0:
                     if fixed_at >= 0:
-                        return -1, step, mult  # two fixed inputs in one group
-                    fixed_at = t
+                        link[b + (end + 1) * w] = False
+                        break
+                    fixed_at = end + 1
+                end += 1
             if fixed_at >= 0:
                 for t in range(fixed_at + 1, end + 1):
                     i = b + t * w
@@ -351,7 +356,7 @@ def active_set_step(ab, kd, perm, position, g, lo, hi, dlo, dhi, act, width, pri
         s = 0
         while s < steps:
             end = s
-            while end + 1 < steps and act[n + b + (end + 1) * w] != 0:
+            while end + 1 < steps and link[b + (end + 1) * w]:
                 end += 1
             fixed_at = -1
             for t in range(s, end + 1):
@@ -389,3 +394,19 @@ def active_set_step(ab, kd, perm, position, g, lo, hi, dlo, dhi, act, width, pri
         if d > dhi[i] + tol or d < dlo[i] - tol:
             optimal = False
     return (1 if optimal else 0), step, mult
+
+
+def warm_up() -> None:
+    """Compile (first run) or load (cached) the band kernels on a tiny problem, so that the first
+    solve of a process is not charged for them."""
+    n, kd = 2, 1
+    ab = np.array([0.0, 0.5, 2.0, 2.0])  # H = [[2, 0.5], [0.5, 2]] in upper band storage
+    x, out = np.ones(n), np.empty(n)
+    band_product(ab, kd, n, x, out)
+    factor = ab.copy()
+    band_cholesky(factor, kd, n)
+    band_solve(factor, kd, n, x)
+    order = np.arange(n, dtype=np.int64)
+    bounds = np.ones(n)
+    active_set_step(ab, kd, order, order, x, -bounds, bounds, -bounds, bounds, np.zeros(2 * n, np.int8), 1,
+                    PRIMAL_TOL, DUAL_TOL)

@@ -78,7 +78,7 @@ class SCPSettings:
     ``starts``: SCP runs from ``starts`` distinct points of :func:`start_points` (the given start,
     zero, the previous inputs held, then seeded random points of the input box) and keeps the
     best answer. The default, 3, reaches the best known value on 99.6 % of
-    the generated comparison set where the given start alone reaches 87.5 % (README, "Local
+    the generated comparison set where the given start alone reaches 89.6 % (README, "Local
     minima"); the closed loop uses 1, its warm start (see :func:`relaxmpc.sim.simulate`).
     """
 

@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from ..backends import kernels
+from ..backends import banded, kernels
 from ..backends.banded import BandLayout, BandStepSolver, band_layout
 from ..backends.native import DaqpLeastDistanceQP, PiqpStepQP
 from ..problems import DistanceMPC
@@ -193,6 +193,7 @@ def _workspace(problem: DistanceMPC, backend: str, workspace: dict | None) -> _W
 
 _SHARED: dict = {}
 kernels.warm_up()  # at import: the first timed solve should not load the compiled kernels
+banded.warm_up()
 
 
 def band_model(ws: _Workspace, problem: DistanceMPC, z, X, res, inc, curvature: int) -> bool:
