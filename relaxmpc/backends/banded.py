@@ -35,7 +35,8 @@ from .kernels import njit
 PRIMAL_TOL = 1e-10  # feasibility of the inactive constraints at the predicted solution
 DUAL_TOL = 1e-10  # multiplier sign tolerance, relative to max(1, |g|_inf)
 ACTIVE_TOL = 1e-8  # a constraint this close to its bound at a QP solution is predicted active
-CORRECTIONS = 10  # primal-dual active-set corrections of a wrong prediction before PIQP
+CORRECTIONS = 10  # primal-dual active-set corrections of a wrong prediction before PIQP ...
+DENSE_CORRECTIONS = 3  # ... and when the band is the whole matrix (each attempt costs O(n³))
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,8 @@ class BandStepSolver:
         """The QP's solution from the predicted active set, or None.
 
         :func:`active_set_step` on the prediction; while its answer is not optimal (and at most
-        ``CORRECTIONS`` times) the active set is corrected in one primal-dual active-set step:
+        ``CORRECTIONS`` times, ``DENSE_CORRECTIONS`` when the band is more than half the matrix)
+        the active set is corrected in one primal-dual active-set step:
         constraints with wrong-signed multipliers leave, violated ones enter. Each answer is
         kept only if it passes the optimality test, so a wrong prediction costs time, never
         accuracy."""
@@ -154,7 +156,8 @@ class BandStepSolver:
         act, previous = self.active, None
         tol = PRIMAL_TOL * max(1.0, float(np.max(np.abs(g))))
         dual = DUAL_TOL * max(1.0, float(np.max(np.abs(g))))
-        for _ in range(CORRECTIONS + 1):
+        corrections = DENSE_CORRECTIONS if 2 * (lay.kd + 1) > lay.n else CORRECTIONS
+        for _ in range(corrections + 1):
             status, step, mult = active_set_step(H, lay.kd, lay.perm, lay.position, g, lo, hi, dlo, dhi, act,
                                                  w, PRIMAL_TOL, DUAL_TOL)
             if status == 1:
