@@ -103,15 +103,13 @@ class BandStepSolver:
     def __init__(self, layout: BandLayout, width: int):
         self.layout, self.width = layout, width
         self.factor = np.empty(layout.size)
-        self.factored = False
         self.active = None  # int8 (2n): +1 upper, -1 lower, 0 inactive; bounds then rate rows
         self.verified = 0  # steps found on the predicted active set
 
     def positive_definite(self, H: np.ndarray) -> bool:
         """Cholesky-factorize the band H (kept for :meth:`free_step`); False when it fails."""
         self.factor[:] = H
-        self.factored = band_cholesky(self.factor, self.layout.kd, self.layout.n)
-        return self.factored
+        return band_cholesky(self.factor, self.layout.kd, self.layout.n)
 
     def free_step(self, g: np.ndarray) -> np.ndarray:
         """The unconstrained minimizer ``-H⁻¹g`` (after a successful :meth:`positive_definite`)."""
@@ -131,10 +129,15 @@ class BandStepSolver:
         result[lay.perm] = out
         return result
 
-    def remember(self, step, lo, hi, dlo, dhi) -> None:
-        """Predict the next QP's active set from this QP's solution."""
+    def rate_rows(self, step: np.ndarray) -> np.ndarray:
+        """``D step``: each input's change from the step before (the first step: the step itself)."""
         Dstep = step.copy()
         Dstep[self.width:] -= step[:-self.width]
+        return Dstep
+
+    def remember(self, step, lo, hi, dlo, dhi) -> None:
+        """Predict the next QP's active set from this QP's solution."""
+        Dstep = self.rate_rows(step)
         scale_b = np.maximum(1.0, np.abs(hi - lo))
         scale_r = np.maximum(1.0, np.abs(dhi - dlo))
         upper = np.concatenate([step >= hi - ACTIVE_TOL * scale_b, Dstep >= dhi - ACTIVE_TOL * scale_r])
@@ -166,8 +169,7 @@ class BandStepSolver:
                 return step
             if status < 0:
                 return None
-            Dstep = step.copy()
-            Dstep[w:] -= step[:-w]
+            Dstep = self.rate_rows(step)
             new = act.copy()
             new[((act > 0) & (mult < -dual)) | ((act < 0) & (mult > dual))] = 0
             value = np.concatenate([step, Dstep])
@@ -247,7 +249,6 @@ def active_set_step(ab, kd, perm, position, g, lo, hi, dlo, dhi, act, width, pri
     n = g.size
     w = width
     steps = n // w
-    known = np.zeros(n, np.bool_)  # value fixed (own constraint or through a fixed group)
     own = np.zeros(n, np.int64)  # 0: none, 1: bound, 2: first-step rate row
     value = np.zeros(n)
     rep = np.full(n, -1, np.int64)  # representative (original index) of a free group member
@@ -290,8 +291,6 @@ def active_set_step(ab, kd, perm, position, g, lo, hi, dlo, dhi, act, width, pri
                 for t in range(fixed_at - 1, s - 1, -1):
                     i = b + t * w
                     value[i] = value[i + w] - (dhi[i + w] if act[n + i + w] > 0 else dlo[i + w])
-                for t in range(s, end + 1):
-                    known[b + t * w] = True
             else:
                 r0 = b + s * w
                 value[r0] = 0.0  # offsets within the group

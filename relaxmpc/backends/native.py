@@ -138,6 +138,17 @@ def _piqp_settings(solver) -> None:
     s.verbose = False
 
 
+def _piqp_load(solver, make, P, c, G, h_l, h_u, x_l, x_u):
+    """``solver`` updated in place with a QP of its shape, or (None) ``make()`` set up with it."""
+    if solver is None:
+        solver = make()
+        _piqp_settings(solver)
+        solver.setup(P, c, None, None, G, h_l, h_u, x_l, x_u)
+    else:
+        solver.update(P=P, c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
+    return solver
+
+
 def _piqp_solve(solver, start: float, n_vars: int) -> QPResult:
     """Solve a set-up PIQP solver and map its result (the first ``n_vars`` entries of x)."""
     status = solver.solve()
@@ -174,24 +185,15 @@ class PiqpResidualQP:
             Ad = A.toarray() if sp.issparse(A) else np.asarray(A)
             P = np.asfortranarray(2.0 * (q * Ad.T @ Ad + r * self.D_dense.T @ self.D_dense))
             g = 2.0 * (q * Ad.T @ c - r * self.D_dense.T @ d0)
-            if self.solver is None:
-                self.solver = self.piqp.DenseSolver()
-                _piqp_settings(self.solver)
-                self.solver.setup(P, g, None, None, np.asfortranarray(self.D_dense), h_l, h_u, lo, hi)
-            else:
-                self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
+            self.solver = _piqp_load(self.solver, self.piqp.DenseSolver, P, g, np.asfortranarray(self.D_dense),
+                                     h_l, h_u, lo, hi)
         else:
             # condensed with a sparse upper-triangular P (PIQP's sparse interface reads only the
             # upper triangle; a full P, or the lifted form, stalls at the iteration limit)
             A = _as_csr(A)
             P = self._upper.values(2.0 * (q * (A.T @ A) + r * self._DtD), A)
             g = 2.0 * (q * (A.T @ c) - r * (self.D.T @ d0))
-            if self.solver is None:
-                self.solver = self.piqp.SparseSolver()
-                _piqp_settings(self.solver)
-                self.solver.setup(P, g, None, None, self.D, h_l, h_u, lo, hi)
-            else:
-                self.solver.update(P=P, c=g, h_l=h_l, h_u=h_u, x_l=lo, x_u=hi)
+            self.solver = _piqp_load(self.solver, self.piqp.SparseSolver, P, g, self.D, h_l, h_u, lo, hi)
         return _piqp_solve(self.solver, start, self.shape.n_vars)
 
 
@@ -377,12 +379,8 @@ class PiqpStepQP:
         n = self.shape.n_vars
         P = (sp.csc_matrix((H, *self.pattern), shape=(n, n)) if self.pattern is not None
              else np.asfortranarray(H))
-        if self.solver is None:
-            self.solver = self.piqp.SparseSolver() if self.pattern is not None else self.piqp.DenseSolver()
-            _piqp_settings(self.solver)
-            self.solver.setup(P, g, None, None, self.D, dlo, dhi, lo, hi)
-        else:
-            self.solver.update(P=P, c=g, h_l=dlo, h_u=dhi, x_l=lo, x_u=hi)
+        make = self.piqp.SparseSolver if self.pattern is not None else self.piqp.DenseSolver
+        self.solver = _piqp_load(self.solver, make, P, g, self.D, dlo, dhi, lo, hi)
         return _piqp_solve(self.solver, start, self.shape.n_vars)
 
 

@@ -141,10 +141,9 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
     res = problem.residuals_from_features(X)
     inc = D @ z - d0
     J = float(q * res @ res + r * inc @ inc)
-    history: list[dict] = [dict(iteration=0, objective=J, predicted=np.nan, actual=np.nan,
-                                radius=radius, step=0.0, accepted=True)]
+    history: list[dict] = [trust_region.record(0, J, radius)]
     qp_iterations, qp_time = 0, 0.0
-    status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
+    status, message = trust_region.unfinished(settings)
     for iteration in range(1, settings.max_iterations + 1):
         A = problem.jacobian_from_features(X)
         c = res - A @ z
@@ -173,11 +172,9 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
                 inc = D @ z - d0
                 J = float(q * res @ res + r * inc @ inc)
                 feasible = True
-                history.append(dict(iteration=iteration, objective=J, predicted=np.nan, actual=np.nan,
-                                    radius=used_radius, step=np.nan, accepted=True))
+                history.append(trust_region.record(iteration, J, used_radius, step=np.nan))
                 continue
-            status = "infeasible" if out.status == "infeasible" else "solver_error"
-            message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
+            status, message = trust_region.qp_failed(out, iteration)
             break
         z_new = problem.repair(out.z)  # unchanged when already feasible
         lin = c + A @ z_new
@@ -185,9 +182,8 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         predicted = model_old - float(q_model * lin @ lin + r_model * inc_new @ inc_new)
         step = float(np.max(np.abs(z_new - z)))
         if trust_region.converged(settings, feasible, predicted, step, J):
-            status, message = "optimal", "predicted decrease and step below tolerance"
-            history.append(dict(iteration=iteration, objective=J, predicted=predicted,
-                                actual=np.nan, radius=used_radius, step=step, accepted=False))
+            status, message = trust_region.CONVERGED
+            history.append(trust_region.record(iteration, J, used_radius, step, predicted, accepted=False))
             break
         X_new = problem.features(z_new)
         res_new = problem.residuals_from_features(X_new)
@@ -195,14 +191,13 @@ def solve_scp(problem: MPCProblem, backend: str | None = None, settings: SCPSett
         actual = J - J_new
         accepted, radius = trust_region.ratio_test(settings, feasible, predicted, actual, radius, step,
                                                    max_radius)
-        history.append(dict(iteration=iteration, objective=J_new if accepted else J,
-                            predicted=predicted, actual=actual, radius=used_radius, step=step,
-                            accepted=accepted))
+        history.append(trust_region.record(iteration, J_new if accepted else J, used_radius, step, predicted,
+                                            actual, accepted))
         if accepted:
             z, X, res, J, inc = z_new, X_new, res_new, J_new, inc_new
             feasible = True
         if radius < settings.min_radius:
-            status, message = "optimal", "trust region collapsed: no further decrease possible"
+            status, message = trust_region.COLLAPSED
             break
     U = z.reshape(problem.input_shape)
     n_iter = len(history) - 1

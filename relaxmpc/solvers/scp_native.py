@@ -165,8 +165,7 @@ class _Workspace:
         n, g = self.n, self.g
         lo, hi, dlo, dhi = lower[:n], upper[:n], lower[n:], upper[n:]
         step = self.band.free_step(g)
-        Dstep = step.copy()
-        Dstep[self.width:] -= step[:-self.width]
+        Dstep = self.band.rate_rows(step)
         tol = FEASIBILITY_TOL
         if np.all(step <= hi + tol) and np.all(step >= lo - tol) and np.all(Dstep <= dhi + tol) and \
                 np.all(Dstep >= dlo - tol):
@@ -258,10 +257,9 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
     max_radius = settings.max_radius or 2.0 * v
     feasible = kernels.box_violation(z, previous, v, rate, width) <= 1e-9
     J = evaluate(z, X, res, inc)
-    history: list[dict] = [dict(iteration=0, objective=J, predicted=np.nan, actual=np.nan,
-                                radius=radius, step=0.0, accepted=True)]
+    history: list[dict] = [trust_region.record(0, J, radius)]
     qp_iterations, qp_time, closed_form = 0, 0.0, 0
-    status, message = "max_iterations", f"no convergence in {settings.max_iterations} iterations"
+    status, message = trust_region.unfinished(settings)
     H, g = ws.H, ws.g
     upper, lower = np.empty(2 * n), np.empty(2 * n)
     verified_before = ws.band.verified if ws.band else 0
@@ -290,11 +288,9 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
                     z = problem.interior_point()
                     J = evaluate(z, X, res, inc)
                     feasible = True
-                    history.append(dict(iteration=iteration, objective=J, predicted=np.nan, actual=np.nan,
-                                        radius=used_radius, step=np.nan, accepted=True))
+                    history.append(trust_region.record(iteration, J, used_radius, step=np.nan))
                     continue
-                status = "infeasible" if out.status == "infeasible" else "solver_error"
-                message = f"QP {out.status} at iteration {iteration} {out.message}".strip()
+                status, message = trust_region.qp_failed(out, iteration)
                 break
         if lay.dense:
             z_new, step, predicted, step_size, violation, J_new = kernels.advance(
@@ -303,36 +299,34 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
         else:
             z_new = np.clip(z + step, -v, v)
             step = z_new - z
-            predicted = -float(g @ step + 0.5 * step @ _sparse_product(ws, step))
+            predicted = -float(g @ step + 0.5 * step @ ws.band.product(H, step))
             step_size = float(np.max(np.abs(step)))
             violation = kernels.box_violation(z_new, previous, v, rate, width)
             J_new = None
         if violation > ROUNDING_TOL:  # the QP solution left the feasible set by more than rounding
             z_new = problem.repair(z_new)
             step = z_new - z
-            Hs = ws.matrix() @ step if lay.dense else _sparse_product(ws, step)
+            Hs = ws.matrix() @ step if lay.dense else ws.band.product(H, step)
             predicted = -float(g @ step + 0.5 * step @ Hs)
             step_size = float(np.max(np.abs(step)))
             J_new = None
         if trust_region.converged(settings, feasible, predicted, step_size, J):
-            status, message = "optimal", "predicted decrease and step below tolerance"
-            history.append(dict(iteration=iteration, objective=J, predicted=predicted,
-                                actual=np.nan, radius=used_radius, step=step_size, accepted=False))
+            status, message = trust_region.CONVERGED
+            history.append(trust_region.record(iteration, J, used_radius, step_size, predicted, accepted=False))
             break
         if J_new is None:
             J_new = evaluate(z_new, X_new, res_new, inc_new)
         actual = J - J_new
         accepted, radius = trust_region.ratio_test(settings, feasible, predicted, actual, radius, step_size,
                                                    max_radius)
-        history.append(dict(iteration=iteration, objective=J_new if accepted else J,
-                            predicted=predicted, actual=actual, radius=used_radius, step=step_size,
-                            accepted=accepted))
+        history.append(trust_region.record(iteration, J_new if accepted else J, used_radius, step_size, predicted,
+                                            actual, accepted))
         if accepted:
             z, J = z_new, J_new
             X, X_new, res, res_new, inc, inc_new = X_new, X, res_new, res, inc_new, inc
             feasible = True
         if radius < settings.min_radius:
-            status, message = "optimal", "trust region collapsed: no further decrease possible"
+            status, message = trust_region.COLLAPSED
             break
     U = z.reshape(problem.input_shape)
     return SolveResult(status, float(J), U, len(history) - 1, qp_time, method="scp", solver=backend,
@@ -340,8 +334,3 @@ def solve_scp_native(problem: DistanceMPC, backend: str, settings, initial_guess
                        history=history, stats={"settings": settings, "closed_form_steps": closed_form,
                                                         "active_set_steps": (ws.band.verified - verified_before
                                                                              if ws.band else 0)})
-
-
-def _sparse_product(ws: _Workspace, step: np.ndarray) -> np.ndarray:
-    """H @ step for a band layout."""
-    return ws.band.product(ws.H, step)

@@ -1,4 +1,5 @@
-"""The SCvx trust-region rules shared by both SCP loops: the stopping test and the ratio test."""
+"""The SCvx trust-region rules shared by both SCP loops: the stopping and ratio tests, the history
+records and the end states."""
 
 from __future__ import annotations
 
@@ -24,3 +25,26 @@ def ratio_test(settings, feasible: bool, predicted: float, actual: float, radius
     elif rho > settings.rho2:
         radius = min(max_radius, max(radius, settings.grow * step))
     return rho >= settings.rho0, radius
+
+
+CONVERGED = ("optimal", "predicted decrease and step below tolerance")
+COLLAPSED = ("optimal", "trust region collapsed: no further decrease possible")
+
+
+def unfinished(settings) -> tuple[str, str]:
+    """The end state when the iteration limit is reached."""
+    return "max_iterations", f"no convergence in {settings.max_iterations} iterations"
+
+
+def qp_failed(out, iteration: int) -> tuple[str, str]:
+    """The end state after a step QP without a solution."""
+    status = "infeasible" if out.status == "infeasible" else "solver_error"
+    return status, f"QP {out.status} at iteration {iteration} {out.message}".strip()
+
+
+def record(iteration: int, objective: float, radius: float, step: float = 0.0, predicted: float = np.nan,
+           actual: float = np.nan, accepted: bool = True) -> dict:
+    """One entry of an SCP history (iteration 0: the start; a restart: an accepted entry without
+    a step)."""
+    return dict(iteration=iteration, objective=objective, predicted=predicted, actual=actual, radius=radius,
+                step=step, accepted=accepted)
