@@ -8,8 +8,6 @@ whole ``relaxmpc.solve`` call (median of repeats), and gaps are relative to IPOP
 
 from __future__ import annotations
 
-import csv
-import io
 import platform
 import time
 from pathlib import Path
@@ -17,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from .formation import Formation, Graph
-from .instances import atomic_write_text
+from .io import atomic_write_text, output_folder
+from .results import write_table
 from .sim import paper_scenario, simulate
 from .sim.loop import mpc_problem
 from .solvers import solve
@@ -75,8 +74,14 @@ def methods_for(n_robots: int) -> list[tuple[str, str | None, dict]]:
     return entries
 
 
-def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
-    """Benchmark rows, one per (size, graph, method, backend)."""
+def run_bench(sizes=None, progress: bool = True, family: str = "steady", extra=None) -> list[dict]:
+    """Benchmark rows, one per (size, graph, method, backend); ``family="transient"`` runs the hard
+    transient family (:mod:`relaxmpc.transient`); ``extra`` adds method entries (e.g. plug-ins)."""
+    if family == "transient":
+        from .transient import run_transient_bench
+
+        return run_transient_bench(sizes, progress=progress, extra=extra)
+    sizes = sizes or (3, 5, 10, 20, 50)
     cases = []
     for n in sizes:
         for graph in ("minimally-rigid", "complete"):
@@ -96,7 +101,7 @@ def run_bench(sizes=(3, 5, 10, 20, 50), progress: bool = True) -> list[dict]:
         problems = bench_instances(n, graph, count)
         repeats = 5 if n <= 5 else (3 if n <= 10 else 1)
         results = {}
-        for method, backend, options in methods_for(n):
+        for method, backend, options in methods_for(n) + [(e.method, e.backend, {}) for e in (extra or [])]:
             reps = 1 if backend in SLOW else repeats
             results[(method, backend)] = [_timed(p, method, backend, reps, **options) for p in problems]
         ipopt = results[("ipopt", None)]
@@ -135,17 +140,12 @@ def simulation_timing(repeats: int = 3) -> dict:
     return out
 
 
-def write_bench(rows: list[dict], sim: dict, out: Path) -> str:
+def write_bench(rows: list[dict], sim: dict, out: Path, family: str = "steady") -> str:
     """bench.csv, scaling.png and the printed table (returned)."""
     from . import plotting
 
-    out = Path(out)
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, BENCH_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    atomic_write_text(out / "bench.csv", buffer.getvalue())
+    out = output_folder(out)
+    write_table(out / "bench.csv", rows, BENCH_COLUMNS, digits=6)
     plt = plotting.plt
     fig, ax = plt.subplots(figsize=(6.4, 4.2), constrained_layout=True)
     for (method, backend) in dict.fromkeys((r["method"], r["backend"]) for r in rows):

@@ -1,18 +1,19 @@
 """The ``relaxmpc`` command line: a thin layer over the library.
 
-Bad input exits with code 2 and one line on stderr; an internal failure exits with 1 and a
-one-line hint; ``--debug`` shows tracebacks.
+Exit codes: 0 success; 2 bad input (one line on stderr naming the field); 1 internal failure (one
+line with a hint; ``--debug`` shows tracebacks); 130 interrupted (Ctrl-C: finished work is kept).
+``--plugin MODULE`` (repeatable, on any command) and the ``relaxmpc.plugins`` entry points load
+user code first, so user methods, relaxations, paths and strategies are available to every command.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 
-from .errors import InvalidInputError, RelaxmpcError, SolverNotFoundError
+from .errors import InvalidInputError, RelaxmpcError, SolverNotFoundError, UnsupportedProblemError
 
 
 class UsageError(Exception):
@@ -22,14 +23,6 @@ class UsageError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, no usage block
         raise UsageError(f"{self.prog}: {message}")
-
-
-def _finite(value: float):
-    return value if isinstance(value, (int, str, bool)) or value is None or math.isfinite(value) else None
-
-
-def _jsonable(d: dict) -> dict:
-    return {k: (_finite(v) if isinstance(v, float) else v) for k, v in d.items()}
 
 
 def _positive_float(text: str) -> float:
@@ -52,43 +45,68 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _check_relaxation(name: str) -> None:
+def _check_method(name: str | None, field: str = "--method") -> None:
+    from .solvers import METHODS
+
+    if name is not None and name not in METHODS:
+        raise InvalidInputError(field, f"unknown method {name!r}; available: {', '.join(METHODS.names())}")
+
+
+def _check_backend(name: str | None, field: str = "--backend") -> None:
+    from .qp import ROUTES
+
+    if name is not None and name not in ROUTES:
+        raise InvalidInputError(field, f"unknown backend {name!r}; available: {', '.join(ROUTES.names())}")
+
+
+def _check_relaxation(name: str | None) -> None:
     from .relaxations import RELAXATIONS
 
-    if name not in RELAXATIONS:
-        raise InvalidInputError("--bounds", f"unknown relaxation {name!r}; available: {', '.join(RELAXATIONS)}")
+    if name is not None and name not in RELAXATIONS:
+        raise InvalidInputError("--bounds", f"unknown relaxation {name!r}; available: {', '.join(RELAXATIONS.names())}")
+
+
+def _print_json(data) -> None:
+    from .io import dumps
+
+    print(dumps(data))
 
 
 # ---------------------------------------------------------------------------- commands
 def cmd_simulate(args) -> int:
-    from .instances import atomic_write_text
-    from .sim import paper_scenario, simulate
+    from .io import atomic_write_text, dumps, output_folder
+    from .sim import load_scenario, paper_scenario, simulate
 
-    if args.scenario != "paper":
-        raise InvalidInputError("--scenario", f"unknown scenario {args.scenario!r}; available: paper")
-    scenario = paper_scenario(v_lim=args.v_lim)
-    log = simulate(scenario, args.strategy, method=args.method, backend=args.backend,
-                   progress=not args.json and sys.stderr.isatty())
-    metrics = log.metrics()
+    _check_method(args.method)
+    _check_backend(args.backend)
+    _check_relaxation(args.bounds)
     if args.bounds and not args.out:
         raise InvalidInputError("--bounds", "needs --out DIR for bounds.csv and bounds.png")
-    if args.out:
-        out = Path(args.out)
+    out = output_folder(args.out) if args.out else None
+    if args.scenario == "paper":
+        scenario = paper_scenario(v_lim=args.v_lim or 5.0)
+    else:
+        scenario = load_scenario(args.scenario)
+        if args.v_lim:
+            scenario = scenario.with_(v_lim=args.v_lim)
+    strategy = args.strategy or scenario.strategy
+    log = simulate(scenario, strategy, method=args.method, backend=args.backend,
+                   progress=not args.json and sys.stderr.isatty())
+    metrics = log.metrics()
+    if out is not None:
         atomic_write_text(out / "log.csv", log.to_csv())
-        atomic_write_text(out / "metrics.json", json.dumps(_jsonable(metrics), indent=1) + "\n")
+        atomic_write_text(out / "metrics.json", dumps(metrics, indent=1) + "\n")
     if args.bounds:
         from . import plotting
-        from .relaxations import bounds_along, bounds_figure
+        from .certify import bounds_along, bounds_figure
+        from .results import write_table
 
-        _check_relaxation(args.bounds)
         rows = bounds_along(log, args.bound_every, args.bounds)
-        header = list(rows[0])
-        atomic_write_text(out / "bounds.csv", "\n".join([",".join(header)] + [",".join(str(r[h]) for h in header)
-                                                                              for r in rows]) + "\n")
-        plotting.save_png(bounds_figure(rows, f"{args.strategy}, v_lim = {args.v_lim:g} m/s, {args.bounds}"),
+        write_table(out / "bounds.csv", rows, list(rows[0]))
+        plotting.save_png(bounds_figure(rows, f"{strategy}, v_lim = {scenario.v_lim:g} m/s, {args.bounds}"),
                           out / "bounds.png")
     if args.json:
-        print(json.dumps(_jsonable(metrics)))
+        _print_json(metrics)
     else:
         for key, value in metrics.items():
             print(f"{key:>24}: {value}")
@@ -99,11 +117,14 @@ def cmd_solve(args) -> int:
     from .instances import load_instance, result_to_dict
     from .solvers import solve
 
+    _check_method(args.method)
+    _check_backend(args.backend)
     problem = load_instance(args.file, require_rigid=args.require_rigid)
-    result = solve(problem, method=args.method, backend=args.backend)
+    options = {} if args.time_limit is None else {"time_limit": args.time_limit}
+    result = solve(problem, method=args.method, backend=args.backend, **options)
     data = result_to_dict(result)
     if args.json:
-        print(json.dumps(data))
+        _print_json(data)
     else:
         print(f"status {data['status']}  J = {data['objective']:.10g}  iterations {data['iterations']}"
               f"  solve time {1e3 * data['solve_time_s']:.2f} ms  ({data['method']}/{data['solver']})")
@@ -111,9 +132,9 @@ def cmd_solve(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .experiments import reproduce
+    from .paper import reproduce
 
-    reproduce(Path(args.out), workers=args.workers, progress=True)
+    reproduce(Path(args.out), workers=args.workers, progress=True, certify=args.certify)
     print(f"wrote {args.out}/ (index: {args.out}/README.md)")
     return 0
 
@@ -122,37 +143,58 @@ def cmd_instances(args) -> int:
     from .instance_sets import generate
 
     rows = generate(Path(args.out), seed=args.seed, every=args.every, random_starts=args.random_starts,
-                    cold=args.cold, progress=True)
+                    cold=args.cold, progress=True, family=args.family, sizes=_sizes(args.sizes))
     print(f"wrote {len(rows)} instances and manifest.csv to {args.out}/")
     return 0
 
 
-def cmd_compare(args) -> int:
-    from .compare import compare, parse_methods, summary_table
+def _sizes(text: str | None):
+    if text is None:
+        return None
+    try:
+        sizes = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise InvalidInputError("--sizes", f"must be a comma list of integers, got {text!r}") from None
+    if any(n < 3 for n in sizes):
+        raise InvalidInputError("--sizes", "fleet sizes must be at least 3")
+    from .limits import LIMITS
 
-    if args.bounds:
-        _check_relaxation(args.bounds)
-    rows = compare(Path(args.instances), Path(args.out), parse_methods(args.methods), progress=True,
-                   limit=args.limit, bounds=args.bounds)
+    if any(n > LIMITS.max_robots for n in sizes):
+        raise InvalidInputError("--sizes", f"fleet sizes must be at most {LIMITS.max_robots} (max_robots)")
+    return sizes
+
+
+def cmd_compare(args) -> int:
+    from .compare import compare, parse_methods, skipped, summary_table
+
+    entries = parse_methods(args.methods)
+    _check_relaxation(args.bounds)
+    rows = compare(Path(args.instances), Path(args.out), entries, progress=True, limit=args.limit, bounds=args.bounds)
     for t in summary_table(rows):
-        print(f"{t['method']:>11} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
+        print(f"{t['method']:>14} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
               f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "
               f"iterations {t['median_iterations']:.0f}")
     print(f"wrote {args.out}/results.csv, summary.md, profile.png, convergence.png")
+    bad = [s for s in skipped(args.out) if s["field"] not in {e.label for e in entries}]
+    if bad:
+        first = bad[0]
+        raise InvalidInputError("--instances", f"skipped {len(bad)} bad instance(s), first {first['file']} "
+                                               f"({first['field']}: {first['error']}); see {args.out}/skipped.csv")
     return 0
 
 
 def cmd_bench(args) -> int:
     from .bench import run_bench, simulation_timing, write_bench
 
-    try:
-        sizes = tuple(int(v) for v in args.sizes.split(","))
-    except ValueError:
-        raise InvalidInputError("--sizes", f"must be a comma list of integers, got {args.sizes!r}") from None
-    if any(n < 3 for n in sizes):
-        raise InvalidInputError("--sizes", "fleet sizes must be at least 3")
-    rows = run_bench(sizes, progress=True)
-    print(write_bench(rows, simulation_timing(), Path(args.out)), end="")
+    sizes = _sizes(args.sizes)
+    methods = None
+    if args.methods:
+        from .compare import parse_methods
+
+        methods = parse_methods(args.methods)
+    rows = run_bench(sizes, progress=True, family=args.family, extra=methods)
+    print(write_bench(rows, simulation_timing() if args.family == "steady" else {}, Path(args.out),
+                      family=args.family), end="")
     print(f"wrote {args.out}/bench.csv, bench.txt, scaling.png")
     return 0
 
@@ -161,7 +203,14 @@ def cmd_sweep(args) -> int:
     from .sweep import load_config, run_sweep
 
     config = load_config(args.config)
-    rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler, progress=True)
+    security = None
+    if args.tls_ca_file or args.tls_cert or args.tls_key:
+        from distributed.security import Security
+
+        security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,
+                            require_encryption=True)
+    rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler, progress=True,
+                     security=security)
     print(f"{len(rows)} cases in {args.out}/results.csv")
     return 0
 
@@ -174,39 +223,52 @@ def cmd_sweep_report(args) -> int:
 
 
 # ---------------------------------------------------------------------------- parser
+def _plugin_option(p, dest: str = "plugin") -> None:
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE", dest=dest,
+                   help="import user code that registers methods, relaxations, paths, ... (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="relaxmpc", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    _plugin_option(parser, "global_plugin")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
     p = sub.add_parser("simulate", help="run a closed-loop scenario and print its metrics")
-    p.add_argument("--scenario", default="paper")
-    p.add_argument("--strategy", choices=["distance", "centroid"], default="distance")
-    p.add_argument("--v-lim", type=_positive_float, default=5.0, help="input limit (m/s)")
+    p.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
+    p.add_argument("--strategy", default=None, help="distance, centroid, absolute, or a registered strategy")
+    p.add_argument("--v-lim", type=_positive_float, default=None, help="input limit (m/s)")
     p.add_argument("--method", default=None)
     p.add_argument("--backend", default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", default=None, help="write log.csv and metrics.json here")
     p.add_argument("--bounds", default=None, help="also bound the distance MPC every --bound-every samples")
     p.add_argument("--bound-every", type=_positive_int, default=10)
+    _plugin_option(p)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("solve", help="solve one relaxmpc-instance/1 file")
     p.add_argument("file")
     p.add_argument("--method", default=None)
     p.add_argument("--backend", default=None)
+    p.add_argument("--time-limit", type=_positive_float, default=None, help="seconds (iterative methods)")
     p.add_argument("--json", action="store_true", help="print a relaxmpc-result/1 object")
     p.add_argument("--require-rigid", action="store_true", help="a non-rigid formation graph is an error")
+    _plugin_option(p)
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("instances", help="instance sets for solver comparisons")
     isub = p.add_subparsers(dest="action", parser_class=_Parser, required=True)
     g = isub.add_parser("generate", help="write seeded instance files and a manifest")
     g.add_argument("--out", required=True)
+    g.add_argument("--family", choices=["steady", "transient"], default="steady",
+                   help="closed-loop states of the paper scenarios, or hard transient states of large fleets")
+    g.add_argument("--sizes", default=None, help="fleet sizes of the transient family (default 3,...,200)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--every", type=_positive_int, default=25, help="sample every k-th closed-loop step")
     g.add_argument("--random-starts", type=int, default=2, help="random initial placements per fleet size")
     g.add_argument("--cold", type=int, default=24, help="cold random problems per fleet size")
+    _plugin_option(g)
     g.set_defaults(func=cmd_instances)
 
     p = sub.add_parser("compare", help="run methods on an instance set against an IPOPT reference")
@@ -214,19 +276,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default=None, help="comma list of method[:backend] (default: all)")
     p.add_argument("--out", required=True)
     p.add_argument("--limit", type=_positive_int, default=None, help="only the first K instances")
-    p.add_argument("--bounds", default=None, help="add lower bounds and certified gaps (shor, shor-rlt, moment2)")
+    p.add_argument("--bounds", default=None, help="add lower bounds and certified gaps (a registered relaxation)")
+    _plugin_option(p)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("bench", help="time every method on closed-loop instances of several fleet sizes")
-    p.add_argument("--sizes", default="3,5,10,20,50")
+    p = sub.add_parser("bench", help="time the methods on closed-loop instances of several fleet sizes")
+    p.add_argument("--family", choices=["steady", "transient"], default="steady")
+    p.add_argument("--sizes", default=None, help="fleet sizes (default: steady 3,5,10,20,50; transient 3,...,200)")
+    p.add_argument("--methods", default=None, help="extra method[:backend] entries to time (e.g. a plug-in's)")
     p.add_argument("--out", default="bench")
+    _plugin_option(p)
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("sweep", help="run a Monte Carlo sweep (TOML) on a local pool or a Dask cluster")
     p.add_argument("config")
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786 or tls://...")
+    p.add_argument("--tls-ca-file", default=None, help="TLS: the cluster's CA certificate (with tls://)")
+    p.add_argument("--tls-cert", default=None, help="TLS: this client's certificate")
+    p.add_argument("--tls-key", default=None, help="TLS: this client's private key")
+    _plugin_option(p)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("sweep-report", help="summary tables and figures of a sweep")
@@ -236,12 +306,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures")
     p.add_argument("--out", default="paper_figs")
     p.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
+    p.add_argument("--certify", action="store_true",
+                   help="recompute the moment2 certificates of table2_modes (slow) instead of using the committed ones")
+    _plugin_option(p)
     p.set_defaults(func=cmd_reproduce)
     return parser
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
-    return f"relaxmpc: warning: {' '.join(str(message).split())}\n"
+    return f"relaxmpc: warning: {' '.join(str(message).split())[:300]}\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -255,20 +328,25 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command is None:
             raise UsageError("relaxmpc: a command is required (simulate, solve, reproduce, ...)")
+        from .limits import apply_environment
+        from .plugins import load_plugins
+
+        apply_environment()
+        load_plugins(list(args.global_plugin) + list(getattr(args, "plugin", [])))
         return int(args.func(args) or 0)
-    except (UsageError, InvalidInputError, SolverNotFoundError) as exc:
+    except (UsageError, InvalidInputError, SolverNotFoundError, UnsupportedProblemError) as exc:
         if debug:
             raise
         msg = str(exc) if isinstance(exc, UsageError) else f"relaxmpc: error: {exc}"
-        print(" ".join(msg.split()), file=sys.stderr)
+        print(" ".join(msg.split())[:500], file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("relaxmpc: interrupted", file=sys.stderr)
+        print("relaxmpc: interrupted (finished work is kept; rerun to resume)", file=sys.stderr)
         return 130
     except (RelaxmpcError, Exception) as exc:  # noqa: B014 (internal failure: one-line hint)
         if debug:
             raise
-        print(f"relaxmpc: internal error: {type(exc).__name__}: {' '.join(str(exc).split())} "
+        print(f"relaxmpc: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
               "(rerun with --debug for the traceback)", file=sys.stderr)
         return 1
 

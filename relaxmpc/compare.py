@@ -1,14 +1,14 @@
 """Run every method on the same instances and say how they differ, with IPOPT as the reference.
 
-Writes ``results.csv`` (one row per instance, method and backend), ``summary.md``, ``profile.png``
-(Dolan-Moré performance profiles of solve time) and ``convergence.png`` (J - J* per iteration).
-Rows are saved after every instance, and a rerun skips what is already there.
+Writes ``results.csv`` (one row per instance and requested entry ``method[:backend]``),
+``summary.md``, ``profile.png`` (Dolan-Moré performance profiles of solve time) and
+``convergence.png`` (J - J* per iteration). Rows are saved after every instance and a rerun skips
+what is already there; a bad instance file is reported (file and field), skipped, and the rest
+still run.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 from dataclasses import dataclass
@@ -16,20 +16,26 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, RelaxmpcError
 from .instance_sets import read_manifest
-from .instances import atomic_write_text, load_instance
+from .instances import load_instance
+from .io import atomic_write_text, output_folder, parse_json, read_text
 from .optimality import stationarity_residual
+from .results import ResultsTable, lock_folder, numeric, read_table, write_table
 from .solvers import METHODS, solve
 
-RESULT_COLUMNS = ["instance", "source", "n_robots", "method", "backend", "status", "objective", "best_known",
+RESULT_COLUMNS = ["instance", "source", "n_robots", "entry", "method", "backend", "status", "objective", "best_known",
                   "gap", "violation", "stationarity", "iterations", "qp_iterations", "solve_time_s"]
+RUN_COLUMNS = [c for c in RESULT_COLUMNS if c not in ("best_known", "gap")]
 REACHED = 1e-6  # gap below which an answer "reaches the best known value"
 SHIFT = 0.010  # shifted geometric mean shift (s)
+CERTIFIED = 1e-4  # certified gap below which an answer is certified globally optimal
 
 
 @dataclass(frozen=True)
 class Entry:
+    """A method and, optionally, the QP route it runs on."""
+
     method: str
     backend: str | None = None
 
@@ -48,35 +54,24 @@ DEFAULT_ENTRIES = [Entry("scp", "native-daqp"),
 
 
 def parse_methods(text: str | None) -> list[Entry]:
-    """``"scp:native-piqp,ipopt"`` -> entries; None -> every registered default entry."""
+    """``"scp:native-piqp,ipopt"`` -> entries (methods and backends checked now, before any work);
+    None -> every registered default entry."""
+    from .qp import ROUTES
+
     if not text:
         return [e for e in DEFAULT_ENTRIES if e.method in METHODS]
     entries = []
     for item in text.split(","):
         method, _, backend = item.strip().partition(":")
         if method not in METHODS:
-            raise InvalidInputError("--methods", f"unknown method {method!r}; available: {', '.join(sorted(METHODS))}")
+            raise InvalidInputError("--methods", f"unknown method {method!r}; available: {', '.join(METHODS.names())}")
+        if backend:
+            if backend not in ROUTES:
+                raise InvalidInputError("--methods", f"unknown backend {backend!r}; available: {', '.join(ROUTES.names())}")
+            if not METHODS[method].uses_backend:
+                raise InvalidInputError("--methods", f"method {method!r} does not use a QP route")
         entries.append(Entry(method, backend or None))
     return entries
-
-
-def _read_csv(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, columns, lineterminator="\n", extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(path, buffer.getvalue())
-
-
-def _fmt(value) -> str:
-    return f"{value:.12g}" if isinstance(value, float) else str(value)
 
 
 def best_known(problem, seed: int = 0) -> float:
@@ -88,10 +83,12 @@ def best_known(problem, seed: int = 0) -> float:
 
 def run_entry(problem, entry: Entry) -> tuple[dict, list[float]]:
     result = solve(problem, method=entry.method, backend=entry.backend)
-    row = {"method": entry.method, "backend": entry.backend or result.solver, "status": result.status,
-           "objective": result.objective, "violation": problem.constraint_violation(result.inputs),
-           "stationarity": stationarity_residual(problem, result.inputs), "iterations": result.iterations,
-           "qp_iterations": result.qp_iterations,
+    row = {"entry": entry.label, "method": entry.method, "backend": entry.backend or result.solver,
+           "status": result.status, "objective": result.objective,
+           "violation": problem.constraint_violation(result.inputs),
+           "stationarity": stationarity_residual(problem, result.inputs) if np.all(np.isfinite(result.inputs))
+           else math.inf,
+           "iterations": result.iterations, "qp_iterations": result.qp_iterations,
            # wall time of the whole call, the same measure for every method (a method's own
            # solve_time counts different things: QP time for SCP, the NLP call for IPOPT)
            "solve_time_s": result.wall_time or result.solve_time}
@@ -99,29 +96,61 @@ def run_entry(problem, entry: Entry) -> tuple[dict, list[float]]:
     return row, history
 
 
+def instance_path(instances: Path, name: str) -> Path:
+    """``instances/name``, refusing a manifest entry that leaves the folder."""
+    root = instances.resolve()
+    path = (root / name).resolve()
+    if root not in path.parents:
+        raise InvalidInputError("manifest.csv", f"instance file {name!r} lies outside {str(instances)!r}")
+    return path
+
+
 def compare(instances: Path, out: Path, entries: list[Entry] | None = None, progress: bool = True,
             limit: int | None = None, bounds: str | None = None) -> list[dict]:
     """Run ``entries`` on every instance of ``instances``; resumable; returns the result rows.
 
     With ``bounds`` (a relaxation name) every instance is also bounded from below and each answer
-    gets ``lower_bound`` and ``certified_gap = (J - LB) / max(1, |J|)``.
+    gets ``lower_bound`` and ``certified_gap = (J - LB) / max(1, |J|)``. Bad instances are listed
+    in ``skipped.csv`` and in the summary (see :func:`skipped`).
     """
-    instances, out = Path(instances), Path(out)
+    instances = Path(instances)
     if not instances.is_dir():
         raise InvalidInputError("--instances", f"{str(instances)!r} is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out)
     entries = entries or parse_methods(None)
+    if bounds:
+        from .relaxations import check_relaxation
+
+        check_relaxation(bounds)
     manifest = read_manifest(instances)[:limit]
     if not manifest:
         raise InvalidInputError("--instances", f"no instance files in {str(instances)!r}")
-    results_path, best_path, hist_path = out / "results.csv", out / "best_known.csv", out / "histories.json"
-    rows = _read_csv(results_path)
-    done = {(r["instance"], r["method"], r["backend"]) for r in rows}
-    best = {r["instance"]: float(r["best_known"]) for r in _read_csv(best_path)}
-    bounds_path = out / f"bounds_{bounds}.csv" if bounds else None
-    lower = {r["instance"]: r for r in _read_csv(bounds_path)} if bounds else {}
-    histories = json.loads(hist_path.read_text()) if hist_path.exists() else {}
+    with lock_folder(out, "comparison results"):
+        return _compare(instances, out, entries, progress, manifest, bounds)
+
+
+def _compare(instances, out, entries, progress, manifest, bounds):
+    results = ResultsTable(out / "results.csv", RUN_COLUMNS, ("instance", "entry"),
+                           numeric("objective", "violation", "iterations", "solve_time_s")).load()
+    best_table = ResultsTable(out / "best_known.csv", ["instance", "best_known"], ("instance",),
+                              numeric("best_known")).load()
+    best = {r["instance"]: float(r["best_known"]) for r in best_table.rows()}
+    bound_table = None
+    lower = {}
+    if bounds:
+        bound_table = ResultsTable(out / f"bounds_{bounds}.csv", ["instance", "n_robots", "lower_bound", "certified",
+                                                                  "bound_time_s"], ("instance",),
+                                   numeric("lower_bound")).load()
+        lower = {r["instance"]: r for r in bound_table.rows()}
+    hist_path = out / "histories.json"
+    histories = {}
+    if hist_path.exists():
+        try:
+            histories = parse_json(read_text(hist_path), "histories.json")
+        except InvalidInputError:
+            histories = {}
     representative = _representatives(manifest)
+    skipped: list[dict] = []
     iterator = manifest
     if progress:
         from tqdm import tqdm
@@ -129,41 +158,56 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
         iterator = tqdm(manifest, desc="compare", unit="instance")
     for item in iterator:
         name = item["id"]
-        problem = None
+        try:
+            path = instance_path(instances, item["file"])
+            problem = load_instance(path)
+        except InvalidInputError as exc:
+            skipped.append({"instance": name, "file": item.get("file", ""), "field": exc.field, "error": exc.problem})
+            continue
         if name not in best:
-            problem = load_instance(instances / item["file"])
             best[name] = best_known(problem)
-            _write_csv(best_path, [{"instance": k, "best_known": _fmt(v)} for k, v in best.items()],
-                       ["instance", "best_known"])
+            best_table.add({"instance": name, "best_known": best[name]})
         if bounds and name not in lower:
-            from .relaxations import bound
+            from .relaxations import RELAXATIONS, bound
 
-            problem = problem or load_instance(instances / item["file"])
-            b = bound(problem, bounds if problem.input_set == "box" else "shor")
-            lower[name] = {"instance": name, "lower_bound": _fmt(b.lower_bound), "certified": str(b.certified),
-                           "bound_time_s": _fmt(b.solve_time), "n_robots": item.get("n_robots", "")}
-            _write_csv(bounds_path, list(lower.values()), ["instance", "n_robots", "lower_bound", "certified",
-                                                            "bound_time_s"])
-        new = []
+            usable = bounds if problem.input_set in RELAXATIONS[bounds].capabilities.input_sets else "shor"
+            try:
+                b = bound(problem, usable)
+                lower[name] = {"instance": name, "lower_bound": b.lower_bound, "certified": str(b.certified),
+                               "bound_time_s": b.solve_time, "n_robots": item.get("n_robots", "")}
+            except RelaxmpcError as exc:
+                lower[name] = {"instance": name, "lower_bound": -math.inf, "certified": "False", "bound_time_s": 0.0,
+                               "n_robots": item.get("n_robots", "")}
+                skipped.append({"instance": name, "file": item.get("file", ""), "field": "--bounds",
+                                "error": str(exc)})
+            bound_table.add(lower[name])
+            lower[name] = {k: str(v) for k, v in lower[name].items()}
+        new = False
         for entry in entries:
-            backend_label = entry.backend or _solver_label(entry.method)
-            if (name, entry.method, backend_label) in done:
+            if results.has(name, entry.label):
                 continue
-            problem = problem or load_instance(instances / item["file"])
-            row, history = run_entry(problem, entry)
+            try:
+                row, history = run_entry(problem, entry)
+            except RelaxmpcError as exc:  # the method refuses this problem: a row says so
+                row = {"entry": entry.label, "method": entry.method, "backend": entry.backend or "",
+                       "status": "invalid_input", "objective": math.nan, "violation": math.inf,
+                       "stationarity": math.inf, "iterations": 0, "qp_iterations": 0, "solve_time_s": 0.0}
+                history = []
+                skipped.append({"instance": name, "file": item.get("file", ""), "field": entry.label,
+                                "error": str(exc)})
             row.update(instance=name, source=item.get("source", ""), n_robots=item.get("n_robots", ""))
             if name in representative:
                 histories.setdefault(name, {})[entry.label] = history
-            new.append(row)
+            results.add(row, write=False)
+            new = True
         if new:
-            rows += [{k: _fmt(v) for k, v in r.items()} for r in new]
-            done |= {(r["instance"], r["method"], r["backend"]) for r in new}
-            _write_csv(results_path, rows, [c for c in RESULT_COLUMNS if c not in ("best_known", "gap")])
+            results.write()
             atomic_write_text(hist_path, json.dumps(histories))
-    final = finalize(rows, best, lower)
+    final = finalize(results.rows(), best, lower)
     columns = RESULT_COLUMNS + (["lower_bound", "certified_gap"] if bounds else [])
-    _write_csv(results_path, final, columns)
-    text = summary_markdown(final, entries)
+    write_table(out / "results.csv", final, columns)
+    write_table(out / "skipped.csv", skipped, ["instance", "file", "field", "error"])
+    text = summary_markdown(final, entries, skipped)
     if bounds:
         text += bounds_markdown(final, lower, bounds)
     atomic_write_text(out / "summary.md", text)
@@ -172,15 +216,20 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
     return final
 
 
-def _solver_label(method: str) -> str:
-    return {"slsqp": "scipy", "ipopt": "casadi-ipopt", "fatrop": "casadi-fatrop"}.get(method, "")
+def skipped(out: Path) -> list[dict]:
+    """The instances a comparison skipped (bad files, refused methods), from ``skipped.csv``."""
+    return read_table(Path(out) / "skipped.csv")
 
 
 def _representatives(manifest: list[dict], per_source: int = 2) -> set[str]:
     chosen, seen = set(), {}
     for item in manifest:
         key = (item.get("source"), item.get("n_robots"))
-        if seen.get(key, 0) < per_source and int(item.get("sample") or 1) != 0:
+        try:
+            sample = int(item.get("sample") or 1)
+        except ValueError:
+            sample = 1
+        if seen.get(key, 0) < per_source and sample != 0:
             chosen.add(item["id"])
             seen[key] = seen.get(key, 0) + 1
     return chosen
@@ -191,25 +240,23 @@ def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None
     with bounds, certified_gap = (J - LB) / max(1, |J|) (empty when the bound is not certified)."""
     star = dict(best)
     for r in rows:
-        if float(r["violation"]) <= 1e-6 and r["status"] != "solver_error":
+        if float(r["violation"]) <= 1e-6 and r["status"] not in ("solver_error", "invalid_input") \
+                and math.isfinite(float(r["objective"])):
             star[r["instance"]] = min(star.get(r["instance"], math.inf), float(r["objective"]))
     out = []
     for r in rows:
-        j_star = star[r["instance"]]
-        gap = (float(r["objective"]) - j_star) / max(1.0, j_star)
-        row = {**r, "best_known": _fmt(j_star), "gap": _fmt(gap)}
+        j_star = star.get(r["instance"], math.nan)
+        J = float(r["objective"])
+        gap = (J - j_star) / max(1.0, j_star) if math.isfinite(J) else math.inf
+        row = {**r, "best_known": j_star, "gap": gap}
         if lower:
             b = lower.get(r["instance"])
             if b is not None:
-                J = float(r["objective"])
                 row["lower_bound"] = b["lower_bound"]
-                row["certified_gap"] = (_fmt((J - float(b["lower_bound"])) / max(1.0, abs(J)))
-                                        if b["certified"] == "True" else "")
+                row["certified_gap"] = ((J - float(b["lower_bound"])) / max(1.0, abs(J))
+                                        if b["certified"] == "True" and math.isfinite(J) else "")
         out.append(row)
     return out
-
-
-CERTIFIED = 1e-4  # certified gap below which an answer is certified globally optimal
 
 
 def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
@@ -218,12 +265,12 @@ def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
              f"An answer is *certified globally optimal* when its certified gap `(J - LB) / max(1, |J|)` is at most "
              f"{CERTIFIED:g} and the bound's solve passed the accuracy check.", "",
              "| method | backend | certified optimal | median certified gap |", "|---|---|---|---|"]
-    for (method, backend) in dict.fromkeys((r["method"], r["backend"]) for r in rows):
-        gaps = [float(r["certified_gap"]) for r in rows if r["method"] == method and r["backend"] == backend
-                and r.get("certified_gap")]
-        n = sum(1 for r in rows if r["method"] == method and r["backend"] == backend)
+    for entry in dict.fromkeys(r["entry"] for r in rows):
+        rs = [r for r in rows if r["entry"] == entry]
+        gaps = [float(r["certified_gap"]) for r in rs if r.get("certified_gap") not in ("", None)]
         cert = sum(g <= CERTIFIED for g in gaps)
-        lines.append(f"| {method} | {backend} | {cert}/{n} | {np.median(gaps) if gaps else float('nan'):.2e} |")
+        lines.append(f"| {rs[0]['method']} | {rs[0]['backend']} | {cert}/{len(rs)} "
+                     f"| {np.median(gaps) if gaps else float('nan'):.2e} |")
     star = {r["instance"]: float(r["best_known"]) for r in rows}
     lines += ["", "Tightness: relative gap `(J* - LB) / max(1, J*)` between the best known value and the bound.", "",
               "| fleet size | instances | certified bounds | median gap | worst gap |", "|---|---|---|---|---|"]
@@ -242,14 +289,14 @@ def shifted_geomean(times, shift: float = SHIFT) -> float:
 
 
 def summary_table(rows: list[dict]) -> list[dict]:
-    groups: dict[tuple, list[dict]] = {}
+    groups: dict[str, list[dict]] = {}
     for r in rows:
-        groups.setdefault((r["method"], r["backend"]), []).append(r)
+        groups.setdefault(r["entry"], []).append(r)
     table = []
-    for (method, backend), rs in groups.items():
+    for entry, rs in groups.items():
         gaps = np.array([float(r["gap"]) for r in rs])
         table.append({
-            "method": method, "backend": backend, "n": len(rs),
+            "entry": entry, "method": rs[0]["method"], "backend": rs[0]["backend"], "n": len(rs),
             "success": np.mean([r["status"] == "optimal" for r in rs]),
             "reached_best": np.mean(gaps <= REACHED),
             "median_gap": float(np.median(gaps)), "worst_gap": float(np.max(gaps)),
@@ -262,7 +309,7 @@ def summary_table(rows: list[dict]) -> list[dict]:
     return table
 
 
-def summary_markdown(rows: list[dict], entries=None) -> str:
+def summary_markdown(rows: list[dict], entries=None, skipped_rows=None) -> str:
     n_inst = len({r["instance"] for r in rows})
     lines = [f"# Solver comparison ({n_inst} instances)", "",
              "Gap to the best known value J* (the best of IPOPT from the given start, zero and 8 random "
@@ -276,21 +323,21 @@ def summary_markdown(rows: list[dict], entries=None) -> str:
                      f"| {t['median_gap']:.1e} | {t['worst_gap']:.2e} | {t['sgm_time_ms']:.2f} "
                      f"| {t['median_iterations']:.0f} | {t['median_qp_iterations']:.0f} "
                      f"| {t['max_stationarity']:.1e} |")
+    sources = sorted({f"{r['source']} N={r['n_robots']}" for r in rows})
     lines += ["", "## Reached the best known value, by instance source", "",
-              "| method | backend | " + " | ".join(_sources(rows)) + " |",
-              "|---|---|" + "---|" * len(_sources(rows))]
-    for (method, backend) in dict.fromkeys((r["method"], r["backend"]) for r in rows):
+              "| method | backend | " + " | ".join(sources) + " |", "|---|---|" + "---|" * len(sources)]
+    for entry in dict.fromkeys(r["entry"] for r in rows):
         cells = []
-        for source in _sources(rows):
-            rs = [r for r in rows if r["method"] == method and r["backend"] == backend
-                  and f"{r['source']} N={r['n_robots']}" == source]
+        for source in sources:
+            rs = [r for r in rows if r["entry"] == entry and f"{r['source']} N={r['n_robots']}" == source]
             cells.append(f"{np.mean([float(r['gap']) <= REACHED for r in rs]):.0%} ({len(rs)})" if rs else "")
-        lines.append(f"| {method} | {backend} | " + " | ".join(cells) + " |")
+        first = next(r for r in rows if r["entry"] == entry)
+        lines.append(f"| {first['method']} | {first['backend']} | " + " | ".join(cells) + " |")
+    if skipped_rows:
+        lines += ["", f"## Skipped ({len(skipped_rows)})", "", "| instance | file | field | error |", "|---|---|---|---|"]
+        for s in skipped_rows:
+            lines.append(f"| {s['instance']} | {s['file']} | {s['field']} | {' '.join(str(s['error']).split())[:160]} |")
     return "\n".join(lines) + "\n"
-
-
-def _sources(rows):
-    return sorted({f"{r['source']} N={r['n_robots']}" for r in rows})
 
 
 def plot_profile(rows: list[dict], path: Path) -> None:
@@ -301,12 +348,15 @@ def plot_profile(rows: list[dict], path: Path) -> None:
     plt = plotting.plt
     labels = list(dict.fromkeys(f"{r['method']}:{r['backend']}" for r in rows))
     instances = list(dict.fromkeys(r["instance"] for r in rows))
+    if not labels or not instances:
+        return
     T = np.full((len(instances), len(labels)), np.inf)
     for r in rows:
         if r["status"] == "optimal":
             T[instances.index(r["instance"]), labels.index(f"{r['method']}:{r['backend']}")] = float(r["solve_time_s"])
     best = np.min(T, axis=1, keepdims=True)
-    ratio = T / best
+    with np.errstate(invalid="ignore"):
+        ratio = T / best
     fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
     taus = np.logspace(0, 3, 400)
     for j, label in enumerate(labels):
@@ -329,8 +379,7 @@ def plot_convergence(histories: dict, best: dict, path: Path) -> None:
         return
     fig, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.2), constrained_layout=True, squeeze=False)
     for ax, name in zip(axes[0], names):
-        j_star = best.get(name, 0.0)
-        floor = j_star
+        floor = best.get(name, 0.0)
         for h in histories[name].values():
             if h:
                 floor = min(floor, min(h))

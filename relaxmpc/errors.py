@@ -8,7 +8,15 @@ class RelaxmpcError(Exception):
 
 
 class InvalidInputError(RelaxmpcError, ValueError):
-    """Bad input data; ``field`` names the offending field."""
+    """Bad input data; ``field`` names the offending field.
+
+    Parameters
+    ----------
+    field : str
+        The field, option or file entry at fault (e.g. ``"limits.v_lim"``).
+    problem : str
+        What is wrong with it, in one short sentence.
+    """
 
     def __init__(self, field: str, problem: str):
         self.field = field
@@ -16,8 +24,30 @@ class InvalidInputError(RelaxmpcError, ValueError):
         super().__init__(f"{field}: {problem}")
 
 
+class ResourceLimitError(InvalidInputError):
+    """A request whose estimated memory or time exceeds a documented limit
+    (see :data:`relaxmpc.limits.LIMITS`); raised before anything is allocated."""
+
+
+class UnsupportedProblemError(RelaxmpcError):
+    """A method, QP route or relaxation that cannot honour a part of the problem it was given.
+
+    Parameters
+    ----------
+    solver : str
+        The method, route or relaxation that refuses.
+    parts : list of str
+        What it cannot honour, one phrase each (e.g. ``"cost term 'bearing'"``).
+    """
+
+    def __init__(self, solver: str, parts: list[str]):
+        self.solver = solver
+        self.parts = list(parts)
+        super().__init__(f"{solver!r} cannot honour this problem: {'; '.join(self.parts)}")
+
+
 class SolverNotFoundError(RelaxmpcError):
-    """A method or backend that is unknown or whose package is not installed."""
+    """A method, backend or relaxation that is unknown or whose package is not installed."""
 
 
 class SolverError(RelaxmpcError):

@@ -7,15 +7,16 @@ warm start the closed loop would use; and cold random problems without an initia
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 
 import numpy as np
 
+from .errors import InvalidInputError
 from .formation import Formation
-from .instances import atomic_write_text, save_instance
+from .instances import save_instance
+from .io import output_folder
 from .problems import DistanceMPC
+from .results import read_table, write_table
 from .sim import paper_scenario, simulate
 from .sim.loop import mpc_problem
 
@@ -23,7 +24,7 @@ MANIFEST_COLUMNS = ["id", "file", "source", "n_robots", "scenario", "v_lim", "st
 
 
 def _scenarios(seed: int, random_starts: int):
-    from .experiments import five_robot_scenario
+    from .paper.reproduction import five_robot_scenario
 
     rng = np.random.default_rng(seed)
     for n_robots, base in ((3, paper_scenario()), (5, five_robot_scenario())):
@@ -70,11 +71,21 @@ def cold_instances(seed: int = 0, count: int = 24):
 
 
 def generate(out: Path, seed: int = 0, every: int = 25, random_starts: int = 2, cold: int = 24,
-             progress: bool = True) -> list[dict]:
-    """Write instance files and ``manifest.csv`` into ``out``; returns the manifest rows."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    items = [*closed_loop_instances(seed, every, random_starts), *cold_instances(seed, cold)]
+             progress: bool = True, family: str = "steady", sizes=None) -> list[dict]:
+    """Write instance files and ``manifest.csv`` into ``out``; returns the manifest rows.
+
+    ``family="steady"``: states of the paper's closed loops and cold random problems;
+    ``family="transient"``: the hard transient states of large fleets
+    (:func:`relaxmpc.transient.transient_instances`, fleet sizes ``sizes``)."""
+    out = output_folder(out)
+    if family == "transient":
+        from .transient import SIZES, transient_instances
+
+        items = list(transient_instances(sizes or SIZES, seed=seed))
+    elif family == "steady":
+        items = [*closed_loop_instances(seed, every, random_starts), *cold_instances(seed, cold)]
+    else:
+        raise InvalidInputError("--family", f"must be steady or transient, got {family!r}")
     rows = []
     iterator = items
     if progress:
@@ -85,11 +96,7 @@ def generate(out: Path, seed: int = 0, every: int = 25, random_starts: int = 2, 
         name = f"i{index:04d}"
         save_instance(problem, out / f"{name}.json")
         rows.append({"id": name, "file": f"{name}.json", **meta})
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, MANIFEST_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(out / "manifest.csv", buffer.getvalue())
+    write_table(out / "manifest.csv", rows, MANIFEST_COLUMNS)
     return rows
 
 
@@ -98,6 +105,5 @@ def read_manifest(directory: Path) -> list[dict]:
     directory = Path(directory)
     path = directory / "manifest.csv"
     if path.exists():
-        with open(path, newline="") as fh:
-            return list(csv.DictReader(fh))
+        return read_table(path)
     return [{"id": p.stem, "file": p.name, "source": "", "n_robots": ""} for p in sorted(directory.glob("*.json"))]

@@ -2,46 +2,33 @@
 
 from __future__ import annotations
 
-import json
+import numbers
 import os
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .errors import InvalidInputError
+from .io import atomic_write_bytes, atomic_write_text, dumps, parse_json, read_text
 from .problems import CentroidMPC, DistanceMPC, MPCProblem
 
 INSTANCE_FORMAT = "relaxmpc-instance/1"
 RESULT_FORMAT = "relaxmpc-result/1"
 KINDS = {"distance": DistanceMPC, "centroid": CentroidMPC}
+COMMON_KEYS = {"format", "kind", "positions", "previous_inputs", "leader_inputs", "horizon", "sample_time",
+               "weights", "limits", "input_set", "initial_guess"}
+KIND_KEYS = {"distance": {"edges", "desired_distances"}, "centroid": {"desired_positions"}}
 
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename, so that a reader
-    never sees a partial file and an interrupted write leaves the old file intact."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """:func:`atomic_write_bytes` for UTF-8 text."""
-    atomic_write_bytes(path, text.encode("utf-8"))
+__all__ = ["INSTANCE_FORMAT", "RESULT_FORMAT", "atomic_write_bytes", "atomic_write_text", "load_instance",
+           "problem_from_dict", "problem_to_dict", "result_to_dict", "save_instance"]
 
 
 def problem_to_dict(problem: MPCProblem) -> dict[str, Any]:
-    """The instance-file dictionary of a problem (SPEC §6)."""
+    """The instance-file dictionary of a paper problem (SPEC §6); other parts are not part of the
+    format."""
+    if problem.kind not in KINDS or not getattr(problem, "is_paper_problem", False):
+        raise InvalidInputError("problem", "only the paper's distance and centroid problems (no extra terms, "
+                                           "constraints, models or drift) fit the relaxmpc-instance/1 format")
     data: dict[str, Any] = {
         "format": INSTANCE_FORMAT,
         "kind": problem.kind,
@@ -54,15 +41,13 @@ def problem_to_dict(problem: MPCProblem) -> dict[str, Any]:
         data["desired_distances"] = problem.desired_distances.tolist()
     else:
         data["desired_positions"] = problem.desired_positions.tolist()
-    data.update(
-        {
-            "horizon": {"prediction": problem.prediction_horizon, "control": problem.control_horizon},
-            "sample_time": problem.sample_time,
-            "weights": {"q": problem.q, "r": problem.r},
-            "limits": {"v_lim": problem.v_lim, "a_lim": problem.a_lim},
-            "input_set": problem.input_set,
-        }
-    )
+    data.update({
+        "horizon": {"prediction": problem.prediction_horizon, "control": problem.control_horizon},
+        "sample_time": problem.sample_time,
+        "weights": {"q": problem.q, "r": problem.r},
+        "limits": {"v_lim": problem.v_lim, "a_lim": problem.a_lim},
+        "input_set": problem.input_set,
+    })
     if problem.initial_guess is not None:
         data["initial_guess"] = problem.initial_guess.tolist()
     return data
@@ -76,32 +61,62 @@ def _get(data: dict, key: str, where: str = "") -> Any:
     return data[key]
 
 
+def _table(data: dict, key: str, keys: set) -> dict:
+    value = _get(data, key)
+    if not isinstance(value, dict):
+        raise InvalidInputError(key, "must be a JSON object")
+    unknown = set(value) - keys
+    if unknown:
+        raise InvalidInputError(f"{key}.{sorted(unknown)[0]}", f"unknown key; known: {', '.join(sorted(keys))}")
+    return value
+
+
+def _real(value, field: str):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidInputError(field, f"must be a number, got {type(value).__name__}")
+    return value
+
+
+def _integer(value, field: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise InvalidInputError(field, f"must be an integer, got {value!r}"[:100])
+    return int(value)
+
+
 def problem_from_dict(data: dict[str, Any], require_rigid: bool = False) -> MPCProblem:
     """Build and validate a problem from an instance dictionary (a non-rigid graph warns, or
-    raises with ``require_rigid``)."""
+    raises with ``require_rigid``); unknown keys are refused."""
     if not isinstance(data, dict):
         raise InvalidInputError("instance", "must be a JSON object")
     fmt = data.get("format", INSTANCE_FORMAT)
     if fmt != INSTANCE_FORMAT:
-        raise InvalidInputError("format", f"expected {INSTANCE_FORMAT!r}, got {fmt!r}")
+        raise InvalidInputError("format", f"expected {INSTANCE_FORMAT!r}, got {str(fmt)[:60]!r}")
     kind = _get(data, "kind")
-    if kind not in KINDS:
-        raise InvalidInputError("kind", f"unknown kind {kind!r}; available: {', '.join(KINDS)}")
-    horizon = _get(data, "horizon")
-    weights = _get(data, "weights")
-    limits = _get(data, "limits")
+    if not isinstance(kind, str) or kind not in KINDS:
+        shown = kind if isinstance(kind, str) else type(kind).__name__
+        raise InvalidInputError("kind", f"unknown kind {str(shown)[:40]!r}; available: {', '.join(KINDS)}")
+    unknown = set(data) - COMMON_KEYS - KIND_KEYS[kind]
+    if unknown:
+        raise InvalidInputError(sorted(unknown)[0], "unknown key for a "
+                                                    f"{kind} instance (a typo? see SPEC §6)")
+    horizon = _table(data, "horizon", {"prediction", "control"})
+    weights = _table(data, "weights", {"q", "r"})
+    limits = _table(data, "limits", {"v_lim", "a_lim"})
+    input_set = data.get("input_set", "box")
+    if not isinstance(input_set, str):
+        raise InvalidInputError("input_set", f"must be a string, got {type(input_set).__name__}")
     common = dict(
         positions=_get(data, "positions"),
         previous_inputs=_get(data, "previous_inputs"),
         leader_inputs=_get(data, "leader_inputs"),
-        prediction_horizon=_get(horizon, "prediction", "horizon."),
-        control_horizon=_get(horizon, "control", "horizon."),
-        sample_time=_get(data, "sample_time"),
-        q=_get(weights, "q", "weights."),
-        r=_get(weights, "r", "weights."),
-        v_lim=_get(limits, "v_lim", "limits."),
-        a_lim=_get(limits, "a_lim", "limits."),
-        input_set=data.get("input_set", "box"),
+        prediction_horizon=_integer(_get(horizon, "prediction", "horizon."), "horizon.prediction"),
+        control_horizon=_integer(_get(horizon, "control", "horizon."), "horizon.control"),
+        sample_time=_real(_get(data, "sample_time"), "sample_time"),
+        q=_real(_get(weights, "q", "weights."), "weights.q"),
+        r=_real(_get(weights, "r", "weights."), "weights.r"),
+        v_lim=_real(_get(limits, "v_lim", "limits."), "limits.v_lim"),
+        a_lim=_real(_get(limits, "a_lim", "limits."), "limits.a_lim"),
+        input_set=input_set,
         initial_guess=data.get("initial_guess"),
     )
     if kind == "distance":
@@ -110,36 +125,28 @@ def problem_from_dict(data: dict[str, Any], require_rigid: bool = False) -> MPCP
             raise InvalidInputError("edges", "must be a list of [i, j] pairs")
         for index, e in enumerate(edges):
             if len(e) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in e):
-                raise InvalidInputError(f"edges[{index}]", f"must be a pair of integers, got {e!r}")
+                raise InvalidInputError(f"edges[{index}]", f"must be a pair of integers, got {str(e)[:40]}")
         return DistanceMPC(edges=tuple(map(tuple, edges)), desired_distances=_get(data, "desired_distances"),
                            require_rigid=require_rigid, **common)
     return CentroidMPC(desired_positions=_get(data, "desired_positions"), **common)
 
 
 def load_instance(path: str | os.PathLike, require_rigid: bool = False) -> MPCProblem:
-    """Read a ``relaxmpc-instance/1`` file; the problem class follows the file's ``kind``."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InvalidInputError("path", f"cannot read {str(path)!r}: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise InvalidInputError("path", f"{str(path)!r} is not UTF-8 text") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InvalidInputError(
-            "instance", f"{str(path)!r} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
-        ) from None
-    return problem_from_dict(data, require_rigid)
+    """Read a ``relaxmpc-instance/1`` file; the problem class follows the file's ``kind``.
+
+    Only regular files within the size limit are read (``relaxmpc.limits``), as strict JSON."""
+    text = read_text(path, "path")
+    return problem_from_dict(parse_json(text, repr(str(path))), require_rigid)
 
 
 def save_instance(problem: MPCProblem, path: str | os.PathLike) -> None:
     """Write a problem as a ``relaxmpc-instance/1`` file (atomically)."""
-    atomic_write_text(path, json.dumps(problem_to_dict(problem), indent=1) + "\n")
+    atomic_write_text(path, dumps(problem_to_dict(problem), indent=1) + "\n")
 
 
 def result_to_dict(result) -> dict[str, Any]:
-    """A solve result as a ``relaxmpc-result/1`` dictionary (SPEC §6)."""
+    """A solve result as a ``relaxmpc-result/1`` dictionary (SPEC §6; non-finite numbers are
+    null)."""
     return {
         "format": RESULT_FORMAT,
         "status": result.status,

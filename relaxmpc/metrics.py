@@ -1,4 +1,5 @@
-"""The paper's metrics on a logged run (SPEC §5): formation error, convergence time and energy."""
+"""The paper's metrics on a logged run (SPEC §5): formation error, convergence time and energy,
+and the orientation of the formation in frame R."""
 
 from __future__ import annotations
 
@@ -27,11 +28,15 @@ def convergence_index(error: np.ndarray, epsilon: float = 0.05) -> int | None:
     return k if k < len(error) else None
 
 
-def convergence_energy(inputs: np.ndarray, k_conv: int | None) -> float:
-    """``sum_{k < k_conv} sum_{i >= 1} ||u_i(k)||`` over applied follower inputs (SPEC §5, no Te
-    factor). A run that never converges sums over the whole run."""
-    stop = len(inputs) if k_conv is None else k_conv
-    return float(np.sum(np.linalg.norm(inputs[:stop, 1:, :], axis=-1)))
+def convergence_energy(effort: np.ndarray, k_conv: int | None) -> float:
+    """``sum_{k < k_conv} sum_{i >= 1} effort_i(k)`` (SPEC §5: the applied follower input norms,
+    no Te factor); ``effort`` is (K, N) per-robot efforts or (K, N, 2) inputs. A run that never
+    converges sums over the whole run."""
+    effort = np.asarray(effort, dtype=float)
+    if effort.ndim == 3:
+        effort = np.linalg.norm(effort, axis=-1)
+    stop = len(effort) if k_conv is None else k_conv
+    return float(np.sum(effort[:stop, 1:]))
 
 
 def orientation(positions: np.ndarray, headings: np.ndarray) -> np.ndarray:
@@ -39,6 +44,45 @@ def orientation(positions: np.ndarray, headings: np.ndarray) -> np.ndarray:
     rel = positions[: len(headings), 1, :] - positions[: len(headings), 0, :]
     ang = np.arctan2(rel[:, 1], rel[:, 0]) - headings
     return np.angle(np.exp(1j * ang))
+
+
+def formation_rotation(positions: np.ndarray, headings: np.ndarray, desired: np.ndarray) -> np.ndarray:
+    """Per sample, the angle (rad) of the rotation that best maps the desired formation onto the
+    actual positions in frame R (2-D Procrustes on centred points, rotations only): 0 when the
+    formation has the desired orientation."""
+    K = len(headings)
+    c, s = np.cos(headings), np.sin(headings)
+    rel = positions[:K] - positions[:K, :1]
+    actual = np.stack([c[:, None] * rel[..., 0] + s[:, None] * rel[..., 1],
+                       -s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]], axis=-1)  # frame R
+    a = actual - actual.mean(axis=1, keepdims=True)
+    d = np.asarray(desired, dtype=float) - np.mean(desired, axis=0)
+    cross = np.sum(d[None, :, 0] * a[..., 1] - d[None, :, 1] * a[..., 0], axis=1)
+    dot = np.sum(d[None, :, 0] * a[..., 0] + d[None, :, 1] * a[..., 1], axis=1)
+    return np.arctan2(cross, dot)
+
+
+def orientation_error_deg(log, after: int | None = None) -> float:
+    """The largest angle (degrees), after convergence (or from sample ``after``), between the
+    formation's orientation and the desired one in frame R (Procrustes rotation of the actual
+    positions onto the desired ones); over the whole run if it never converges."""
+    desired = log.scenario.formation.positions
+    if desired is None:
+        return math.nan
+    k = convergence_index(log.error, log.scenario.epsilon) if after is None else after
+    start = 0 if k is None else k
+    angles = formation_rotation(log.positions, log.headings, desired)[start:]
+    return float(np.degrees(np.max(np.abs(angles)))) if len(angles) else 0.0
+
+
+def orientation_flips(log, threshold_deg: float = 90.0) -> int:
+    """How often the formation's orientation in frame R jumps by more than ``threshold_deg``
+    between consecutive samples (a switch between mirror-image or rotated basins)."""
+    desired = log.scenario.formation.positions
+    if desired is None:
+        return 0
+    angles = np.unwrap(formation_rotation(log.positions, log.headings, desired))
+    return int(np.sum(np.abs(np.diff(np.degrees(angles))) > threshold_deg))
 
 
 def summarize(log) -> dict:
@@ -50,13 +94,14 @@ def summarize(log) -> dict:
     leader_dist = np.linalg.norm(log.positions[:, 1:, :] - log.positions[:, :1, :], axis=-1)
     solve_times = np.array([r["solve_time"] for r in log.solver])
     statuses = [r["status"] for r in log.solver]
+    effort = log.effort if log.effort is not None else log.inputs
     return {
         "strategy": log.strategy,
         "v_lim": log.scenario.v_lim,
         "steps": len(log.inputs),
         "conv_time_s": conv_time,
         "converged": k_conv is not None,
-        "energy": convergence_energy(log.inputs, k_conv),
+        "energy": convergence_energy(effort, k_conv),
         "final_error_m": float(log.error[-1]),
         "max_error_after_conv_m": float(np.max(log.error[start:])),
         "max_leader_distance_m": float(np.max(leader_dist[start:])),
@@ -67,4 +112,6 @@ def summarize(log) -> dict:
         "mean_qp_iterations": float(np.mean([r["qp_iterations"] for r in log.solver])),
         "optimal_fraction": statuses.count("optimal") / len(statuses),
         "fallbacks": int(sum(r["fallback"] for r in log.solver)),
+        "solver_exceptions": int(getattr(log, "failures", 0)),
+        "first_solver_error": getattr(log, "first_failure", ""),
     }

@@ -20,11 +20,11 @@ def robot_color(i: int) -> str:
     return ROBOT_COLORS[i % len(ROBOT_COLORS)]
 
 
-def _corridor(ax, path, x_max: float, radius: float = 1.5) -> None:
-    s = np.linspace(0.0, 1.6 * x_max, 2000)  # arc length >= x: 1.6 x_max covers x <= x_max
-    p = path.point(s)
-    keep = p[:, 0] <= x_max
-    p, t = p[keep], path.tangent(s[keep])
+def _corridor(ax, path, s_max: float, radius: float = 1.5) -> None:
+    """The path (dashed) and the band of ``radius`` around it, over arc lengths 0..s_max (any path
+    shape: sine, circle, polyline, ...)."""
+    s = np.linspace(0.0, s_max, max(200, int(40 * s_max)))
+    p, t = path.point(s), path.tangent(s)
     n = np.column_stack([-t[:, 1], t[:, 0]])
     upper, lower = p + radius * n, p - radius * n
     ax.fill(np.concatenate([upper[:, 0], lower[::-1, 0]]), np.concatenate([upper[:, 1], lower[::-1, 1]]),
@@ -37,7 +37,8 @@ def plot_trajectories(log, ax=None, title: str | None = None, snapshots=SNAPSHOT
     fig = ax.figure if ax is not None else plt.figure(figsize=(6, 3.2))
     ax = ax or fig.add_subplot(111)
     positions, times = log.positions, log.times
-    _corridor(ax, log.scenario.path, float(positions[..., 0].max()) + 0.5)
+    path = log.scenario.path
+    _corridor(ax, path, path.speed * float(times[-1]) + 1.0)
     N = positions.shape[1]
     for i in range(N):
         label = "leader" if i == 0 else f"follower {i}"

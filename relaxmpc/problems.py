@@ -1,103 +1,92 @@
-"""The distance and centroid MPC problems of SPEC §3: data, objective, gradient, constraints.
+"""MPC problems built from parts: a prediction model, cost terms and constraints, in frame R over
+the follower inputs (SPEC §3).
 
-Both problems share one linear prediction of "features" ``X(k) = S p(k)`` (S = H^T for the
-distance problem, S = Cc for the centroid one), affine in the stacked follower inputs ``z``:
+:class:`MPCProblem` holds the measured data (positions, previous inputs, the leader's predicted
+inputs), the horizons and the parts, and evaluates the objective ``J = Σ_terms`` of any input
+sequence, its gradient, the constraint violation and a feasibility repair. Every method reads the
+problem through these parts; :class:`DistanceMPC`, :class:`CentroidMPC` and :class:`AbsoluteMPC` are
+named constructors of the paper's problems (tracking term + input-rate term + input limits):
 
-    X(k) = X0(k) + (G z)(k),   k = 1..Np,
+    J = Σ_{k=1..Np} q ||yd - y(k)||²  +  Σ_{k=0..Nc-1} r ||Δu_F(k)||²           (SPEC §3)
 
-with ``z = vec(U_F)`` ordered (control step, follower, x/y). They differ in the residual:
-``yd - ||X_e(k)||^2`` per edge (distance) or ``yd - X(k)`` (centroid). The objective is
-
-    J(z) = q ||r(z)||^2 + r ||D z - d0||^2                              (SPEC §3)
-
-where ``D z - d0`` stacks the input increments Δu_F(0..Nc-1).
+Decision variables: ``U_F`` of shape ``(Nc, F, nu)`` (F = N - 1 followers), flattened time-major
+into ``z``; inputs are held beyond Nc.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+import numbers
+import warnings
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
 import numpy as np
 import scipy.sparse as sp
 
+from .constraints import Constraint, InputLimits
 from .errors import InvalidInputError
 from .formation import Formation, Graph
+from .models import Model, SingleIntegrator, Trajectory, applied_index, hold_matrix, integrator_sensitivity
+from .terms import (
+    AbsoluteTracking,
+    CentroidTracking,
+    CostTerm,
+    DistanceTracking,
+    InputRate,
+    LeastSquaresCost,
+    SmoothCost,
+    TermJacobian,
+)
 
 INPUT_SETS = ("box", "norm")
+EVALUATION_METHODS = ("objective", "gradient", "predict", "constraint_violation", "residual_blocks")
 
 
 def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
+    """A read-only float array of the given shape (None: any size), finite, from real numbers only
+    (strings and booleans are refused, not converted)."""
+    if value is None:
+        raise InvalidInputError(name, "is required")
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(name, f"must be numeric ({exc})") from None
+        raw = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):
+        raise InvalidInputError(name, "must be a numeric array (rows of equal length)") from None
+    if raw.dtype.kind not in "iuf":
+        raise InvalidInputError(name, f"must contain numbers only, got {raw.dtype.kind!r} data")
+    try:
+        arr = np.array(raw, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise InvalidInputError(name, "must be numeric") from None
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = " x ".join("?" if s is None else str(s) for s in shape)
         raise InvalidInputError(name, f"must have shape {want}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(name, "contains NaN or infinite values")
+    arr.flags.writeable = False
     return arr
 
 
-def _positive(name: str, value, integer: bool = False) -> float:
+def _number(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidInputError(name, f"must be a number, got {value!r}"[:120])
     try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InvalidInputError(name, f"must be a number, got {value!r}") from None
+        return float(value)
+    except OverflowError:
+        raise InvalidInputError(name, "is too large") from None
+
+
+def _positive(name: str, value, integer: bool = False) -> float:
+    if integer:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise InvalidInputError(name, f"must be an integer, got {value!r}"[:120])
+        if value <= 0:
+            raise InvalidInputError(name, f"must be positive, got {value!r}")
+        return int(value)
+    v = _number(name, value)
     if not np.isfinite(v) or v <= 0:
         raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
-    if integer and v != int(v):
-        raise InvalidInputError(name, f"must be an integer, got {value!r}")
-    return int(v) if integer else v
-
-
-DENSE_PREDICTION_MAX = 40_000  # entries of G below which dense products beat sparse ones
-
-
-@dataclass(frozen=True)
-class _Structure:
-    """Shape-only matrices, computed once per (kind, N, edges, Np, Nc) and shared."""
-
-    features: np.ndarray  # S (rows x N): H^T or Cc
-    hold: np.ndarray  # M (Np x Nc)
-    prediction: sp.csr_matrix  # G / Te
-    prediction_dense: np.ndarray | None
-    increments: sp.csr_matrix  # D
-    increments_dense: np.ndarray | None
-    jacobian_pattern: tuple  # (indptr, cols, coef / Te, feature index) of the distance Jacobian
-    jacobian_dense_map: np.ndarray | None  # G / Te as (residuals, 2, n) for dense Jacobians
-
-
-@lru_cache(maxsize=256)
-def _structure(key: tuple) -> _Structure:
-    kind, N, edges, Np, Nc = key
-    if kind == "distance":
-        S = Graph(N, edges).incidence().T
-    else:
-        S = np.eye(N) - np.ones((N, N)) / N
-    k = np.arange(1, Np + 1)[:, None]
-    M = (k > np.arange(Nc)[None, :]).astype(float)
-    M[:, -1] = np.maximum(0, k[:, 0] - (Nc - 1))
-    G = sp.csr_matrix(sp.kron(sp.csr_matrix(M), sp.kron(sp.csr_matrix(S[:, 1:]), sp.eye(2))))
-    G_dense = G.toarray() if G.shape[0] * G.shape[1] <= DENSE_PREDICTION_MAX else None
-    D = sp.csr_matrix(sp.kron(sp.eye(Nc) - sp.eye(Nc, k=-1), sp.eye(2 * (N - 1))))
-    # Row (k, e, d) of G touches only columns of coordinate d, so row (k, e) of the distance
-    # Jacobian, -2 sum_d x_{e,d}(k) G_(k,e,d), holds G's entries with no overlap: its pattern
-    # is G's, fixed per shape; only the values change with z.
-    Gc = G.tocoo()
-    rows = Gc.row // 2
-    order = np.lexsort((Gc.col, rows))
-    n_res = G.shape[0] // 2
-    indptr = np.searchsorted(rows[order], np.arange(n_res + 1))
-    pattern = (indptr, Gc.col[order], -2.0 * Gc.data[order], Gc.row[order])
-    D_dense = D.toarray() if G_dense is not None else None
-    G3 = None if G_dense is None else G_dense.reshape(n_res, 2, G.shape[1])
-    for a in (M, S, G_dense, D_dense, G3):
-        if a is not None:
-            a.flags.writeable = False
-    return _Structure(S, M, G, G_dense, D, D_dense, pattern, G3)
+    return v
 
 
 class RigidityWarning(UserWarning):
@@ -117,32 +106,65 @@ def _formation_report(n_robots: int, edges: tuple, distances: tuple) -> tuple[st
 def check_formation(n_robots: int, edges: tuple, distances: tuple, require_rigid: bool = False) -> None:
     """Realizability is required; rigidity gives a :class:`RigidityWarning`, or an error when
     ``require_rigid`` (results are cached per formation, so the closed loop checks once)."""
-    import warnings
-
     unrealizable, not_rigid = _formation_report(n_robots, edges, distances)
     if unrealizable:
         raise InvalidInputError("desired_distances", unrealizable)
     if not_rigid:
         if require_rigid:
             raise InvalidInputError("edges", not_rigid)
-        warnings.warn(not_rigid, RigidityWarning, stacklevel=3)
+        warnings.warn(not_rigid, RigidityWarning, stacklevel=4)
+
+
+@lru_cache(maxsize=128)
+def _increment_matrix(Nc: int, width: int) -> sp.csr_matrix:
+    D = sp.csr_matrix(sp.kron(sp.eye(Nc) - sp.eye(Nc, k=-1), sp.eye(width)))
+    D.sort_indices()
+    D.data.flags.writeable = False
+    return D
+
+
+@lru_cache(maxsize=128)
+def _follower_rows(N: int, Np: int, nx: int) -> sp.csr_matrix:
+    """Maps follower position rows ``(k, f, d)`` of a state vector with nx states per robot into the
+    all-robot position layout ``(k, i, d)`` (i = f + 1)."""
+    F = N - 1
+    k = np.arange(Np)[:, None, None]
+    f = np.arange(F)[None, :, None]
+    d = np.arange(2)[None, None, :]
+    rows = ((k * N + f + 1) * 2 + d).ravel()
+    cols = ((k * F + f) * nx + d).ravel()
+    return sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(Np * N * 2, Np * F * nx))
 
 
 @dataclass(frozen=True, eq=False)
 class MPCProblem:
-    """Common data of both MPC problems (SPEC §3), all in the leader frame R.
+    """An MPC problem: data, a prediction model, cost terms and constraints (frame R).
 
     Parameters
     ----------
-    positions : (N, 2) current positions, row 0 the leader.
-    previous_inputs : (N, 2) inputs applied at t-1 (the leader's row is not used).
-    leader_inputs : (Np, 2) predicted leader inputs over the horizon.
-    prediction_horizon, control_horizon : Np and Nc (Nc <= Np).
-    sample_time : Te in seconds.
-    q, r : tracking and input-rate weights (Q = q I, R = r I).
-    v_lim, a_lim : input magnitude (m/s) and rate (m/s^2) limits; per step ``a_lim * Te``.
-    input_set : "box" (componentwise, the paper's) or "norm" (per-robot Euclidean norms).
-    initial_guess : optional (Nc, N-1, 2) start for iterative solvers.
+    positions : array (N, 2)
+        Current positions in frame R, row 0 the leader (metres).
+    previous_inputs : array (N, nu)
+        Inputs applied at t - 1 (the leader's row is not used).
+    leader_inputs : array (Np, 2)
+        The leader's predicted velocity inputs over the horizon (m/s, frame R).
+    prediction_horizon, control_horizon : int
+        Np and Nc (Nc <= Np); inputs are held beyond Nc.
+    sample_time : float
+        Te in seconds.
+    costs : sequence of CostTerm
+        The objective is the sum of their values.
+    constraints : sequence of Constraint
+        At most one :class:`~relaxmpc.constraints.InputLimits` among them.
+    model : Model
+        The followers' prediction model (default: :class:`~relaxmpc.models.SingleIntegrator`).
+    initial_guess : array (Nc, F, nu), optional
+        Start for iterative methods.
+    follower_states : array (F, nx), optional
+        The followers' full states when the model has more than positions (e.g. headings).
+    drift : array (N, 2), optional
+        A constant velocity added to every robot's predicted motion (m/s, frame R): a disturbance
+        estimate; the leader's row corrects its predicted positions.
     """
 
     positions: np.ndarray
@@ -151,224 +173,354 @@ class MPCProblem:
     prediction_horizon: int = 20
     control_horizon: int = 4
     sample_time: float = 0.05
-    q: float = 1.0
-    r: float = 0.05
-    v_lim: float = 5.0
-    a_lim: float = 15.0
-    input_set: str = "box"
+    costs: tuple = ()
+    constraints: tuple = ()
+    model: Model = field(default_factory=SingleIntegrator)
     initial_guess: np.ndarray | None = None
+    follower_states: np.ndarray | None = None
+    drift: np.ndarray | None = None
 
-    kind = "abstract"
+    kind = "custom"
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        if not isinstance(self.model, Model):
+            raise InvalidInputError("model", f"must be a relaxmpc Model, got {type(self.model).__name__}")
         Np = _positive("horizon.prediction", self.prediction_horizon, integer=True)
         Nc = _positive("horizon.control", self.control_horizon, integer=True)
         if Nc > Np:
             raise InvalidInputError("horizon.control", f"Nc = {Nc} exceeds Np = {Np}")
         set_("prediction_horizon", Np)
         set_("control_horizon", Nc)
-        for name, key in (("sample_time", "sample_time"), ("weights.q", "q"), ("weights.r", "r"),
-                          ("limits.v_lim", "v_lim"), ("limits.a_lim", "a_lim")):
-            set_(key, _positive(name, getattr(self, key)))
+        set_("sample_time", _positive("sample_time", self.sample_time))
         p = _array("positions", self.positions, (None, 2))
         if len(p) < 2:
             raise InvalidInputError("positions", "needs a leader and at least one follower")
         set_("positions", p)
-        N = len(p)
-        set_("previous_inputs", _array("previous_inputs", self.previous_inputs, (N, 2)))
+        N, nu = len(p), self.model.input_dim
+        from .limits import check_problem_size
+
+        check_problem_size(N, Np, Nc, nu, self.model.state_dim)
+        self._build_parts()
+        set_("previous_inputs", _array("previous_inputs", self.previous_inputs, (N, nu)))
         set_("leader_inputs", _array("leader_inputs", self.leader_inputs, (Np, 2)))
-        if self.input_set not in INPUT_SETS:
-            raise InvalidInputError("input_set", f"must be one of {INPUT_SETS}, got {self.input_set!r}")
+        if self.drift is not None:
+            set_("drift", _array("drift", self.drift, (N, 2)))
+        if self.follower_states is not None:
+            set_("follower_states", _array("follower_states", self.follower_states, (N - 1, self.model.state_dim)))
         if self.initial_guess is not None:
-            set_("initial_guess", _array("initial_guess", self.initial_guess, (Nc, N - 1, 2)))
+            set_("initial_guess", _array("initial_guess", self.initial_guess, (Nc, N - 1, nu)))
+        costs, constraints = tuple(self.costs), tuple(self.constraints)
+        if not costs:
+            raise InvalidInputError("costs", "a problem needs at least one cost term")
+        for index, term in enumerate(costs):
+            if not isinstance(term, CostTerm):
+                raise InvalidInputError(f"costs[{index}]", f"must be a CostTerm, got {type(term).__name__}")
+            term.check(self)
+        limits = [c for c in constraints if isinstance(c, InputLimits)]
+        if len(limits) > 1:
+            raise InvalidInputError("constraints", "give at most one InputLimits")
+        for index, con in enumerate(constraints):
+            if not isinstance(con, Constraint):
+                raise InvalidInputError(f"constraints[{index}]", f"must be a Constraint, got {type(con).__name__}")
+            con.check(self)
+        set_("costs", costs)
+        set_("constraints", constraints)
+        set_("_limits", limits[0] if limits else None)
+        self.initial_states  # noqa: B018 (validates follower_states against the model)
         self._check_previous_inputs()
 
+    def _build_parts(self) -> None:
+        """Hook for the named constructors: fill ``costs`` and ``constraints``."""
+
     def _check_previous_inputs(self) -> None:
-        # Δu_F(0) = u_F(0) - u_F(t-1) must fit the rate limit with u_F(0) in the input set;
-        # that is possible iff u_F(t-1) lies within the input set grown by a_lim*Te.
+        # Δu_F(0) = u_F(0) - u_F(t-1) must fit the rate limit with u_F(0) in the input set:
+        # possible iff u_F(t-1) lies within the input set grown by the rate limit
+        lim = self._limits
+        if lim is None:
+            return
         prev = self.previous_inputs[1:]
-        slack = self.v_lim + self.a_lim * self.sample_time
-        size = np.abs(prev) if self.input_set == "box" else np.linalg.norm(prev, axis=1)
-        bad = np.argwhere(size > slack * (1 + 1e-12))
+        if lim.set == "box":
+            slack = 1 + 1e-12
+            bad = np.argwhere((prev > (lim.upper + lim.rate) * slack + 1e-300)
+                              | (prev < lim.lower - lim.rate * slack - np.abs(lim.lower) * 1e-12))
+        else:
+            bad = np.argwhere(np.linalg.norm(prev, axis=1) > (lim.upper[0] + lim.rate[0]) * (1 + 1e-12))
         if bad.size:
             i = int(bad[0][0]) + 1
             raise InvalidInputError(
                 f"previous_inputs[{i}]",
-                f"{self.previous_inputs[i].tolist()} lies more than a_lim*Te outside the "
-                f"{self.input_set} input set of radius v_lim = {self.v_lim}: the first rate "
-                "constraint is infeasible",
-            )
+                f"{self.previous_inputs[i].tolist()} lies more than the rate limit outside the {lim.set} input set: "
+                "the first rate constraint is infeasible")
 
     # ------------------------------------------------------------------ sizes
-    @property
+    @cached_property
     def n_robots(self) -> int:
         return len(self.positions)
 
-    @property
+    @cached_property
     def n_followers(self) -> int:
         return self.n_robots - 1
 
-    @property
+    @cached_property
+    def n_inputs(self) -> int:
+        """nu: input components per robot."""
+        return self.model.input_dim
+
+    @cached_property
     def n_vars(self) -> int:
-        return self.control_horizon * self.n_followers * 2
+        return self.control_horizon * self.n_followers * self.n_inputs
+
+    @cached_property
+    def input_shape(self) -> tuple[int, int, int]:
+        return (self.control_horizon, self.n_followers, self.n_inputs)
+
+    @property
+    def input_limits(self) -> InputLimits | None:
+        """The problem's :class:`~relaxmpc.constraints.InputLimits`, if any."""
+        return self._limits
+
+    @property
+    def input_set(self) -> str:
+        return "box" if self._limits is None else self._limits.set
 
     @property
     def rate_limit(self) -> float:
-        """Per-step bound on the input change, ``a_lim * Te``."""
-        return self.a_lim * self.sample_time
+        """Per-step bound on the input change (``a_lim * Te``), largest component."""
+        return np.inf if self._limits is None else self._limits.rate_limit
 
     @property
-    def input_shape(self) -> tuple[int, int, int]:
-        return (self.control_horizon, self.n_followers, 2)
-
-    # ------------------------------------------------------------------ prediction model
-    @cached_property
-    def _structure_data(self) -> _Structure:
-        return _structure(self._structure_key())
-
-    def _structure_key(self) -> tuple:
-        return (self.kind, self.n_robots, self._structure(), self.prediction_horizon, self.control_horizon)
-
-    @property
-    def _hold(self) -> np.ndarray:
-        return self._structure_data.hold
+    def extra_constraints_present(self) -> bool:
+        return bool(self._other_constraints)
 
     @cached_property
-    def prediction_matrix(self) -> sp.csr_matrix:
-        """G: z -> stacked features X(1..Np), shape (Np * rows * 2, n_vars)."""
-        return self.sample_time * self._structure_data.prediction
+    def _other_constraints(self) -> tuple:
+        return tuple(c for c in self.constraints if not isinstance(c, InputLimits))
 
+    # ------------------------------------------------------------------ prediction
     @cached_property
-    def _prediction_dense(self) -> np.ndarray | None:
-        dense = self._structure_data.prediction_dense
-        return None if dense is None else self.sample_time * dense
-
-    @cached_property
-    def free_features(self) -> np.ndarray:
-        """X0(k), k = 1..Np (Np, rows, 2): the features with all follower inputs zero."""
-        S = self._structure_data.features
-        leader_travel = self.sample_time * np.cumsum(self.leader_inputs, axis=0)  # after k steps
-        P = np.repeat(self.positions[None], self.prediction_horizon, axis=0)
-        P[:, 0, :] += leader_travel
-        return np.einsum("rn,knd->krd", S, P)
-
-    @property
     def increment_matrix(self) -> sp.csr_matrix:
         """D (n x n) with ``D z - d0`` = Δu_F(0..Nc-1)."""
-        return self._structure_data.increments
-
-    @property
-    def _D(self):
-        """D, dense when the problem is small (faster products), else sparse."""
-        dense = self._structure_data.increments_dense
-        return self._structure_data.increments if dense is None else dense
+        return _increment_matrix(self.control_horizon, self.n_followers * self.n_inputs)
 
     @cached_property
     def increment_offset(self) -> np.ndarray:
         """d0: the previous follower inputs in the first block, zero elsewhere."""
         d0 = np.zeros(self.n_vars)
-        d0[: 2 * self.n_followers] = self.previous_inputs[1:].ravel()
+        d0[: self.n_followers * self.n_inputs] = self.previous_inputs[1:].ravel()
+        d0.flags.writeable = False
         return d0
 
-    def features(self, z: np.ndarray) -> np.ndarray:
-        """X(1..Np) for stacked inputs z, shape (Np, rows, 2)."""
-        G = self._prediction_dense
-        Gz = (G if G is not None else self.prediction_matrix) @ z
-        return self.free_features + Gz.reshape(self.free_features.shape)
+    @cached_property
+    def hold(self) -> np.ndarray:
+        """M (Np x Nc), see :func:`relaxmpc.models.hold_matrix`."""
+        M = hold_matrix(self.prediction_horizon, self.control_horizon)
+        M.flags.writeable = False
+        return M
 
-    # ------------------------------------------------------------------ objective
-    def residuals(self, z: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+    @cached_property
+    def leader_positions(self) -> np.ndarray:
+        """The leader's predicted positions at k = 1..Np (Np, 2)."""
+        velocity = self.leader_inputs if self.drift is None else self.leader_inputs + self.drift[0]
+        out = self.positions[0] + self.sample_time * np.cumsum(velocity, axis=0)
+        out.flags.writeable = False
+        return out
 
-    def residual_jacobian(self, z: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+    @cached_property
+    def initial_states(self) -> np.ndarray:
+        """The followers' states at t (F, nx)."""
+        return self.model.initial_states(self.positions[1:], self.follower_states)
+
+    def _applied(self, U: np.ndarray) -> np.ndarray:
+        return U[applied_index(self.prediction_horizon, self.control_horizon)]
 
     def _flat(self, inputs) -> np.ndarray:
-        z = np.asarray(inputs, dtype=float)
+        try:
+            z = np.asarray(inputs, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidInputError("inputs", "must be numeric") from None
         if z.size != self.n_vars:
-            raise InvalidInputError(
-                "inputs", f"must have {self.input_shape} = {self.n_vars} entries, got {z.shape}"
-            )
+            raise InvalidInputError("inputs", f"must have {self.input_shape} = {self.n_vars} entries, got {z.shape}")
         return z.reshape(-1)
 
     def increments(self, inputs) -> np.ndarray:
-        """Δu_F(0..Nc-1), shape (Nc, N-1, 2)."""
+        """Δu_F(0..Nc-1), shape (Nc, F, nu)."""
         z = self._flat(inputs)
-        return (self._D @ z - self.increment_offset).reshape(self.input_shape)
+        return (self.increment_matrix @ z - self.increment_offset).reshape(self.input_shape)
+
+    def predict(self, inputs) -> Trajectory:
+        """The predicted :class:`~relaxmpc.models.Trajectory` for an input sequence."""
+        z = self._flat(inputs)
+        U = z.reshape(self.input_shape)
+        drift = None if self.drift is None else self.drift[1:]
+        states = self.model.predict(self.initial_states, self._applied(U), self.sample_time, drift)
+        positions = np.empty((self.prediction_horizon, self.n_robots, 2))
+        positions[:, 0] = self.leader_positions
+        positions[:, 1:] = self.model.positions(states)
+        inc = (self.increment_matrix @ z - self.increment_offset).reshape(self.input_shape)
+        return Trajectory(U, inc, states, positions, self)
+
+    def state_jacobian(self, trajectory: Trajectory) -> sp.csr_matrix:
+        """``d vec(states) / dz`` (CSR)."""
+        if isinstance(self.model, SingleIntegrator):
+            return integrator_sensitivity(self.prediction_horizon, self.control_horizon, self.n_followers,
+                                          self.sample_time)
+        U = trajectory.inputs
+        return self.model.state_sensitivity(self.initial_states, self._applied(U), trajectory.states,
+                                            self.sample_time, self.control_horizon)
+
+    def position_jacobian(self, trajectory: Trajectory) -> sp.csr_matrix:
+        """``d vec(positions) / dz`` over every robot (CSR; the leader's rows are zero)."""
+        if isinstance(self.model, SingleIntegrator):
+            return _integrator_positions(self.n_robots, self.prediction_horizon, self.control_horizon,
+                                         self.sample_time)
+        E = _follower_rows(self.n_robots, self.prediction_horizon, self.model.state_dim)
+        return sp.csr_matrix(E @ trajectory.state_jacobian())
+
+    def chain(self, trajectory: Trajectory, jac: TermJacobian):
+        """A :class:`~relaxmpc.terms.TermJacobian` as ``d / dz`` (CSR)."""
+        out = None
+        if jac.positions is not None:
+            out = sp.csr_matrix(jac.positions) @ trajectory.position_jacobian()
+        if jac.states is not None:
+            part = sp.csr_matrix(jac.states) @ trajectory.state_jacobian()
+            out = part if out is None else out + part
+        if jac.inputs is not None:
+            part = sp.csr_matrix(jac.inputs)
+            out = part if out is None else out + part
+        if out is None:
+            raise InvalidInputError("jacobian", "a term returned an empty Jacobian")
+        return sp.csr_matrix(out)
+
+    # ------------------------------------------------------------------ objective
+    def residual_blocks(self, trajectory: Trajectory, jacobians: bool = True) -> list:
+        """``[(term, r, dr/dz), ...]`` for the least-squares terms (dr/dz None unless asked)."""
+        out = []
+        for term in self.costs:
+            if isinstance(term, LeastSquaresCost):
+                r = term.residuals(trajectory)
+                out.append((term, r, self.chain(trajectory, term.jacobian(trajectory)) if jacobians else None))
+        return out
 
     def objective(self, inputs) -> float:
-        """J of SPEC §3 for inputs of shape (Nc, N-1, 2) (or flat)."""
+        """J: the sum of the cost terms' values at an input sequence ``(Nc, F, nu)`` (or flat)."""
         z = self._flat(inputs)
-        res = self.residuals(z)
-        inc = self._D @ z - self.increment_offset
-        return float(self.q * res @ res + self.r * inc @ inc)
+        if not np.all(np.isfinite(z)):
+            return np.nan
+        fast = self._kernel_objective
+        if fast is not None:
+            return fast(z)
+        trajectory = self.predict(z)
+        return float(sum(term.value(trajectory) for term in self.costs))
 
-    def residuals_from_features(self, X: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+    @cached_property
+    def _kernel_objective(self):
+        """The compiled evaluation of J for the paper's distance problem (the same value as the
+        sum of its terms; every result and closed-loop sample reports J, so it is worth it)."""
+        parts = distance_parts(self)
+        if parts is None or parts.input_set != "box":
+            return None
+        from .kernels.distance import objective_function
 
-    def jacobian_from_features(self, X: np.ndarray):
-        """d r / d z at the point whose features are X: dense for small problems, else CSR with
-        the shape's fixed pattern."""
-        raise NotImplementedError
+        return objective_function(self, parts)
 
     def gradient(self, inputs) -> np.ndarray:
         """dJ/dU, same shape as ``inputs``."""
         shape = np.shape(inputs)
         z = self._flat(inputs)
-        res = self.residuals(z)
-        inc = self._D @ z - self.increment_offset
-        g = 2 * self.q * (self.residual_jacobian(z).T @ res) + 2 * self.r * (self._D.T @ inc)
-        return np.asarray(g).reshape(shape)
+        trajectory = self.predict(z)
+        g = np.zeros(self.n_vars)
+        for term, r, J in self.residual_blocks(trajectory):
+            g += 2.0 * term.weight * (J.T @ r)
+        for term in self.costs:
+            if isinstance(term, SmoothCost):
+                g += self._smooth_gradient(trajectory, term)
+        return g.reshape(shape)
 
+    def _smooth_gradient(self, trajectory, term) -> np.ndarray:
+        parts = term.gradient(trajectory)
+        g = np.zeros(self.n_vars)
+        if parts.positions is not None:
+            g += trajectory.position_jacobian().T @ np.asarray(parts.positions, float)
+        if parts.states is not None:
+            g += trajectory.state_jacobian().T @ np.asarray(parts.states, float)
+        if parts.inputs is not None:
+            g += np.asarray(parts.inputs, float)
+        return g
+
+    # ------------------------------------------------------------------ constraints
     def constraint_violation(self, inputs) -> float:
-        """Largest violation of the input and rate constraints (0 when feasible)."""
+        """Largest violation of the constraints (0 when feasible, inf for a non-finite point)."""
         z = self._flat(inputs)
-        dz = self._D @ z - self.increment_offset
-        if self.input_set == "box":
-            size_u, size_du = np.abs(z), np.abs(dz)
-        else:
-            size_u, size_du = np.hypot(z[0::2], z[1::2]), np.hypot(dz[0::2], dz[1::2])
-        return float(max(0.0, size_u.max() - self.v_lim, size_du.max() - self.rate_limit))
+        if not np.isfinite(z).all():
+            return np.inf
+        worst = 0.0 if self._limits is None else self._limits.violation(self, z)
+        others = self._other_constraints
+        if others:
+            trajectory = self.predict(z)
+            for con in others:
+                values = con.values(trajectory)
+                if values.size:
+                    worst = max(worst, float(np.max(values)))
+        return float(worst) if np.isfinite(worst) else np.inf
 
     def interior_point(self) -> np.ndarray:
-        """A strictly feasible input sequence: the previous inputs scaled by α and held.
+        """A strictly feasible input sequence for the input limits: the previous inputs, brought
+        inside and held.
 
-        ``|α u|`` < v_lim and ``(1-α)|u|`` < a_lim Te hold for α between ``1 - a_lim Te/|u|`` and
-        ``v_lim/|u|`` (per component for "box", per robot for "norm"), an interval that is not empty
-        exactly when the problem is feasible (checked at construction).
+        For the paper's symmetric limits: the previous inputs scaled by α, with ``|α u|`` <
+        v_lim and ``(1-α)|u|`` < rate (per component for "box", per robot for "norm"), an
+        interval that is not empty exactly when the problem is feasible (checked at
+        construction). Otherwise each component goes to the middle of ``[lower, upper] ∩
+        [u - rate, u + rate]``. Other constraints are not considered.
         """
+        lim = self._limits
         prev = self.previous_inputs[1:]
-        size = np.abs(prev) if self.input_set == "box" else np.linalg.norm(prev, axis=1)
-        size = np.maximum(size, 1e-300)
-        low = float(np.max(np.maximum(0.0, 1.0 - self.rate_limit / size)))
-        high = float(np.min(np.minimum(1.0, self.v_lim / size)))
-        alpha = 0.5 * (low + high)
-        return np.repeat((alpha * prev)[None], self.control_horizon, axis=0).reshape(-1)
+        if lim is None:
+            return np.repeat(prev[None], self.control_horizon, axis=0).reshape(-1)
+        if lim.uniform_limits:
+            v, rho = lim.upper[0], lim.rate[0]
+            size = np.abs(prev) if lim.set == "box" else np.linalg.norm(prev, axis=1)
+            size = np.maximum(size, 1e-300)
+            low = float(np.max(np.maximum(0.0, 1.0 - rho / size)))
+            high = float(np.min(np.minimum(1.0, v / size)))
+            alpha = 0.5 * (low + high)
+            return np.repeat((alpha * prev)[None], self.control_horizon, axis=0).reshape(-1)
+        lo = np.maximum(lim.lower, prev - lim.rate)
+        hi = np.minimum(lim.upper, prev + lim.rate)
+        return np.repeat((0.5 * (lo + hi))[None], self.control_horizon, axis=0).reshape(-1)
 
     def repair(self, z: np.ndarray) -> np.ndarray:
-        """Pull a nearly feasible point into the feasible set.
+        """Pull a nearly feasible point inside the input limits.
 
         Returns ``z_c + θ (z - z_c)`` with z_c = :meth:`interior_point` and the largest θ in [0, 1]
-        that satisfies every constraint (closed form per box row or cone). Solvers stop a little
-        outside active constraints (conic interior points by ~1e-7 on badly scaled problems); this
-        moves them inside without a projection QP and leaves feasible points unchanged.
+        that satisfies every input and rate limit (closed form per box row or cone). Solvers stop a
+        little outside active constraints (conic interior points by ~1e-7 on badly scaled
+        problems); this moves them inside without a projection QP and leaves feasible points
+        unchanged. A non-finite z gives z_c.
         """
         z = np.asarray(z, dtype=float).reshape(-1)
-        if self.constraint_violation(z) == 0.0:
+        lim = self._limits
+        if lim is None:
+            return z
+        if not np.all(np.isfinite(z)):
+            return self.interior_point()
+        D, d0 = self.increment_matrix, self.increment_offset
+        if lim.violation(self, z, D @ z - d0) == 0.0:
             return z
         zc = self.interior_point()
         d = z - zc
-        D, d0 = self._D, self.increment_offset
-        pairs = ((zc, d, self.v_lim), (D @ zc - d0, D @ d, self.rate_limit))
         theta = 1.0
-        for p, q, limit in pairs:
-            if self.input_set == "box":
-                for sign in (1.0, -1.0):
-                    grow = sign * q > 0
-                    if np.any(grow):
-                        theta = min(theta, float(np.min((limit - sign * p[grow]) / (sign * q[grow]))))
-            else:
+        if lim.set == "box":
+            lo, hi, rho = lim.tiled(self)
+            for p, q, low, high in ((zc, d, lo, hi), (D @ zc - d0, D @ d, -rho, rho)):
+                grow, shrink = q > 0, q < 0
+                if np.any(grow):
+                    theta = min(theta, float(np.min((high[grow] - p[grow]) / q[grow])))
+                if np.any(shrink):
+                    theta = min(theta, float(np.min((low[shrink] - p[shrink]) / q[shrink])))
+        else:
+            for p, q, limit in ((zc, d, lim.upper[0]), (D @ zc - d0, D @ d, lim.rate[0])):
                 P, Q = p.reshape(-1, 2), q.reshape(-1, 2)
                 a = np.sum(Q * Q, axis=1)
                 b = np.sum(P * Q, axis=1)
@@ -381,27 +533,169 @@ class MPCProblem:
         return zc + theta * d
 
     def default_guess(self) -> np.ndarray:
-        """The instance's initial guess, else the previous follower inputs held (Nc, N-1, 2)."""
+        """The instance's initial guess, else the previous follower inputs held (Nc, F, nu)."""
         if self.initial_guess is not None:
-            return self.initial_guess.copy()
+            return np.array(self.initial_guess)
         return np.repeat(self.previous_inputs[1:][None], self.control_horizon, axis=0)
+
+    def check_guess(self, guess, name: str = "initial_guess") -> np.ndarray:
+        """A start for an iterative method, validated (size, numbers, finite) and flattened."""
+        if isinstance(guess, np.ndarray) and guess.dtype == np.float64 and guess.size == self.n_vars:
+            z = guess.reshape(-1).copy()
+        else:
+            try:
+                raw = np.asarray(guess)
+            except (TypeError, ValueError):
+                raise InvalidInputError(name, "must be a numeric array") from None
+            if raw.dtype.kind not in "iuf":
+                raise InvalidInputError(name, "must contain numbers only")
+            if raw.size != self.n_vars:
+                raise InvalidInputError(name, f"must have shape {self.input_shape}, got {raw.shape}")
+            z = np.array(raw, dtype=float).reshape(-1)
+        if not np.isfinite(z).all():
+            raise InvalidInputError(name, "contains NaN or infinite values")
+        return z
+
+    # ------------------------------------------------------------------ structure
+    @cached_property
+    def _shape_key(self) -> tuple:
+        return (self.kind, self.drift is not None, self.n_robots, self.model.structure_key(), self.prediction_horizon, self.control_horizon,
+                tuple(t.structure_key() for t in self.costs), tuple(c.structure_key() for c in self.constraints))
 
     def shape_key(self) -> tuple:
         """Everything that fixes the structure of the optimization problem (not its data)."""
-        return (self.kind, self.n_robots, self._structure(), self.prediction_horizon,
-                self.control_horizon, self.input_set)
+        return self._shape_key
 
-    def _structure(self) -> tuple:
-        return ()
+    def is_quadratic(self) -> bool:
+        """Whether the problem is a convex QP: affine model, affine least-squares terms and
+        constraints linear in the inputs."""
+        return self._quadratic
+
+    @cached_property
+    def _quadratic(self) -> bool:
+        return (self.model.affine and all(isinstance(t, LeastSquaresCost) and t.affine for t in self.costs)
+                and all(c.is_linear(self) for c in self.constraints)
+                and not self.custom_evaluation())
+
+    def custom_evaluation(self) -> list[str]:
+        """The evaluation methods a subclass outside relaxmpc overrides (``objective``,
+        ``gradient``, ...): methods that read the problem through its terms would bypass them."""
+        return list(_overridden(type(self)))
+
+    def describe(self) -> str:
+        parts = [t.describe() for t in self.costs] + [c.describe() for c in self.constraints]
+        return f"{type(self).__name__} ({self.model.describe()} model): " + ", ".join(parts)
+
+    def with_costs(self, *terms: CostTerm) -> MPCProblem:
+        """A copy with cost terms added."""
+        return dataclasses.replace(self, costs=self.costs + tuple(terms))
+
+    def with_constraints(self, *constraints: Constraint) -> MPCProblem:
+        """A copy with constraints added."""
+        return dataclasses.replace(self, constraints=self.constraints + tuple(constraints))
 
     def replace(self, **changes) -> MPCProblem:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
 
+@lru_cache(maxsize=256)
+def _overridden(cls) -> tuple:
+    out = []
+    for name in EVALUATION_METHODS:
+        owner = getattr(getattr(cls, name, None), "__module__", "") or ""
+        if not owner.startswith("relaxmpc."):
+            out.append(name)
+    return tuple(out)
+
+
+@lru_cache(maxsize=128)
+def _integrator_positions(N: int, Np: int, Nc: int, sample_time: float) -> sp.csr_matrix:
+    out = sp.csr_matrix(_follower_rows(N, Np, 2) @ integrator_sensitivity(Np, Nc, N - 1, sample_time))
+    out.sort_indices()
+    return out
+
+
 @dataclass(frozen=True, eq=False)
-class DistanceMPC(MPCProblem):
-    """Distance-based MPC (SPEC §3): squared edge lengths track ``yd = d*^2``; nonconvex."""
+class FormationMPC(MPCProblem):
+    """The paper's problems: one tracking term (weight q), the input-rate term (weight r) and the
+    input limits (v_lim, a_lim Te), plus optional extra terms and constraints.
+
+    Parameters
+    ----------
+    q, r : float
+        Tracking and input-rate weights (Q = q I, R = r I), both positive.
+    v_lim, a_lim : float
+        Input magnitude (m/s) and rate (m/s²) limits; per step ``a_lim * Te``.
+    input_set : {"box", "norm"}
+    input_limits : InputLimits, optional
+        Replaces the limits built from v_lim, a_lim and input_set (e.g. per-component limits of a
+        unicycle).
+    extra_costs, extra_constraints : sequences
+        Added to the paper's parts (see also :meth:`with_costs`, :meth:`with_constraints`).
+    """
+
+    q: float = 1.0
+    r: float = 0.05
+    v_lim: float = 5.0
+    a_lim: float = 15.0
+    input_set: str = "box"
+    input_limits_override: InputLimits | None = None
+    extra_costs: tuple = ()
+    extra_constraints: tuple = ()
+    costs: tuple = field(default=(), init=False)
+    constraints: tuple = field(default=(), init=False)
+
+    def tracking_terms(self) -> tuple:
+        raise NotImplementedError
+
+    def _build_parts(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        set_("q", _positive("weights.q", self.q))
+        set_("r", _positive("weights.r", self.r))
+        set_("v_lim", _positive("limits.v_lim", self.v_lim))
+        set_("a_lim", _positive("limits.a_lim", self.a_lim))
+        if self.input_set not in INPUT_SETS:
+            raise InvalidInputError("input_set", f"must be one of {INPUT_SETS}, got {self.input_set!r}")
+        limits = self.input_limits_override
+        if limits is None:
+            limits = _uniform_limits(self.v_lim, self.a_lim * self.sample_time, self.input_set,
+                                     getattr(self.model, "input_dim", 2))
+        elif not isinstance(limits, InputLimits):
+            raise InvalidInputError("input_limits", f"must be an InputLimits, got {type(limits).__name__}")
+        set_("costs", self.tracking_terms() + (_input_rate(self.r),) + tuple(self.extra_costs))
+        set_("constraints", (limits,) + tuple(self.extra_constraints))
+
+    @property
+    def rate_limit(self) -> float:
+        """Per-step bound on the input change, ``a_lim * Te`` (largest component)."""
+        return self._limits.rate_limit
+
+    def with_costs(self, *terms: CostTerm) -> FormationMPC:
+        return dataclasses.replace(self, extra_costs=self.extra_costs + tuple(terms))
+
+    def with_constraints(self, *constraints: Constraint) -> FormationMPC:
+        return dataclasses.replace(self, extra_constraints=self.extra_constraints + tuple(constraints))
+
+    @property
+    def is_paper_problem(self) -> bool:
+        """No extra parts, single integrator, no drift: the SPEC §3 problem exactly."""
+        return (not self.extra_costs and not self.extra_constraints and isinstance(self.model, SingleIntegrator)
+                and self.drift is None and self.input_limits_override is None)
+
+
+@dataclass(frozen=True, eq=False)
+class DistanceMPC(FormationMPC):
+    """Distance-based MPC (SPEC §3): squared edge lengths track ``yd = d*²``; nonconvex.
+
+    Parameters
+    ----------
+    edges : sequence of (i, j)
+        The formation graph.
+    desired_distances : array (m,)
+        d* in metres, one per edge; checked for realizability (and rigidity: a warning, or an
+        error with ``require_rigid``).
+    """
 
     edges: tuple = ()
     desired_distances: np.ndarray = None  # type: ignore[assignment]
@@ -409,108 +703,216 @@ class DistanceMPC(MPCProblem):
 
     kind = "distance"
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
+    def tracking_terms(self) -> tuple:
         if self.desired_distances is None:
             raise InvalidInputError("desired_distances", "is required for a distance problem")
-        edges = tuple(tuple(e) for e in self.edges) if len(self.edges) else ()
-        formation = Formation(Graph(self.n_robots, edges), self.desired_distances)
-        object.__setattr__(self, "edges", formation.graph.edges)
-        object.__setattr__(self, "desired_distances", formation.distances)
-        check_formation(formation.graph.n_robots, formation.graph.edges, tuple(formation.distances),
-                        self.require_rigid)
+        try:
+            distances = tuple(np.asarray(self.desired_distances, dtype=float).reshape(-1).tolist())
+        except (TypeError, ValueError):
+            raise InvalidInputError("desired_distances", "must be numeric") from None
+        edges, d = _formation_data(self.n_robots, _edge_tuple(self.edges), distances)
+        object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "desired_distances", d)
+        return (_distance_term(edges, distances, self.q),)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_formation(self.n_robots, self.edges, tuple(self.desired_distances), self.require_rigid)
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> DistanceMPC:
+        """The problem for a :class:`~relaxmpc.formation.Formation`; ``data`` are the other fields."""
+        if not isinstance(formation, Formation):
+            raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
         return cls(edges=formation.graph.edges, desired_distances=formation.distances, **data)
 
     @cached_property
     def graph(self) -> Graph:
         return Graph(self.n_robots, self.edges)
 
-    def _structure(self) -> tuple:
-        return self.edges
+    @property
+    def tracking(self) -> DistanceTracking:
+        return self.costs[0]
+
+    @property
+    def squared_targets(self) -> np.ndarray:
+        return self.tracking.squared_targets
 
     @property
     def n_residuals(self) -> int:
         return self.prediction_horizon * len(self.edges)
 
+    # the edge-vector ("feature") form used by the compiled kernels and the relaxations
     @cached_property
-    def _squared_targets(self) -> np.ndarray:
-        return self.desired_distances**2
+    def incidence_rows(self) -> np.ndarray:
+        """S = Hᵀ (m x N): ``x_e = S p``."""
+        return self.graph.incidence().T
 
-    def residuals(self, z: np.ndarray) -> np.ndarray:
-        return self.residuals_from_features(self.features(z))
+    @cached_property
+    def free_features(self) -> np.ndarray:
+        """x_e(k) with every follower input zero (Np, m, 2), k = 1..Np."""
+        P = np.repeat(self.positions[None], self.prediction_horizon, axis=0)
+        P[:, 0, :] = self.leader_positions
+        if self.drift is not None:
+            P[:, 1:, :] += self.sample_time * np.arange(1, self.prediction_horizon + 1)[:, None, None] * self.drift[1:]
+        return np.einsum("rn,knd->krd", self.incidence_rows, P)
 
-    def residuals_from_features(self, X: np.ndarray) -> np.ndarray:
-        return (self._squared_targets[None, :] - np.einsum("ked,ked->ke", X, X)).reshape(-1)
-
-    def jacobian_from_features(self, X: np.ndarray):
-        G3 = self._structure_data.jacobian_dense_map
-        if G3 is not None:
-            return (-2.0 * self.sample_time) * np.einsum("ad,adn->an", X.reshape(-1, 2), G3)
-        return self._jacobian_csr(X)
-
-    def _jacobian_csr(self, X: np.ndarray) -> sp.csr_matrix:
-        indptr, cols, coef, feature_index = self._structure_data.jacobian_pattern
-        values = (self.sample_time * coef) * X.reshape(-1)[feature_index]
-        return sp.csr_matrix((values, cols, indptr), shape=(self.n_residuals, self.n_vars))
-
-    def residual_jacobian_sparse(self, z: np.ndarray) -> sp.csr_matrix:
-        """d r / d z as CSR with a pattern fixed by the problem shape (explicit zeros kept)."""
-        return self._jacobian_csr(self.features(z))
-
-    def residual_jacobian(self, z: np.ndarray) -> np.ndarray:
-        """d r / d z (Np*m x n): row (k, e) is ``-2 x_e(k)^T G_(k,e)``."""
-        return self.residual_jacobian_sparse(z).toarray()
+    @cached_property
+    def prediction_matrix(self) -> sp.csr_matrix:
+        """G: z -> stacked edge vectors X(1..Np), shape (Np*m*2, n) (single integrator)."""
+        S = self.incidence_rows
+        return sp.csr_matrix(sp.kron(sp.csr_matrix(self.hold), sp.kron(sp.csr_matrix(S[:, 1:]), sp.eye(2)))
+                             * self.sample_time)
 
 
 @dataclass(frozen=True, eq=False)
-class CentroidMPC(MPCProblem):
-    """Centroid-position MPC (SPEC §3): positions relative to the centroid track
-    ``yd = Cc P*``; a convex QP."""
+class CentroidMPC(FormationMPC):
+    """Centroid-position MPC (SPEC §3): positions relative to the centroid track ``yd = Cc P*``;
+    a convex QP.
+
+    Parameters
+    ----------
+    desired_positions : array (N, 2)
+        P* in frame R.
+    """
 
     desired_positions: np.ndarray = None  # type: ignore[assignment]
 
     kind = "centroid"
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
+    def tracking_terms(self) -> tuple:
         if self.desired_positions is None:
             raise InvalidInputError("desired_positions", "is required for a centroid problem")
-        object.__setattr__(
-            self, "desired_positions",
-            _array("desired_positions", self.desired_positions, (self.n_robots, 2)),
-        )
+        P = _array("desired_positions", self.desired_positions, (None, 2))
+        object.__setattr__(self, "desired_positions", P)
+        return (CentroidTracking(P, self.q),)
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> CentroidMPC:
+        if not isinstance(formation, Formation):
+            raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
         if formation.positions is None:
             raise InvalidInputError("desired_positions", "the formation has no realizing positions")
         return cls(desired_positions=formation.positions, **data)
 
-    @cached_property
+    @property
     def targets(self) -> np.ndarray:
         """yd = Cc P* (N x 2)."""
-        return self._structure_data.features @ self.desired_positions
+        return self.costs[0].targets
 
     @property
     def n_residuals(self) -> int:
         return self.prediction_horizon * self.n_robots * 2
 
-    def residuals(self, z: np.ndarray) -> np.ndarray:
-        return self.residuals_from_features(self.features(z))
 
-    def residuals_from_features(self, X: np.ndarray) -> np.ndarray:
-        return (self.targets[None] - X).reshape(-1)
+@dataclass(frozen=True, eq=False)
+class AbsoluteMPC(FormationMPC):
+    """Absolute-position MPC (Table III, row 1): each follower tracks its place in the formation
+    drawn around the leader in frame R; a convex QP.
 
-    def jacobian_from_features(self, X: np.ndarray):
-        dense = self._prediction_dense
-        return -dense if dense is not None else -self.prediction_matrix
+    Parameters
+    ----------
+    desired_positions : array (N, 2)
+        The formation in frame R (row 0: the leader's place).
+    """
 
-    def residual_jacobian_sparse(self, z: np.ndarray | None = None) -> sp.csr_matrix:
-        """The constant Jacobian ``-G`` (the residual is affine)."""
-        return -self.prediction_matrix
+    desired_positions: np.ndarray = None  # type: ignore[assignment]
 
-    def residual_jacobian(self, z: np.ndarray | None = None) -> np.ndarray:
-        return -self.prediction_matrix.toarray()
+    kind = "absolute"
+
+    def tracking_terms(self) -> tuple:
+        if self.desired_positions is None:
+            raise InvalidInputError("desired_positions", "is required for an absolute-position problem")
+        P = _array("desired_positions", self.desired_positions, (None, 2))
+        object.__setattr__(self, "desired_positions", P)
+        return (AbsoluteTracking(P, self.q),)
+
+    @classmethod
+    def from_formation(cls, formation: Formation, **data) -> AbsoluteMPC:
+        if not isinstance(formation, Formation):
+            raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
+        if formation.positions is None:
+            raise InvalidInputError("desired_positions", "the formation has no realizing positions")
+        return cls(desired_positions=formation.positions, **data)
+
+
+@dataclass(frozen=True)
+class DistanceParts:
+    """The data of a problem that is exactly the paper's distance MPC (SPEC §3): one
+    :class:`~relaxmpc.terms.DistanceTracking` term, one :class:`~relaxmpc.terms.InputRate` term,
+    uniform box or norm :class:`~relaxmpc.constraints.InputLimits`, the single integrator, no
+    drift and no overridden evaluation. The compiled kernels, the relaxations and the moment
+    bound work on this form."""
+
+    edges: tuple
+    distances: np.ndarray
+    squared_targets: np.ndarray
+    q: float
+    r: float
+    v_lim: float
+    rate_limit: float
+    input_set: str
+    free_features: np.ndarray  # (Np, m, 2): edge vectors with every follower input zero
+    incidence_rows: np.ndarray  # S = Hᵀ (m x N)
+
+
+
+def distance_parts(problem: MPCProblem) -> DistanceParts | None:
+    """:class:`DistanceParts` of ``problem``, or None when it has any other part."""
+    cached = problem.__dict__.get("_distance_parts", False)
+    if cached is not False:
+        return cached
+    parts = None
+    terms = problem.costs
+    cons = problem.constraints
+    if (len(terms) == 2 and type(terms[0]) is DistanceTracking and type(terms[1]) is InputRate
+            and len(cons) == 1 and type(cons[0]) is InputLimits and cons[0].uniform_limits
+            and isinstance(problem.model, SingleIntegrator) and problem.drift is None
+            and not problem.custom_evaluation()):
+        t, lim = terms[0], cons[0]
+        S = Graph(problem.n_robots, t.edges).incidence().T
+        P = np.repeat(problem.positions[None], problem.prediction_horizon, axis=0)
+        P[:, 0, :] = problem.leader_positions
+        free = np.einsum("rn,knd->krd", S, P)
+        parts = DistanceParts(t.edges, t.distances, t.squared_targets, t.weight, terms[1].weight,
+                              float(lim.upper[0]), float(lim.rate[0]), lim.set, free, S)
+    object.__setattr__(problem, "_distance_parts", parts)
+    return parts
+
+
+@lru_cache(maxsize=256)
+def _formation_data(n_robots: int, edges: tuple, distances: tuple):
+    """Validated edges and distances (read-only), once per formation."""
+    formation = Formation(Graph(n_robots, edges), np.array(distances))
+    d = np.array(formation.distances)
+    d.flags.writeable = False
+    return formation.graph.edges, d
+
+
+@lru_cache(maxsize=256)
+def _distance_term(edges: tuple, distances: tuple, q: float) -> DistanceTracking:
+    return DistanceTracking(edges, np.array(distances), q)
+
+
+@lru_cache(maxsize=256)
+def _input_rate(r: float) -> InputRate:
+    return InputRate(r)
+
+
+@lru_cache(maxsize=256)
+def _uniform_limits(v_lim: float, rate: float, input_set: str, n_inputs: int) -> InputLimits:
+    return InputLimits.uniform(v_lim, rate, input_set, n_inputs)
+
+
+def _edge_tuple(edges) -> tuple:
+    try:
+        return tuple(tuple(e) for e in edges)
+    except TypeError:
+        raise InvalidInputError("edges", "must be a sequence of (i, j) pairs") from None
+
+
+def as_problem(problem) -> MPCProblem:
+    """``problem`` if it is an :class:`MPCProblem`, else an error naming what it is."""
+    if not isinstance(problem, MPCProblem):
+        raise InvalidInputError("problem", f"expected an MPCProblem, got {type(problem).__name__}")
+    return problem

@@ -1,45 +1,49 @@
 """Monte Carlo sweeps of closed loops defined in TOML, on a local process pool or a Dask cluster.
 
-A sweep is a grid of factors (fleet size, v_lim, strategy, solver backend, ...) times a number of
-seeded random initial placements. Every case is a pure function of its factors and seed, so the
-results table is the same whatever runs it; ``results.csv`` is rewritten atomically as cases
-finish, and a rerun skips the cases already there.
+A sweep is a grid of factors (fleet size, v_lim, strategy, method, backend, ...) times a number of
+seeded random initial placements, over a base scenario (the ``[scenario]`` table, in the schema of
+:mod:`relaxmpc.sim.scenario`; default the paper's). Every case is a pure function of its factors
+and seed, so the results table is the same whatever runs it. ``results.csv`` is rewritten
+atomically as cases finish, under a lock file; a rerun skips the cases already there (rows that
+do not validate are computed again), and a folder that holds another configuration's results is
+refused.
 """
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import itertools
 import json
 import math
+import numbers
+import os
+import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
+from .errors import InvalidInputError, ResourceLimitError
 from .formation import Formation, Graph
-from .instances import atomic_write_text
-from .sim import paper_scenario, simulate
+from .io import atomic_write_text, dumps, output_folder, parse_json, parse_toml, read_text
+from .limits import LIMITS
+from .results import ResultsTable, lock_folder, numeric, read_table
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
-
-GRID_FACTORS = {"n_robots": int, "v_lim": float, "strategy": str, "backend": str, "graph": str, "a_lim": float}
-RESULT_COLUMNS = ["case", "n_robots", "v_lim", "strategy", "backend", "graph", "a_lim", "repetition", "seed",
-                  "converged", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
+GRID_FACTORS = {"n_robots": "int", "v_lim": "float", "a_lim": "float", "strategy": "str", "method": "str",
+                "backend": "str", "graph": "str"}
+RESULT_COLUMNS = ["case", "n_robots", "v_lim", "strategy", "method", "backend", "graph", "a_lim", "repetition",
+                  "seed", "converged", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
                   "mean_solve_ms", "p95_solve_ms", "mean_iterations", "optimal_fraction", "fallbacks", "wall_s"]
-DEFAULTS = {"strategy": "distance", "backend": "", "graph": "complete", "a_lim": 15.0, "v_lim": 5.0, "n_robots": 3}
+FACTOR_COLUMNS = ("n_robots", "v_lim", "strategy", "method", "backend", "graph", "a_lim", "repetition", "seed")
+DEFAULTS = {"strategy": "distance", "method": "", "backend": "", "graph": "complete", "a_lim": 15.0, "v_lim": 5.0,
+            "n_robots": 3}
+TOP_KEYS = {"name", "seed", "repetitions", "duration", "grid", "random", "scenario", "plugins"}
 
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """A parsed sweep: grid factors, repetitions, seed and scenario settings."""
+    """A parsed sweep: grid factors, repetitions, seed, scenario settings and plug-ins."""
 
     name: str
     grid: dict
@@ -47,8 +51,15 @@ class SweepConfig:
     seed: int
     duration: float
     initial_offset: float
+    scenario: dict = field(default_factory=dict)
+    plugins: tuple = ()
+
+    @property
+    def n_cases(self) -> int:
+        return self.repetitions * math.prod(len(v) for v in self.grid.values())
 
     def cases(self) -> list[dict]:
+        """Every case (a dict of factors, seed and scenario data); the count was checked at load."""
         keys = list(self.grid)
         out = []
         for values in itertools.product(*(self.grid[k] for k in keys)):
@@ -59,9 +70,18 @@ class SweepConfig:
                 seed = int(hashlib.sha256(f"{self.seed}:{factors['n_robots']}:{rep}".encode()).hexdigest()[:8], 16)
                 case = {**factors, "repetition": rep, "seed": seed, "duration": self.duration,
                         "initial_offset": self.initial_offset}
+                if self.scenario:
+                    case["scenario"] = self.scenario
+                if self.plugins:
+                    case["plugins"] = list(self.plugins)
                 case["case"] = case_id(case)
                 out.append(case)
         return out
+
+    def describe(self) -> dict:
+        return {"name": self.name, "grid": self.grid, "repetitions": self.repetitions, "seed": self.seed,
+                "duration": self.duration, "initial_offset": self.initial_offset, "scenario": self.scenario,
+                "plugins": list(self.plugins)}
 
 
 def case_id(case: dict) -> str:
@@ -69,15 +89,42 @@ def case_id(case: dict) -> str:
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-def load_config(path: str | Path) -> SweepConfig:
-    """Read and validate a sweep TOML file (errors name the key)."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InvalidInputError("config", f"cannot read {str(path)!r}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InvalidInputError("config", f"{str(path)!r} is not valid TOML: {exc}") from None
+def _value(key: str, kind: str, value):
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise InvalidInputError(key, f"values must be integers, got {value!r}"[:100])
+        return int(value)
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise InvalidInputError(key, f"values must be numbers, got {value!r}"[:100])
+        return float(value)
+    if not isinstance(value, str):
+        raise InvalidInputError(key, f"values must be strings, got {value!r}"[:100])
+    return value
+
+
+def _number(data: dict, key: str, default, kind: str = "float", low: float = 0.0, strict: bool = True):
+    value = data.get(key, default)
+    value = _value(key, kind, value)
+    if not math.isfinite(value) or (value <= low if strict else value < low):
+        raise InvalidInputError(key, f"must be {'>' if strict else '>='} {low:g} and finite, got {value!r}")
+    return value
+
+
+def config_from_dict(data: dict, name: str = "sweep") -> SweepConfig:
+    """Validate a sweep configuration (errors name the key); methods, backends, strategies,
+    plug-ins and the base scenario are checked here, before any work."""
+    from .plugins import load_plugins
+
+    if not isinstance(data, dict):
+        raise InvalidInputError("config", "must be a table")
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise InvalidInputError(sorted(unknown)[0], f"unknown key; known: {', '.join(sorted(TOP_KEYS))}")
+    plugins = data.get("plugins", [])
+    if not isinstance(plugins, list) or not all(isinstance(p, str) for p in plugins):
+        raise InvalidInputError("plugins", "must be a list of module names")
+    load_plugins(plugins, entry_points=False)
     grid = data.get("grid")
     if not isinstance(grid, dict) or not grid:
         raise InvalidInputError("grid", "a [grid] table with at least one factor is required")
@@ -87,37 +134,78 @@ def load_config(path: str | Path) -> SweepConfig:
             raise InvalidInputError(f"grid.{key}", f"unknown factor; known: {', '.join(GRID_FACTORS)}")
         if not isinstance(values, list) or not values:
             raise InvalidInputError(f"grid.{key}", "must be a non-empty list")
-        try:
-            parsed[key] = [GRID_FACTORS[key](v) for v in values]
-        except (TypeError, ValueError):
-            raise InvalidInputError(f"grid.{key}", f"values must be {GRID_FACTORS[key].__name__}") from None
+        parsed[key] = [_value(f"grid.{key}", GRID_FACTORS[key], v) for v in values]
     for n in parsed.get("n_robots", []):
         if n < 3:
             raise InvalidInputError("grid.n_robots", f"fleet sizes must be at least 3, got {n}")
-    for v in parsed.get("v_lim", []) + parsed.get("a_lim", []):
-        if not math.isfinite(v) or v <= 0:
-            raise InvalidInputError("grid.v_lim", f"limits must be positive, got {v}")
+        if n > LIMITS.max_robots:
+            raise ResourceLimitError("grid.n_robots", f"{n} robots exceed the limit of {LIMITS.max_robots}")
+    for key in ("v_lim", "a_lim"):
+        for v in parsed.get(key, []):
+            if not math.isfinite(v) or v <= 0:
+                raise InvalidInputError(f"grid.{key}", f"limits must be positive and finite, got {v}")
+    _check_names(parsed)
+    reps = data.get("repetitions", 1)
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise InvalidInputError("repetitions", f"must be a positive integer, got {reps!r}"[:100])
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidInputError("seed", f"must be a non-negative integer, got {seed!r}"[:100])
+    duration = _number(data, "duration", 10.0)
+    random = data.get("random", {})
+    if not isinstance(random, dict):
+        raise InvalidInputError("random", "must be a table")
+    if set(random) - {"initial_offset"}:
+        raise InvalidInputError(f"random.{sorted(set(random) - {'initial_offset'})[0]}",
+                                "unknown key; known: initial_offset")
+    offset = _number({"random.initial_offset": random.get("initial_offset", 1.0)}, "random.initial_offset", 1.0,
+                     strict=False)
+    scenario = data.get("scenario", {})
+    if not isinstance(scenario, dict):
+        raise InvalidInputError("scenario", "must be a table")
+    config = SweepConfig(str(data.get("name", name))[:80], parsed, reps, seed, duration, offset, scenario,
+                         tuple(plugins))
+    if config.n_cases > LIMITS.max_sweep_cases:
+        raise ResourceLimitError("repetitions", f"the sweep has {config.n_cases} cases, more than the limit of "
+                                                f"{LIMITS.max_sweep_cases} (max_sweep_cases)")
+    # the base scenario and the duration, checked by building the first case's scenario
+    first = {**DEFAULTS, **{k: v[0] for k, v in parsed.items()}, "repetition": 0, "seed": 0,
+             "duration": duration, "initial_offset": offset, "scenario": scenario}
+    scenario_for(first)
+    return config
+
+
+def _check_names(parsed: dict) -> None:
+    from .qp import ROUTES
+    from .sim import STRATEGIES
+    from .solvers import METHODS
+
     for s in parsed.get("strategy", []):
-        if s not in ("distance", "centroid"):
-            raise InvalidInputError("grid.strategy", f"must be distance or centroid, got {s!r}")
+        if s not in STRATEGIES:
+            raise InvalidInputError("grid.strategy", f"unknown strategy {s!r}; available: {', '.join(STRATEGIES.names())}")
+    for m in parsed.get("method", []):
+        if m and m not in METHODS:
+            raise InvalidInputError("grid.method", f"unknown method {m!r}; available: {', '.join(METHODS.names())}")
+    for b in parsed.get("backend", []):
+        if b and b not in ROUTES:
+            raise InvalidInputError("grid.backend", f"unknown backend {b!r}; available: {', '.join(ROUTES.names())}")
     for g in parsed.get("graph", []):
         if g not in ("complete", "minimally-rigid"):
             raise InvalidInputError("grid.graph", f"must be complete or minimally-rigid, got {g!r}")
-    random = data.get("random", {})
-    reps = data.get("repetitions", 1)
-    if not isinstance(reps, int) or reps < 1:
-        raise InvalidInputError("repetitions", f"must be a positive integer, got {reps!r}")
-    duration = float(data.get("duration", 10.0))
-    if not math.isfinite(duration) or duration <= 0:
-        raise InvalidInputError("duration", f"must be positive, got {duration}")
-    offset = float(random.get("initial_offset", 1.0))
-    if not math.isfinite(offset) or offset < 0:
-        raise InvalidInputError("random.initial_offset", f"must be non-negative, got {offset}")
-    return SweepConfig(str(data.get("name", path.stem)), parsed, reps, int(data.get("seed", 0)), duration, offset)
+
+
+def load_config(path: str | Path) -> SweepConfig:
+    """Read and validate a sweep TOML file (errors name the key)."""
+    text = read_text(path, "config")
+    return config_from_dict(parse_toml(text, repr(str(path))), Path(path).stem)
 
 
 def scenario_for(case: dict):
-    """The closed-loop scenario of one case: the SPEC §4 scenario with N robots and a random start."""
+    """The closed-loop scenario of one case: the base scenario (SPEC §4 by default) with N robots,
+    the case's limits and a random start."""
+    from .sim import paper_scenario
+    from .sim.scenario import scenario_from_dict
+
     n = case["n_robots"]
     edges = None if case["graph"] == "complete" else Graph.minimally_rigid(n).edges
     formation = Formation.isosceles() if n == 3 and edges is None else Formation.regular_polygon(n, 1.5, edges)
@@ -125,105 +213,150 @@ def scenario_for(case: dict):
     rng = np.random.default_rng(case["seed"])
     start = line + rng.uniform(-case["initial_offset"], case["initial_offset"], size=line.shape)
     start[0] = [0.0, 1.0]
-    return paper_scenario(v_lim=case["v_lim"], a_lim=case["a_lim"], formation=formation, initial_positions=start,
-                          duration=case["duration"])
+    base = case.get("scenario")
+    changes = dict(v_lim=case["v_lim"], a_lim=case["a_lim"], formation=formation, initial_positions=start,
+                   duration=case["duration"], strategy=case["strategy"])
+    if base:
+        data = dict(base)
+        data.pop("formation", None)
+        data.pop("initial", None)
+        data["initial"] = {"positions": start.tolist()}
+        data["formation"] = {"kind": "positions", "positions": formation.positions.tolist()}
+        sc = scenario_from_dict(data, "scenario.")
+        changes.pop("initial_positions")
+        return sc.with_(**changes)
+    return paper_scenario(**changes)
 
 
 def run_case(case: dict) -> dict:
     """Simulate one case; returns its results row (a pure function of the case)."""
     import warnings
 
+    from .paper.runs import code_version
+    from .plugins import load_plugins
+    from .sim import simulate
+
+    load_plugins(case.get("plugins", []), entry_points=False)
     start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        log = simulate(scenario_for(case), case["strategy"], backend=case["backend"] or None)
+        log = simulate(scenario_for(case), case["strategy"], method=case["method"] or None,
+                       backend=case["backend"] or None)
     m = log.metrics()
-    row = {k: case[k] for k in ("case", "n_robots", "v_lim", "strategy", "backend", "graph", "a_lim",
-                                "repetition", "seed")}
+    row = {k: case[k] for k in ("case",) + FACTOR_COLUMNS}
     row.update(converged=m["converged"], conv_time_s=m["conv_time_s"], energy=m["energy"],
                final_error_m=m["final_error_m"], max_leader_distance_m=m["max_leader_distance_m"],
                mean_solve_ms=1e3 * m["mean_solve_time_s"], p95_solve_ms=1e3 * m["p95_solve_time_s"],
                mean_iterations=m["mean_iterations"], optimal_fraction=m["optimal_fraction"],
                fallbacks=m["fallbacks"], wall_s=time.perf_counter() - start)
+    row["_code"] = code_version()
     return row
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return "inf" if math.isinf(v) else f"{v:.10g}"
-    return str(v)
-
-
 def read_results(out: Path) -> list[dict]:
-    path = Path(out) / "results.csv"
+    return read_table(Path(out) / "results.csv")
+
+
+def _matches(row: dict, case: dict, code: str) -> bool:
+    """A returned row belongs to its case (guards against results planted by another client of a
+    shared scheduler)."""
+    if not isinstance(row, dict) or row.get("case") != case["case"] or row.get("_code") != code:
+        return False
+    for key in FACTOR_COLUMNS:
+        if str(row.get(key)) != str(case[key]):
+            return False
+    return all(c in row for c in RESULT_COLUMNS)
+
+
+def _check_folder(out: Path, config: SweepConfig) -> None:
+    path = out / "config.json"
     if not path.exists():
-        return []
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+        return
+    try:
+        previous = parse_json(read_text(path), str(path))
+    except InvalidInputError:
+        return
+    if previous != json.loads(dumps(config.describe())):
+        raise InvalidInputError("--out", f"{str(out)!r} holds the results of another configuration "
+                                         f"({previous.get('name', '?')!r}); use a new folder")
 
 
-def _write(out: Path, rows: list[dict], order: dict[str, int]) -> None:
-    rows = sorted(rows, key=lambda r: order.get(r["case"], len(order)))
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, RESULT_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow({k: _fmt(r[k]) for k in RESULT_COLUMNS})
-    atomic_write_text(Path(out) / "results.csv", buffer.getvalue())
+def connect(scheduler: str, security=None, timeout: float = 5.0):
+    """A Dask client for ``scheduler`` (``tcp://host:port`` or ``tls://host:port``), or a clear error
+    within ``timeout`` seconds."""
+    from urllib.parse import urlparse
+
+    parsed = urlparse(scheduler)
+    if parsed.scheme not in ("tcp", "tls") or not parsed.hostname or not parsed.port:
+        raise InvalidInputError("--scheduler", f"must look like tcp://host:port or tls://host:port, got {scheduler!r}")
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise InvalidInputError("--scheduler", "Dask is not installed: pip install 'relaxmpc[dask]'") from None
+    try:
+        return Client(scheduler, timeout=timeout, security=security)
+    except (OSError, TimeoutError) as exc:
+        raise InvalidInputError("--scheduler", f"cannot reach {scheduler!r}: {' '.join(str(exc).split())[:120]}") \
+            from None
 
 
 def run_sweep(config: SweepConfig, out: Path, workers: int | None = None, scheduler: str | None = None,
-              progress: bool = True, client=None) -> list[dict]:
+              progress: bool = True, client=None, security=None) -> list[dict]:
     """Run every case not yet in ``out/results.csv``; local pool by default, Dask with
     ``scheduler`` (an address such as ``tcp://host:8786``) or an existing ``client``."""
-    import os
+    from .paper.runs import code_version
+    from .pool import run_parallel
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    cases = config.cases()
-    order = {c["case"]: i for i, c in enumerate(cases)}
-    rows = [r for r in read_results(out) if r["case"] in order]
-    done = {r["case"] for r in rows}
-    todo = [c for c in cases if c["case"] not in done]
-    atomic_write_text(out / "config.json", json.dumps({"name": config.name, "grid": config.grid,
-                                                      "repetitions": config.repetitions, "seed": config.seed,
-                                                      "duration": config.duration,
-                                                      "initial_offset": config.initial_offset}, indent=1))
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    out = output_folder(out)
+    with lock_folder(out, "sweep results"):
+        _check_folder(out, config)
+        atomic_write_text(out / "config.json", dumps(config.describe(), indent=1))
+        cases = config.cases()
+        order = {c["case"]: i for i, c in enumerate(cases)}
+        table = ResultsTable(out / "results.csv", RESULT_COLUMNS, ("case",),
+                             numeric("n_robots", "v_lim", "conv_time_s", "energy", "final_error_m", "wall_s"),
+                             digits=10).load()
+        table.keep_only({(c,) for c in order})
+        todo = [c for c in cases if not table.has(c["case"])]
+        bar = None
+        if progress:
+            from tqdm import tqdm
 
-        bar = tqdm(total=len(cases), initial=len(cases) - len(todo), desc=config.name, unit="case")
+            bar = tqdm(total=len(cases), initial=len(cases) - len(todo), desc=config.name, unit="case")
 
-    def collect(row):
-        rows.append({k: _fmt(v) for k, v in row.items()})
-        _write(out, rows, order)
-        bar and bar.update()
+        def collect(row):
+            row = {k: v for k, v in row.items() if not k.startswith("_")}
+            table.add(row, write=False)
+            table.write(order=lambda r: order.get(r["case"], len(order)))
+            if bar:
+                bar.update()
 
-    if todo and (scheduler or client is not None):
-        from dask.distributed import Client, as_completed
-
-        own = client is None
-        client = client or Client(scheduler)
+        code = code_version()
         try:
-            futures = client.map(run_case, todo, pure=True, key=[f"relaxmpc-case-{c['case']}" for c in todo])
-            for future in as_completed(futures):
-                collect(future.result())
-        finally:
-            if own:
-                client.close()
-    elif todo:
-        workers = workers or os.cpu_count() or 1
-        if workers == 1:
-            for case in todo:
-                collect(run_case(case))
-        else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            if todo and (scheduler or client is not None):
+                from dask.distributed import as_completed
 
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for future in as_completed([pool.submit(run_case, c) for c in todo]):
-                    collect(future.result())
-    if bar:
-        bar.close()
-    _write(out, rows, order)
-    return read_results(out)
+                own = client is None
+                client = client or connect(scheduler, security)
+                token = secrets.token_hex(8)  # keys unique per run: no other client's results are picked up
+                try:
+                    futures = client.map(run_case, todo, pure=False,
+                                         key=[f"relaxmpc-case-{c['case']}-{token}" for c in todo])
+                    index = {f.key: c for f, c in zip(futures, todo)}
+                    for future in as_completed(futures):
+                        case = index[future.key]
+                        row = future.result()
+                        if not _matches(row, case, code):
+                            raise InvalidInputError("--scheduler", f"the result of case {case['case']} does not "
+                                                                   "match its case (a foreign or stale result)")
+                        collect(row)
+                finally:
+                    if own:
+                        client.close()
+            elif todo:
+                run_parallel(run_case, todo, workers or os.cpu_count() or 1, lambda i, row: collect(row))
+        finally:
+            if bar:
+                bar.close()
+            table.write(order=lambda r: order.get(r["case"], len(order)))
+        return read_results(out)

@@ -33,6 +33,6 @@ def random_problem(kind: str, seed: int, n_robots: int = 3, input_set: str = "bo
 @pytest.fixture
 def paper_first_problem():
     """The paper scenario's MPC problem at t = 0 (SPEC §4), built by the simulator's own path."""
-    from relaxmpc.experiments import paper_problem
+    from relaxmpc.paper import paper_problem
 
     return paper_problem()

@@ -4,11 +4,22 @@ import numpy as np
 import pytest
 from conftest import random_problem
 
-from relaxmpc.backends import kernels
 from relaxmpc.formation import Formation, Graph
-from relaxmpc.problems import DistanceMPC
-from relaxmpc.solvers import scp_native
-from relaxmpc.solvers.scp import curvature_rows
+from relaxmpc.kernels import distance as kernels
+from relaxmpc.problems import DistanceMPC, distance_parts
+from relaxmpc.solvers import step_native
+
+
+def curvature_rows(problem, residuals):
+    """Rows B with ``q ||B δ||²`` = the convex part of the second-order term of J, computed
+    from the edge-vector prediction G: ``B = sqrt(2 max(-r, 0)) G`` row-wise."""
+    G = problem.prediction_matrix.toarray()
+    scale = np.repeat(np.sqrt(2.0 * np.maximum(-residuals, 0.0)), 2)
+    return scale[:, None] * G
+
+
+def workspace(problem, dense=True):
+    return step_native.NativeWorkspace(problem, distance_parts(problem), "model-only", dense=dense)
 
 
 def _minimally_rigid_problem(seed: int, n_robots: int = 6) -> DistanceMPC:
@@ -27,11 +38,11 @@ PROBLEMS = [lambda: random_problem("distance", 3), lambda: random_problem("dista
 
 
 def _model(problem, z, curvature, dense=True):
-    ws = scp_native._Workspace(problem, "model-only", dense=dense)
+    ws = workspace(problem, dense)
     lay = ws.layout
     free = problem.free_features
     X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
-    J = kernels.objective(z, free, lay.hold, lay.tail, lay.head, problem._squared_targets,
+    J = kernels.objective(z, free, lay.hold, lay.tail, lay.head, problem.squared_targets,
                           problem.previous_inputs[1:].reshape(-1), problem.q, problem.r, problem.sample_time,
                           X, res, inc)
     kernels.model(X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time,
@@ -45,7 +56,8 @@ def test_kernel_objective_and_gradient_match_the_problem(make):
     z = np.random.default_rng(0).uniform(-2, 2, problem.n_vars)
     J, g, _, res = _model(problem, z, kernels.GAUSS_NEWTON)
     assert J == pytest.approx(problem.objective(z), rel=1e-12)
-    np.testing.assert_allclose(res.reshape(-1), problem.residuals(z), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(res.reshape(-1), problem.tracking.residuals(problem.predict(z)), rtol=1e-12,
+                               atol=1e-12)
     np.testing.assert_allclose(g, problem.gradient(z), rtol=1e-10, atol=1e-10)
 
 
@@ -54,12 +66,13 @@ def test_kernel_hessians_match_jacobian_products_and_finite_differences(make):
     problem = make()
     z = np.random.default_rng(1).uniform(-2, 2, problem.n_vars)
     q, r = problem.q, problem.r
-    A = problem.residual_jacobian(z)
+    t = problem.predict(z)
+    A = problem.chain(t, problem.tracking.jacobian(t)).toarray()
     D = problem.increment_matrix.toarray()
     gauss_newton = 2 * q * A.T @ A + 2 * r * D.T @ D
     _, _, H, _ = _model(problem, z, kernels.GAUSS_NEWTON)
     np.testing.assert_allclose(H, gauss_newton, rtol=1e-10, atol=1e-10)
-    B = curvature_rows(problem, problem.residuals(z)).toarray()  # q ||B δ||²: the PSD curvature
+    B = curvature_rows(problem, problem.tracking.residuals(t))  # q ||B δ||²: the PSD curvature
     _, _, H, _ = _model(problem, z, kernels.CONVEXIFIED)
     np.testing.assert_allclose(H, gauss_newton + 2 * q * B.T @ B, rtol=1e-10, atol=1e-10)
     h = 1e-5
@@ -113,7 +126,7 @@ def test_stiffening_adds_curvature_only_along_tight_constraints():
 
 def test_band_layout_holds_the_dense_hessian_in_a_narrow_band():
     problem = _minimally_rigid_problem(11, n_robots=14)
-    ws = scp_native._Workspace(problem, "model-only", dense=False)
+    ws = workspace(problem, dense=False)
     assert ws.band is not None
     band = ws.layout.band
     assert band.kd == 2 * problem.control_horizon * 3 - 1  # a triangle strip: 3 followers wide, any N
@@ -137,7 +150,7 @@ def test_predicted_active_set_step_is_the_qp_solution():
     n, width = problem.n_vars, 2 * problem.n_followers
     rng = np.random.default_rng(6)
     z = rng.uniform(-0.5, 0.5, n)
-    ws_h = scp_native._Workspace(problem, "model-only", dense=False)
+    ws_h = workspace(problem, dense=False)
     _, g, H, _ = _model(problem, z, kernels.CONVEXIFIED, dense=False)
     H = H + np.eye(n)  # strictly convex
     ws_h.H[:] = 0.0
@@ -194,7 +207,7 @@ def test_band_route_matches_the_dense_route():
 def test_band_cholesky_and_solve_match_lapack():
     from scipy.linalg import cho_solve_banded, cholesky_banded
 
-    from relaxmpc.backends import banded
+    from relaxmpc.kernels import banded
 
     rng = np.random.default_rng(8)
     n, kd = 40, 7

@@ -29,14 +29,15 @@ def test_gradient_matches_finite_differences(kind, seed):
 
 
 @pytest.mark.parametrize("kind", ["distance", "centroid"])
-def test_residual_jacobian_matches_finite_differences(kind):
+def test_term_jacobians_chained_through_the_model_match_finite_differences(kind):
     problem = random_problem(kind, 7, n_robots=4)
     z = np.random.default_rng(1).uniform(-2, 2, problem.n_vars)
-    fd = np.column_stack([
-        (problem.residuals(z + h) - problem.residuals(z - h)) / 2e-6
-        for h in 1e-6 * np.eye(problem.n_vars)
-    ])
-    np.testing.assert_allclose(problem.residual_jacobian(z), fd, rtol=1e-6, atol=1e-5)
+    for term in problem.costs:
+        def residuals(x, term=term):
+            return term.residuals(problem.predict(x))
+        fd = np.column_stack([(residuals(z + h) - residuals(z - h)) / 2e-6 for h in 1e-6 * np.eye(problem.n_vars)])
+        t = problem.predict(z)
+        np.testing.assert_allclose(problem.chain(t, term.jacobian(t)).toarray(), fd, rtol=1e-6, atol=1e-5)
 
 
 def test_objective_matches_a_direct_simulation_of_spec_section_3():

@@ -83,7 +83,7 @@ def _monomial_values(relaxation, w):
 
 
 def test_moment_cost_is_the_objective_and_feasible_points_lie_in_the_unit_box():
-    from relaxmpc import moments
+    from relaxmpc.relaxations import moments
 
     problem = random_problem("distance", 31, prediction_horizon=10, control_horizon=3)
     relaxation = moments.build(problem)
@@ -99,7 +99,7 @@ def test_moment_cost_is_the_objective_and_feasible_points_lie_in_the_unit_box():
 
 
 def test_chordal_cliques_of_a_four_cycle_are_two_triangles():
-    from relaxmpc.moments import chordal_cliques
+    from relaxmpc.relaxations.moments import chordal_cliques
 
     cliques = chordal_cliques(4, [(0, 1), (1, 2), (2, 3), (0, 3)])
     assert len(cliques) == 2 and all(len(c) == 3 for c in cliques)
@@ -108,7 +108,7 @@ def test_chordal_cliques_of_a_four_cycle_are_two_triangles():
 
 def test_exact_certificate_is_a_valid_bound_whatever_the_duals():
     """Even zero or random Gram matrices give a bound below J on the feasible set."""
-    from relaxmpc import moments
+    from relaxmpc.relaxations import moments
 
     problem = random_problem("distance", 32, prediction_horizon=6, control_horizon=2)
     relaxation = moments.build(problem)
@@ -147,5 +147,5 @@ def test_moment2_zero_residual_problem_bound_is_zero():
 
 def test_moment2_needs_the_box_input_set():
     problem = random_problem("distance", 3, input_set="norm")
-    with pytest.raises(rm.InvalidInputError, match="box"):
+    with pytest.raises(rm.UnsupportedProblemError, match="input_set 'norm'"):
         rm.bound(problem, "moment2")

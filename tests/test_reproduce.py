@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from relaxmpc import experiments
-from relaxmpc.experiments import SENSITIVITY_COLUMNS, TABLE2_COLUMNS, TIMING_COLUMNS
+from relaxmpc.paper import reproduction as experiments
+from relaxmpc.paper.reproduction import SENSITIVITY_COLUMNS, TABLE2_COLUMNS, TIMING_COLUMNS
+from relaxmpc.results import format_value
 
 FIGS = Path(__file__).resolve().parent.parent / "paper_figs"
 
@@ -26,7 +27,7 @@ def same(value: str, expected: str) -> bool:
 
 
 def compare(rows, columns, committed):
-    fresh = [{c: experiments._fmt(r[c]) for c in columns if c not in TIMING_COLUMNS} for r in rows]
+    fresh = [{c: format_value(r[c], 6) for c in columns if c not in TIMING_COLUMNS} for r in rows]
     assert len(fresh) == len(committed)
     for new, old in zip(fresh, committed):
         for column, value in new.items():

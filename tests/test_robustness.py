@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import relaxmpc as rm
-from relaxmpc import experiments
+from relaxmpc.paper import runs as experiments
 from relaxmpc.instance_sets import generate
 from relaxmpc.instances import atomic_write_text
 from relaxmpc.sim import paper_scenario, simulate
@@ -76,12 +76,12 @@ def test_atomic_write_keeps_old_file_when_interrupted(tmp_path, monkeypatch):
 def test_run_cache_resumes_without_recomputing(tmp_path, monkeypatch):
     runs = [experiments.Run(paper_scenario(duration=0.5, v_lim=v), "centroid") for v in (5.0, 3.0, 2.3)]
     first = experiments.run_all(runs, workers=1, progress=False, cache=tmp_path)
-    cached = sorted(tmp_path.glob("*.pkl"))
+    cached = sorted(tmp_path.glob("*.json"))
     assert len(cached) == 3
     cached[0].unlink()  # as if the command had been killed before this run finished
     calls = []
-    real = experiments._execute
-    monkeypatch.setattr(experiments, "_execute", lambda run: calls.append(run) or real(run))
+    real = experiments.execute
+    monkeypatch.setattr(experiments, "execute", lambda run: calls.append(run) or real(run))
     second = experiments.run_all(runs, workers=1, progress=False, cache=tmp_path)
     assert len(calls) == 1
     untimed = [[{k: v for k, v in m.items() if "time" not in k or k == "conv_time_s"} for m, _ in out]

@@ -148,11 +148,12 @@ def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
 
 @pytest.mark.parametrize("model", ["gauss-newton", "newton"])
 def test_sparse_piqp_step_route_matches_dense_daqp_route(model):
-    from relaxmpc.solvers import scp_native
+    from relaxmpc.problems import distance_parts
+    from relaxmpc.solvers import step_native
 
     problem = random_problem("distance", 77, n_robots=6, prediction_horizon=20, control_horizon=4)
-    key = scp_native.workspace_key(problem, "native-piqp")
-    sparse = {key: scp_native._Workspace(problem, "native-piqp", dense=False)}
+    key = step_native.workspace_key(problem, "native-piqp")
+    sparse = {key: step_native.NativeWorkspace(problem, distance_parts(problem), "native-piqp", dense=False)}
     assert not sparse[key].layout.dense
     a = rm.solve(problem, backend="native-piqp", workspace=sparse, model=model, starts=1)
     b = rm.solve(problem, backend="native-daqp", model=model, starts=1)

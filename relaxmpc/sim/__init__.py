@@ -1,8 +1,26 @@
-"""Closed-loop simulation of the leader-follower fleet (SPEC §4)."""
+"""Closed-loop simulation of the leader-follower fleet (SPEC §4), with hooks for the plant, the
+estimator, the leader's prediction, the path and the problem builder."""
 
-from .leader import LeaderTracker, SinePath
-from .loop import Scenario, SimulationLog, paper_scenario, simulate
-from .plant import saturate
+from .estimators import ESTIMATORS, DelayedMeasurement, DriftEstimator, Estimate, Estimator, PerfectMeasurement
+from .leader import BiasedLeaderPredictor, LeaderTracker
+from .loop import SimulationLog, mpc_problem, rotation, simulate
+from .paths import PATHS, CirclePath, Path, PolylinePath, SinePath, StraightPath
+from .plant import (
+    PLANTS,
+    ConstantDrift,
+    LookaheadUnicyclePlant,
+    LossyChannel,
+    Plant,
+    SingleIntegratorPlant,
+    UnicyclePlant,
+    saturate,
+)
+from .scenario import Scenario, load_scenario, paper_scenario, scenario_from_dict
+from .strategies import STRATEGIES, MPCContext
 
-__all__ = ["LeaderTracker", "Scenario", "SimulationLog", "SinePath", "paper_scenario", "saturate",
+__all__ = ["BiasedLeaderPredictor", "CirclePath", "ConstantDrift", "DelayedMeasurement", "DriftEstimator",
+           "ESTIMATORS", "Estimate", "Estimator", "LeaderTracker", "LookaheadUnicyclePlant", "LossyChannel",
+           "MPCContext", "PATHS", "PLANTS", "Path", "PerfectMeasurement", "Plant", "PolylinePath", "STRATEGIES",
+           "Scenario", "SimulationLog", "SingleIntegratorPlant", "SinePath", "StraightPath", "UnicyclePlant",
+           "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate", "scenario_from_dict",
            "simulate"]

@@ -1,22 +1,32 @@
-"""The closed loop: leader tracking, frame R, one MPC solve per sample, plant, log (SPEC §4)."""
+"""The closed loop: estimate, frame R, one MPC solve per sample, plant, log (SPEC §4).
+
+Each sample: the estimator turns the plant's measurement into what the leader knows; the leader
+predictor gives the leader's inputs over the horizon; the strategy builds the problem in frame R
+(:class:`~relaxmpc.sim.strategies.MPCContext`); :func:`relaxmpc.solve` solves it, warm-started
+from the previous plan shifted by one step; the plant applies the first inputs. Solvers never see
+the simulator, and the simulator never builds a QP.
+"""
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import time
-from dataclasses import dataclass, field, replace
+import warnings
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..formation import Formation
-from ..problems import CentroidMPC, DistanceMPC
-from ..solvers import solve
-from .leader import LeaderTracker, SinePath
-from .plant import saturate, step
+from ..models import SingleIntegrator
+from ..solvers import METHODS, default_method, solve
+from .estimators import PerfectMeasurement
+from .leader import LeaderTracker
+from .plant import SingleIntegratorPlant
+from .scenario import Scenario
+from .strategies import STRATEGIES, MPCContext
 
-STRATEGIES = ("distance", "centroid")
 FAILED = ("solver_error", "infeasible", "invalid_input")
 
 
@@ -25,68 +35,14 @@ def rotation(angle: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-@dataclass(frozen=True)
-class Scenario:
-    """Everything a closed-loop run needs besides the strategy (defaults: SPEC §4, Table I)."""
-
-    formation: Formation
-    initial_positions: np.ndarray
-    path: SinePath = field(default_factory=SinePath)
-    duration: float = 10.0
-    sample_time: float = 0.05
-    prediction_horizon: int = 20
-    control_horizon: int = 4
-    q: float = 1.0
-    r: float = 0.05
-    v_lim: float = 5.0
-    a_lim: float = 15.0
-    leader_gain: float = 2.0
-    input_set: str = "box"
-    epsilon: float = 0.05
-    name: str = "paper"
-
-    def __post_init__(self) -> None:
-        p = np.asarray(self.initial_positions, dtype=float)
-        if p.shape != (self.formation.graph.n_robots, 2):
-            raise InvalidInputError(
-                "initial_positions", f"must be {self.formation.graph.n_robots} x 2, got {p.shape}"
-            )
-        if not np.all(np.isfinite(p)):
-            raise InvalidInputError("initial_positions", "contains NaN or infinite values")
-        object.__setattr__(self, "initial_positions", p)
-        for name in ("duration", "sample_time", "v_lim", "a_lim", "epsilon"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value <= 0:
-                raise InvalidInputError(name, f"must be positive and finite, got {value}")
-
-    @property
-    def steps(self) -> int:
-        return int(round(self.duration / self.sample_time))
-
-    @property
-    def rate_limit(self) -> float:
-        return self.a_lim * self.sample_time
-
-    def with_(self, **changes) -> Scenario:
-        return replace(self, **changes)
-
-
-def paper_scenario(v_lim: float = 5.0, **changes) -> Scenario:
-    """SPEC §4: leader at (0, 1), followers at (-1.5, 1) and (1.5, 1), isosceles triangle ahead."""
-    base = Scenario(
-        formation=Formation.isosceles(leg=1.5, apex_deg=90.0, ahead=True),
-        initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0]]),
-        v_lim=v_lim,
-    )
-    return replace(base, **changes)
-
-
 @dataclass
 class SimulationLog:
     """Everything recorded along a run, world frame unless stated.
 
-    ``positions`` has K+1 rows (the states at t_0..t_K), ``inputs`` K rows (applied inputs),
-    ``error`` the formation error at each state (SPEC §5), ``solver`` one dict per sample.
+    ``positions`` has K+1 rows (the robots' positions at t_0..t_K), ``inputs`` K rows (applied
+    inputs), ``error`` the formation error at each state (SPEC §5), ``effort`` the per-robot
+    quantity the energy metric sums, ``solver`` one dict per sample (status, objective,
+    iterations, solve time, fallback, and the message of a failed solve).
     """
 
     scenario: Scenario
@@ -99,6 +55,11 @@ class SimulationLog:
     error: np.ndarray
     solver: list[dict]
     plans: np.ndarray
+    effort: np.ndarray | None = None
+    states: np.ndarray | None = None
+    estimates: list = field(default_factory=list)
+    failures: int = 0
+    first_failure: str = ""
 
     def metrics(self) -> dict:
         from ..metrics import summarize
@@ -129,118 +90,214 @@ class SimulationLog:
         return out.getvalue()
 
 
+def _single_start(method, options: dict) -> None:
+    """The closed loop runs SCP from its warm start alone (``starts=1``) unless asked otherwise
+    (see the README, "Choices")."""
+    entry = METHODS[method] if isinstance(method, str) and method in METHODS else None
+    if entry is None or entry.settings is None:
+        return
+    fields = getattr(entry.settings, "__dataclass_fields__", {})
+    if "starts" in fields and "starts" not in entry.preset:
+        options.setdefault("starts", 1)
+
+
 def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarray,
                 previous_inputs: np.ndarray, plan: np.ndarray | None = None):
-    """The MPC problem the leader solves at time ``t`` (SPEC §3-4), in frame R.
+    """The MPC problem the leader solves at time ``t`` with perfect measurements (SPEC §3-4), in
+    frame R, and the rotation that maps frame-R row vectors back to the world
+    (``u_world = u_R @ rotation.T``). ``positions``, ``previous_inputs`` (N x 2) and the optional
+    warm-start ``plan`` (Nc x N-1 x 2) are in the world frame."""
+    sc = scenario.with_(strategy=strategy)
+    estimate = PerfectMeasurement().update(t, 0, np.asarray(positions, float), {})
+    context, _ = _context(sc, t, 0, estimate, np.asarray(previous_inputs, float), plan, None, _predictor(sc))
+    return STRATEGIES[sc.strategy](context), context.rotation
 
-    ``positions`` and ``previous_inputs`` (N x 2) and the optional warm-start ``plan``
-    (Nc x N-1 x 2) are in the world frame; returns ``(problem, rotation)`` where the rotation
-    maps frame-R row vectors back to the world (``u_world = u_R @ rotation.T``).
-    """
-    sc = scenario
+
+def _predictor(sc: Scenario):
+    return sc.leader_predictor if sc.leader_predictor is not None else LeaderTracker(sc.path, sc.leader_gain)
+
+
+def _context(sc, t, k, estimate, previous, plan_world, drift, predictor):
     Rot = rotation(sc.path.heading(t))
-    leader = LeaderTracker(sc.path, sc.leader_gain)
-    leader_world = leader.predict(t, positions[0], previous_inputs[0], sc.prediction_horizon,
-                                  sc.sample_time, sc.v_lim, sc.rate_limit)
-    data = dict(
-        positions=(positions - positions[0]) @ Rot, previous_inputs=previous_inputs @ Rot,
-        leader_inputs=leader_world @ Rot, initial_guess=None if plan is None else plan @ Rot,
-        prediction_horizon=sc.prediction_horizon, control_horizon=sc.control_horizon,
-        sample_time=sc.sample_time, q=sc.q, r=sc.r, v_lim=sc.v_lim, a_lim=sc.a_lim,
-        input_set=sc.input_set,
-    )
-    if strategy == "distance":
-        return DistanceMPC.from_formation(sc.formation, **data), Rot
-    return CentroidMPC.from_formation(sc.formation, **data), Rot
+    p = estimate.positions
+    model = sc.model or SingleIntegrator()
+    leader_world = predictor.predict(t, p[0], previous[0], sc.prediction_horizon, sc.sample_time, sc.v_lim,
+                                     sc.rate_limit)
+    previous_R = np.empty_like(previous)
+    previous_R[0] = previous[0] @ Rot
+    previous_R[1:] = model.inputs_to_frame(previous[1:], Rot)
+    follower_states = None
+    if model.state_dim > 2:
+        if estimate.states is None:
+            raise InvalidInputError("plant", f"model {model.name!r} needs the followers' full states; the plant "
+                                             "reports positions only")
+        follower_states = model.states_to_frame(estimate.states[1:, :model.state_dim], p[0], Rot)
+    guess = None if plan_world is None else model.inputs_to_frame(plan_world, Rot)
+    context = MPCContext(sc, t, k, (p - p[0]) @ Rot, previous_R, leader_world @ Rot, guess, follower_states,
+                         None if drift is None else drift @ Rot, estimate, Rot)
+    return context, leader_world
 
 
-WARM_STARTED = ("scp", "scp-gn", "scp-convex", "scp-newton")  # single-start in the closed loop
+def simulate(scenario: Scenario, strategy: str | None = None, method=None, backend: str | None = None,
+             solver_options: dict | None = None, progress: bool = False, solve_fn=None, plant=None,
+             estimator=None, leader_predictor=None, builder=None) -> SimulationLog:
+    """Run the closed loop with one MPC solve per sample.
 
+    Parameters
+    ----------
+    scenario : Scenario
+    strategy : str, optional
+        A registered strategy (default: the scenario's).
+    method, backend, solver_options :
+        Passed to :func:`relaxmpc.solve` (default: the scenario's). SCP runs from the warm start
+        alone (``starts=1``) unless ``solver_options`` says otherwise.
+    progress : bool
+        Show a progress bar.
+    solve_fn : callable, optional
+        Replaces :func:`relaxmpc.solve` (fault injection in tests).
+    plant, estimator, leader_predictor : optional
+        Override the scenario's (see :mod:`relaxmpc.sim.plant`, :mod:`~relaxmpc.sim.estimators`,
+        :mod:`~relaxmpc.sim.leader`).
+    builder : callable, optional
+        ``builder(context) -> MPCProblem``, replacing the strategy's builder.
 
-def simulate(scenario: Scenario, strategy: str = "distance", method: str | None = None,
-             backend: str | None = None, solver_options: dict | None = None,
-             progress: bool = False, solve_fn=None) -> SimulationLog:
-    """Run the closed loop of SPEC §4 with one MPC solve per sample.
+    Returns
+    -------
+    SimulationLog
 
-    Each MPC is warm-started from the previous plan shifted by one step (rotated into the new
-    frame R), and SCP runs from that warm start alone (``starts=1`` unless ``solver_options``
-    says otherwise): the default's extra starts would let the plan jump between the mirror-image
-    basins of the distance objective from one sample to the next. When a solve fails (solver
-    error, infeasible, or non-finite inputs) the loop falls back to that shifted plan and records
-    the fallback. ``solve_fn`` replaces
-    :func:`relaxmpc.solve` (fault injection in tests).
+    Notes
+    -----
+    When a solve fails (an exception, solver error, infeasible, or non-finite inputs) the loop
+    applies the previous plan shifted by one step and records the fallback; exceptions are
+    counted, the first message is kept in the log and the metrics, and a warning is given once.
     """
-    if strategy not in STRATEGIES:
-        raise InvalidInputError("strategy", f"must be one of {STRATEGIES}, got {strategy!r}")
-    solve_fn = solve_fn or solve
-    solver_options = dict(solver_options or {})
-    solver_options.setdefault("workspace", {})  # this run's own QPs: reproducible runs
-    if strategy == "distance" and (method or "scp") in WARM_STARTED:
-        solver_options.setdefault("starts", 1)
     sc = scenario
-    N, K, Te, Nc = sc.formation.graph.n_robots, sc.steps, sc.sample_time, sc.control_horizon
+    name = strategy or sc.strategy
+    if builder is None:
+        if name not in STRATEGIES:
+            raise InvalidInputError("strategy", f"unknown strategy {name!r}; available: {', '.join(STRATEGIES.names())}")
+        builder = STRATEGIES[name]
+    method = method if method is not None else sc.method
+    backend = backend if backend is not None else sc.backend
+    options = dict(sc.solver_options)
+    options.update(solver_options or {})
+    options.setdefault("workspace", {})  # this run's own QPs: reproducible runs
+    solve_fn = solve_fn or solve
+    plant = plant or sc.plant or SingleIntegratorPlant()
+    estimator = copy.deepcopy(estimator or sc.estimator or PerfectMeasurement())
+    estimator.reset(sc)
+    predictor = leader_predictor or _predictor(sc)
+    model = sc.model or SingleIntegrator()
+    if model.input_dim != 2:
+        raise InvalidInputError("model", f"the closed loop handles planar inputs per robot; model {model.name!r} "
+                                         f"has {model.input_dim}")
+    N, K, Te, Nc = sc.n_robots, sc.steps, sc.sample_time, sc.control_horizon
+    state = plant.initial_state(sc)
     positions = np.empty((K + 1, N, 2))
-    positions[0] = sc.initial_positions
+    states = np.empty((K + 1,) + state.shape) if state.shape[1] > 2 else None
     inputs = np.zeros((K, N, 2))
     commands = np.zeros((K, N, 2))
+    effort = np.zeros((K, N))
     headings = np.zeros(K)
     plans = np.zeros((K, Nc, N - 1, 2))
     records: list[dict] = []
+    estimates: list = []
     previous = np.zeros((N, 2))
-    plan_world: np.ndarray | None = None  # last plan, world frame
+    plan_world: np.ndarray | None = None
+    predicted_positions = None
+    failures, first_failure = 0, ""
+    first_method = None
 
     iterator = range(K)
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(iterator, desc=f"{strategy} v_lim={sc.v_lim:g}", leave=False)
+        iterator = tqdm(iterator, desc=f"{name} v_lim={sc.v_lim:g}", leave=False)
     for k in iterator:
         t = k * Te
-        p = positions[k]
+        positions[k] = plant.body_positions(state)
+        if states is not None:
+            states[k] = state
+        measured = plant.positions(state)
+        measured_full = np.column_stack([measured, state[:, 2:]]) if state.shape[1] > 2 else measured
+        estimate = estimator.update(t, k, measured_full, {"sample_time": Te, "predicted_positions": predicted_positions,
+                                                          "previous_inputs": previous})
+        if estimate.drift is not None:
+            estimates.append(np.array(estimate.drift))
         shifted_world = None
         if plan_world is not None:
             shifted_world = np.concatenate([plan_world[1:], plan_world[-1:]], axis=0)
-        problem, Rot = mpc_problem(sc, strategy, t, p, previous, shifted_world)
+        context, leader_world = _context(sc, t, k, estimate, previous, shifted_world, estimate.drift, predictor)
+        Rot = context.rotation
         headings[k] = sc.path.heading(t)
-        leader_now = Rot @ problem.leader_inputs[0]
         started = time.perf_counter()
         try:
-            result = solve_fn(problem, method=method, backend=backend, **solver_options)
+            problem = builder(context)
+            if first_method is None:
+                first_method = method or default_method(problem)
+                _single_start(first_method, options)
+            result = solve_fn(problem, method=method, backend=backend, **options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
             # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent
             # inside the QP solver is kept beside it
-            record = dict(status=status, objective=float(result.objective),
-                          iterations=int(result.iterations), qp_iterations=int(result.qp_iterations),
-                          solve_time=time.perf_counter() - started, qp_time=float(result.solve_time),
-                          fallback=False)
+            record = dict(status=status, objective=float(result.objective), iterations=int(result.iterations),
+                          qp_iterations=int(result.qp_iterations), solve_time=time.perf_counter() - started,
+                          qp_time=float(result.solve_time), fallback=False)
+            leader_now = Rot @ problem.leader_inputs[0]
         except Exception as exc:  # a crashed solve must not stop the loop
             status, U = "solver_error", np.full((Nc, N - 1, 2), np.nan)
+            message = f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:300]
             record = dict(status=status, objective=np.nan, iterations=0, qp_iterations=0,
-                          solve_time=time.perf_counter() - started, qp_time=0.0, fallback=False,
-                          message=str(exc))
-        unusable = status in FAILED or not np.all(np.isfinite(U))
-        if not unusable and status != "optimal":  # e.g. max_iterations: use it only if feasible
-            unusable = problem.constraint_violation(U) > 1e-6
+                          solve_time=time.perf_counter() - started, qp_time=0.0, fallback=False, message=message)
+            failures += 1
+            if failures == 1:
+                first_failure = message
+                warnings.warn(f"simulate: the MPC solve raised at t = {t:g} s ({message}); falling back to the "
+                              "previous plan (counted in the metrics)", RuntimeWarning, stacklevel=2)
+            leader_now = leader_world[0]
+            problem = None
+        unusable = status in FAILED or U.shape != (Nc, N - 1, 2) or not np.all(np.isfinite(U))
+        if not unusable and status != "optimal" and problem is not None:
+            unusable = problem.constraint_violation(U) > 1e-6  # e.g. max_iterations: use it only if feasible
         if unusable:
             record["fallback"] = True
-            if shifted_world is not None:
-                U_world = shifted_world
-            else:
-                U_world = np.repeat(previous[1:][None], Nc, axis=0)
+            U_world = shifted_world if shifted_world is not None else np.repeat(previous[1:][None], Nc, axis=0)
         else:
-            U_world = U @ Rot.T
+            U_world = model.inputs_from_frame(U, Rot)
+        if hasattr(predictor, "actual"):
+            leader_now = predictor.actual(t, estimate.positions[0], previous[0], Te, sc.v_lim, sc.rate_limit)
         records.append(record)
         plan_world = U_world
         plans[k] = U_world
         command = np.vstack([leader_now, U_world[0]])
         commands[k] = command
-        applied = saturate(command, previous, sc.v_lim, sc.rate_limit)
+        effort_state = state
+        state, applied = plant.apply(t, k, state, command, previous, sc)
         inputs[k] = applied
-        positions[k + 1] = step(p, applied, Te)
+        effort[k] = plant.effort(applied, effort_state)
+        predicted_positions = _one_step(model, estimate, applied, leader_world[0], Te)
         previous = applied
 
+    positions[K] = plant.body_positions(state)
+    if states is not None:
+        states[K] = state
     from ..metrics import formation_error
 
     error = formation_error(positions, sc.formation)
     times = Te * np.arange(K + 1)
-    return SimulationLog(sc, strategy, times, positions, inputs, commands, headings, error, records, plans)
+    return SimulationLog(sc, name if isinstance(name, str) else "custom", times, positions, inputs, commands,
+                         headings, error, records, plans, effort, states, estimates, failures, first_failure)
+
+
+def _one_step(model, estimate, applied, leader_predicted, Te) -> np.ndarray:
+    """Where the prediction model puts each robot one sample later, without a disturbance: the
+    estimate's positions moved by the inputs the MPC assumed (for the leader, its predicted input)."""
+    p = estimate.positions
+    out = np.array(p, dtype=float)
+    out[0] = p[0] + Te * leader_predicted
+    if isinstance(model, SingleIntegrator) or estimate.states is None:
+        out[1:] = p[1:] + Te * applied[1:]
+    else:
+        states = estimate.states[1:, :model.state_dim]
+        out[1:] = model.positions(model.step(states, applied[1:], Te))
+    return out

@@ -1,4 +1,4 @@
-"""The result every method returns (SPEC §6 statuses)."""
+"""The result every method returns (SPEC §6 statuses, plus ``time_limit``)."""
 
 from __future__ import annotations
 
@@ -6,17 +6,37 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-STATUSES = ("optimal", "max_iterations", "infeasible", "solver_error", "invalid_input")
+STATUSES = ("optimal", "max_iterations", "time_limit", "infeasible", "solver_error", "invalid_input")
+FEASIBILITY_TOL = 1e-6  # an answer violating a constraint by more is never "optimal"
 
 
 @dataclass
 class SolveResult:
     """Outcome of one MPC solve.
 
-    ``objective`` is always SPEC's J evaluated by the problem itself at ``inputs``, so that
-    values compare across methods; ``iterations`` counts outer iterations and
-    ``qp_iterations`` the inner QP solver iterations; ``solve_time`` is the time spent in
-    solvers, ``wall_time`` the whole call.
+    Attributes
+    ----------
+    status : str
+        One of ``STATUSES``. ``"optimal"`` means a finite, feasible (violation <= 1e-6) answer at
+        which the method's own optimality test passed (a local optimum for nonconvex problems).
+    objective : float
+        The problem's own J evaluated at ``inputs`` (:meth:`relaxmpc.MPCProblem.objective`), so
+        that values compare across methods.
+    inputs : array (Nc, F, nu)
+        The follower inputs (frame R).
+    iterations, qp_iterations : int
+        Outer iterations and inner QP solver iterations.
+    solve_time, wall_time : float
+        Seconds spent in solvers, and the whole call.
+    method, solver : str
+        The method and the route or package that solved it.
+    message : str
+        Why the method stopped, in words.
+    history : list of dict
+        Per-iteration records (``objective``, and for SCP ``radius``, ``step``, ``predicted``,
+        ``actual``, ``accepted``).
+    stats : dict
+        Method-specific statistics (settings used, starts, ...).
     """
 
     status: str
@@ -35,3 +55,10 @@ class SolveResult:
     @property
     def success(self) -> bool:
         return self.status == "optimal"
+
+    @classmethod
+    def from_inputs(cls, problem, inputs, status: str = "optimal", iterations: int = 0, solve_time: float = 0.0,
+                    **fields) -> SolveResult:
+        """A result for ``inputs``, its objective evaluated by the problem (for user methods)."""
+        U = np.asarray(inputs, dtype=float).reshape(problem.input_shape)
+        return cls(status, problem.objective(U), U, iterations, solve_time, **fields)

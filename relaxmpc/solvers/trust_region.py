@@ -1,9 +1,54 @@
-"""The SCvx trust-region rules shared by both SCP loops: the stopping and ratio tests, the history
-records and the end states."""
+"""The one SCP loop: a trust-region iteration over a step-model protocol (SCvx rules).
+
+A step model holds the current point and offers
+
+* ``start(z) -> (J, feasible)``: evaluate the merit (J, plus the exact penalty of soft
+  constraints) at the start and whether it satisfies the input limits;
+* ``step(radius, feasible) -> Step``: build the convex model of J at the current point, solve the
+  step QP in the trust region ``|δ| <= radius`` and return the trial point with the model's
+  predicted decrease (and the trial's merit when it was computed on the way);
+* ``evaluate() -> J``: the merit at the trial point;
+* ``accept()``: make the trial point current;
+* ``restart() -> J``: move to a strictly feasible point (after a failed QP from an infeasible start).
+
+Implementations: :class:`relaxmpc.solvers.step_native.NativeDistanceStep` (compiled kernels, the
+paper's distance problem) and :class:`relaxmpc.solvers.step_generic.GenericStep` (any problem built
+from terms, on any QP route).
+"""
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass, field
+
 import numpy as np
+
+CONVERGED = ("optimal", "predicted decrease and step below tolerance")
+COLLAPSED = ("optimal", "trust region collapsed: no further decrease possible")
+
+
+class Step:
+    """What a step model returns for one iteration: the trial point (None when the QP failed),
+    its step size, the model's predicted decrease, the trial's merit when already computed, the
+    QP's iterations and time, and the failed QP's result."""
+
+    __slots__ = ("z", "size", "predicted", "merit", "qp_iterations", "qp_time", "failure")
+
+    def __init__(self, z, size=0.0, predicted=0.0, merit=None, qp_iterations=0, qp_time=0.0, failure=None):
+        self.z, self.size, self.predicted, self.merit = z, size, predicted, merit
+        self.qp_iterations, self.qp_time, self.failure = qp_iterations, qp_time, failure
+
+
+@dataclass
+class LoopOutcome:
+    z: np.ndarray
+    merit: float
+    status: str
+    message: str
+    history: list = field(default_factory=list)
+    qp_iterations: int = 0
+    qp_time: float = 0.0
+    feasible: bool = False
 
 
 def converged(settings, feasible: bool, predicted: float, step: float, objective: float) -> bool:
@@ -27,19 +72,15 @@ def ratio_test(settings, feasible: bool, predicted: float, actual: float, radius
     return rho >= settings.rho0, radius
 
 
-CONVERGED = ("optimal", "predicted decrease and step below tolerance")
-COLLAPSED = ("optimal", "trust region collapsed: no further decrease possible")
-
-
 def unfinished(settings) -> tuple[str, str]:
     """The end state when the iteration limit is reached."""
     return "max_iterations", f"no convergence in {settings.max_iterations} iterations"
 
 
 def qp_failed(out, iteration: int) -> tuple[str, str]:
-    """The end state after a step QP without a solution."""
-    status = "infeasible" if out.status == "infeasible" else "solver_error"
-    return status, f"QP {out.status} at iteration {iteration} {out.message}".strip()
+    """The end state after a step QP without a solution (from a feasible point δ = 0 is feasible,
+    so the QP cannot be infeasible: a failure is the solver's)."""
+    return "solver_error", f"QP {out.status} at iteration {iteration} {out.message}".strip()
 
 
 def record(iteration: int, objective: float, radius: float, step: float = 0.0, predicted: float = np.nan,
@@ -48,3 +89,55 @@ def record(iteration: int, objective: float, radius: float, step: float = 0.0, p
     a step)."""
     return dict(iteration=iteration, objective=objective, predicted=predicted, actual=actual, radius=radius,
                 step=step, accepted=accepted)
+
+
+def run(model, z0: np.ndarray, settings, radius: float, max_radius: float, unbounded_radius,
+        deadline: float = np.inf) -> LoopOutcome:
+    """The trust-region iteration from ``z0`` (see the module docstring).
+
+    ``unbounded_radius(z)`` gives the non-binding radius used from an infeasible iterate (the
+    first QP there only restores feasibility, and its step is accepted whatever J does).
+    """
+    J, feasible = model.start(z0)
+    z = z0
+    history = [record(0, J, radius)]
+    qp_iterations, qp_time = 0, 0.0
+    status, message = unfinished(settings)
+    tol_decrease, tol_step, min_radius = settings.tol_decrease, settings.tol_step, settings.min_radius
+    timed = deadline < np.inf
+    step_of, evaluate, accept = model.step, model.evaluate, model.accept
+    for iteration in range(1, settings.max_iterations + 1):
+        if timed and time.perf_counter() > deadline:
+            status, message = "time_limit", f"time limit of {settings.time_limit:g} s reached"
+            break
+        used_radius = radius if feasible else unbounded_radius(z)
+        step = step_of(used_radius, feasible)
+        qp_iterations += step.qp_iterations
+        qp_time += step.qp_time
+        if step.z is None:
+            if not feasible:  # restart once from a strictly feasible point
+                J, z = model.restart()
+                feasible = True
+                history.append(record(iteration, J, used_radius, step=np.nan))
+                continue
+            status, message = qp_failed(step.failure, iteration)
+            break
+        predicted, size = step.predicted, step.size
+        # converged(): the QP predicts less decrease than tol_decrease * max(1, J), and a short step
+        if feasible and predicted <= tol_decrease * max(1.0, J) and size <= tol_step:
+            status, message = CONVERGED
+            history.append(record(iteration, J, used_radius, size, predicted, accepted=False))
+            break
+        J_new = step.merit if step.merit is not None else evaluate()
+        actual = J - J_new
+        accepted, radius = ratio_test(settings, feasible, predicted, actual, radius, size, max_radius)
+        history.append(record(iteration, J_new if accepted else J, used_radius, size, predicted, actual,
+                              accepted))
+        if accepted:
+            accept()
+            z, J = step.z, J_new
+            feasible = True
+        if radius < min_radius:
+            status, message = COLLAPSED
+            break
+    return LoopOutcome(z, J, status, message, history, qp_iterations, qp_time, feasible)

@@ -1,27 +1,22 @@
-"""Named experiments: the paper scenario's problems and the reproduction of its Section IV."""
+"""The reproduction of the paper's Section IV: Table II, Figs. 2-3, Table III with measurements,
+the five-robot variant, the sensitivity study and the solve times per route."""
 
 from __future__ import annotations
 
-import csv
-import hashlib
-import io
 import math
-import os
-import pickle
 import shutil
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .formation import Formation
-from .instances import atomic_write_bytes, atomic_write_text
-from .metrics import convergence_energy, convergence_index, orientation
-from .sim import Scenario, SinePath, paper_scenario, simulate
-from .sim.loop import mpc_problem
+from ..formation import Formation
+from ..io import output_folder
+from ..metrics import convergence_energy, convergence_index, orientation
+from ..results import write_table
+from ..sim import Scenario, SinePath, paper_scenario
+from ..sim.loop import mpc_problem
+from .runs import Run, run_all
 
-PAPER_TABLE2 = {"distance": (0.45, 42.0), "centroid": (1.05, 91.0)}
 TABLE2_COLUMNS = ["strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
                   "mean_solve_ms"]
 TIMING_COLUMNS = {"mean_solve_ms", "median_solve_ms", "p95_solve_ms", "wall_s"}
@@ -45,86 +40,11 @@ def five_robot_scenario(v_lim: float = 5.0) -> Scenario:
         name="five_robots")
 
 
-# ---------------------------------------------------------------------------- running
-@dataclass(frozen=True)
-class Run:
-    """One closed-loop run to perform; ``keep_log`` returns the whole log, else metrics only."""
-
-    scenario: Scenario
-    strategy: str
-    backend: str | None = None
-    keep_log: bool = False
-    tags: dict = field(default_factory=dict)
-
-
-def _execute(run: Run):
-    log = simulate(run.scenario, run.strategy, backend=run.backend)
-    return log.metrics(), (log if run.keep_log else None)
-
-
-def run_key(run: Run) -> str:
-    """A stable name for a run's cached result (hash of its full specification)."""
-    return hashlib.sha256(pickle.dumps(run, protocol=4)).hexdigest()[:24]
-
-
-def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, desc: str = "runs",
-            cache: Path | None = None):
-    """Execute runs on a local process pool (results in input order, independent of workers).
-
-    With ``cache``, each finished run is stored there (atomically) and found again by a rerun,
-    so an interrupted command resumes where it stopped.
-    """
-    results: list = [None] * len(runs)
-    keys = [run_key(r) for r in runs] if cache is not None else [None] * len(runs)
-    todo = []
-    for i, key in enumerate(keys):
-        path = None if key is None else Path(cache) / f"{key}.pkl"
-        if path is not None and path.exists():
-            results[i] = pickle.loads(path.read_bytes())
-        else:
-            todo.append(i)
-    workers = workers or min(max(len(todo), 1), os.cpu_count() or 1)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc=desc, unit="run")
-
-    def keep(i, out):
-        results[i] = out
-        if keys[i] is not None:
-            Path(cache).mkdir(parents=True, exist_ok=True)
-            atomic_write_bytes(Path(cache) / f"{keys[i]}.pkl", pickle.dumps(out, protocol=4))
-        bar and bar.update()
-
-    if workers <= 1 or len(todo) <= 1:
-        for i in todo:
-            keep(i, _execute(runs[i]))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for i, out in zip(todo, pool.map(_execute, [runs[i] for i in todo])):
-                keep(i, out)
-    if bar:
-        bar.close()
-    return results
-
-
 # ---------------------------------------------------------------------------- tables
-def _fmt(value) -> str:
-    if isinstance(value, float):
-        if math.isinf(value):
-            return "inf"
-        return f"{value:.6g}"
-    return str(value)
-
-
 def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([_fmt(row[c]) for c in columns])
-    atomic_write_text(path, out.getvalue())
+    """A reproduction table: floats with 6 significant digits (deterministic columns are compared
+    with the committed files by the tests)."""
+    write_table(path, rows, columns, digits=6)
 
 
 def table2_row(metrics: dict) -> dict:
@@ -266,17 +186,16 @@ COMPUTE_COLUMNS = ["strategy", "backend", "mean_solve_ms", "median_solve_ms", "p
                    "mean_iterations", "mean_qp_iterations", "conv_time_s", "energy"]
 
 
-def reproduce(out: Path, workers: int | None = None, progress: bool = True) -> dict:
+def reproduce(out: Path, workers: int | None = None, progress: bool = True, certify: bool = False) -> dict:
     """Regenerate every table and figure of the paper's Section IV into ``out``.
 
     Finished runs are cached in ``out/.cache`` while the command runs, so a killed reproduction
     resumes; the cache is removed when everything is written.
     """
-    from . import plotting
+    from .. import plotting
     from .report import write_reports
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out)
     cache = out / ".cache"
     rows, logs = main_runs(workers, progress, cache)
     write_csv(out / "table2.csv", rows, TABLE2_COLUMNS)

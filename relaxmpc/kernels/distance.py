@@ -396,3 +396,28 @@ def warm_up() -> None:
     step_bounds(z, inc, 1.0, 1.0, 1.0, upper, lower)
     stiffen_active(z, inc, 1.0, 1.0, n, 1e-9, 1.0, lookup, H)
     box_violation(z, z, 1.0, 1.0, n)
+
+
+def edge_endpoints(edges: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Follower index of each edge's two robots (-1: the leader), as the kernels take them."""
+    tail = np.array([a - 1 for a, _ in edges], dtype=np.int64)
+    head = np.array([b - 1 for _, b in edges], dtype=np.int64)
+    return tail, head
+
+
+def objective_function(problem, parts):
+    """``J(z)`` of a paper distance problem (:class:`~relaxmpc.problems.DistanceParts`) through
+    :func:`objective`, with its buffers allocated once."""
+    tail, head = edge_endpoints(parts.edges)
+    hold = np.ascontiguousarray(problem.hold)
+    free = parts.free_features
+    targets = parts.squared_targets
+    previous = np.ascontiguousarray(problem.previous_inputs[1:].reshape(-1))
+    q, r, Te = parts.q, parts.r, problem.sample_time
+    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
+
+    def J(z):
+        return float(objective(np.ascontiguousarray(z, dtype=float), free, hold, tail, head, targets, previous,
+                               q, r, Te, X, res, inc))
+
+    return J

@@ -27,13 +27,16 @@ wrong one.
 
 from __future__ import annotations
 
+import time
+import warnings
 from dataclasses import dataclass
 from itertools import combinations_with_replacement
 
 import numpy as np
 import scipy.sparse as sp
 
-from .problems import DistanceMPC
+from ..problems import DistanceMPC
+from .result import BoundResult
 
 ZERO = 1e-13  # coefficients below this (relative) are structural zeros
 
@@ -295,3 +298,50 @@ def sos_problem(relaxation: MomentRelaxation):
     coefficients = cp.sum([expr for _, expr in moment + local]) + lam * e0 == relaxation.cost
     problem = cp.Problem(cp.Maximize(lam), [coefficients])
     return problem, lam, [Q for Q, _ in moment], [Q for Q, _ in local], coefficients
+
+
+MOMENT_CERTIFY_TOL = 1e-5  # relative cost of making the SOS certificate exact, to call it certified
+
+
+def bound_moment2(problem: DistanceMPC, relaxation: str = "moment2", solver: str = "clarabel") -> BoundResult:
+    """The sparse order-2 moment bound: solve the SOS dual, then make its certificate exact
+    (:func:`relaxmpc.moments.rigorous_bound`). The bound is valid whatever the solver's accuracy;
+    it is called certified when the solver converged and exactness cost little."""
+    import cvxpy as cp
+
+    start = time.perf_counter()
+    relaxation = build(problem)
+    prob, lam, grams, local, coefficients = sos_problem(relaxation)
+    options = ({"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200} if solver == "clarabel"
+               else {"eps": 1e-8, "max_iters": 100000})
+    try:
+        with warnings.catch_warnings():  # accuracy is judged below from the exact certificate
+            warnings.simplefilter("ignore")
+            prob.solve(solver=cp.CLARABEL if solver == "clarabel" else cp.SCS, **options)
+    except (cp.SolverError, ValueError) as exc:
+        return BoundResult(-np.inf, "solver_error", time.perf_counter() - start, False, "moment2", solver,
+                           message=str(exc))
+    if lam.value is None or any(Q.value is None for Q in grams + local):
+        return BoundResult(-np.inf, "solver_error", time.perf_counter() - start, False, "moment2", solver,
+                           message=f"SDP solver status {prob.status}")
+    lower, pieces = rigorous_bound(relaxation, [Q.value for Q in grams], [Q.value for Q in local])
+    elapsed = time.perf_counter() - start
+    dual = float(lam.value)
+    converged = prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+    correction = dual - lower
+    certified = converged and correction <= MOMENT_CERTIFY_TOL * max(1.0, abs(dual))
+    candidate = cand_j = None
+    y = coefficients.dual_value
+    if y is not None and abs(y[0]) > 0:
+        w = relaxation.first_moments(np.asarray(y) / y[0])
+        from .shor import project
+
+        candidate = project(problem, relaxation.form.inputs(w)).reshape(problem.input_shape)
+        cand_j = problem.objective(candidate)
+    accuracy = {"solver_status": prob.status, "iterations": prob.solver_stats.num_iters, **pieces,
+                "correction": correction, "cliques": [len(c) for c in relaxation.cliques],
+                "moments": relaxation.n_moments}
+    return BoundResult(max(lower, 0.0), "optimal" if certified else "inaccurate", elapsed, certified, "moment2",
+                       solver, primal_objective=np.nan, dual_objective=dual, accuracy=accuracy,
+                       candidate=candidate, candidate_objective=np.nan if cand_j is None else cand_j,
+                       message="" if certified else "not certified: the SOS certificate needed a large correction")

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-from .kernels import njit
+from .distance import njit
 
 PRIMAL_TOL = 1e-10  # feasibility of the inactive constraints at the predicted solution
 DUAL_TOL = 1e-10  # multiplier sign tolerance, relative to max(1, |g|_inf)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .instances import atomic_write_text
+from ..io import atomic_write_text
+
+PAPER_TABLE2 = {"distance": (0.45, 42.0), "centroid": (1.05, 91.0)}
 
 
 def _num(value, digits: int = 3) -> str:
@@ -19,8 +21,6 @@ def _row(rows, strategy, v_lim):
 
 
 def table2_markdown(rows: list[dict], claims: dict, paper=None) -> str:
-    from .experiments import PAPER_TABLE2
-
     paper = PAPER_TABLE2 if paper is None else paper
     lines = [
         "| strategy | v_lim [m/s] | conv. time [s] (paper) | energy (paper) | final error [m] "

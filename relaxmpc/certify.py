@@ -1,0 +1,45 @@
+"""Lower bounds along a closed-loop run: the problems a logged run solved, bounded by a
+relaxation, beside the objective the loop's solver reached."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .relaxations import RELAXATIONS, bound
+from .sim.loop import mpc_problem
+
+
+def bounds_along(log, every: int = 10, relaxation: str = "shor-rlt", solver: str = "clarabel") -> list[dict]:
+    """Rows ``(k, t, objective, lower_bound, certified, certified_gap, bound_time_s)`` at every
+    ``every``-th sample of a distance-strategy run with perfect measurements."""
+    rows = []
+    sc = log.scenario
+    for k in range(0, len(log.inputs), every):
+        previous = log.inputs[k - 1] if k else np.zeros_like(log.inputs[0])
+        plan = None if k == 0 else np.concatenate([log.plans[k - 1][1:], log.plans[k - 1][-1:]])
+        problem, _ = mpc_problem(sc, "distance", k * sc.sample_time, log.positions[k], previous, plan)
+        name = relaxation if problem.input_set in RELAXATIONS[relaxation].capabilities.input_sets else "shor"
+        b = bound(problem, name, solver)
+        objective = log.solver[k]["objective"] if log.strategy == "distance" else np.nan
+        rows.append({"k": k, "t": k * sc.sample_time, "objective": objective, "lower_bound": b.lower_bound,
+                     "certified": b.certified, "certified_gap": b.certified_gap(objective)
+                     if np.isfinite(objective) else np.nan, "bound_time_s": b.solve_time})
+    return rows
+
+
+def bounds_figure(rows: list[dict], title: str = ""):
+    """J and the lower bound against time (log scale)."""
+    from . import plotting
+
+    plt = plotting.plt
+    fig, ax = plt.subplots(figsize=(6.2, 3.4), constrained_layout=True)
+    t = [r["t"] for r in rows]
+    ax.semilogy(t, [max(r["objective"], 1e-12) for r in rows], "o-", color="tab:blue", ms=3,
+                label="J (SCP, closed loop)")
+    ax.semilogy(t, [max(r["lower_bound"], 1e-12) for r in rows], "s--", color="tab:green", ms=3,
+                label="lower bound (relaxation)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("MPC objective")
+    ax.set_title(title)
+    ax.legend()
+    return fig

@@ -1,0 +1,554 @@
+"""Constraints of an MPC problem, all of the form ``g(trajectory) <= 0``.
+
+* :class:`InputLimits`: the input and rate limits of SPEC §3, as a box (per input component,
+  possibly asymmetric) or as per-robot Euclidean norms (second-order cones);
+* :class:`LinearInputConstraint`: ``lower <= A z <= upper`` on the stacked inputs;
+* :class:`LinearPositionConstraint`: linear in the predicted positions, so linear in the inputs
+  when the model is affine (e.g. :class:`BearingCone`, orientation constraints in the spirit of the
+  paper's reference [6]);
+* :class:`NonlinearConstraint`: a function with its Jacobian (e.g. :class:`MinimumDistance`),
+  linearized inside the trust region at every SCP step.
+
+Constraints other than the input limits enter each SCP step with a non-negative slack and an exact
+(l1) penalty, so that a linearization that cannot be met inside the trust region does not stall
+the method; an answer that still violates them is never reported ``optimal``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InvalidInputError
+from .registry import Registry
+from .terms import TermJacobian, _check_edges, _edge_columns, _edge_vectors
+
+INPUT_SETS = ("box", "norm")
+
+
+class Constraint:
+    """Base of every constraint: ``values(trajectory) <= 0`` with ``jacobian(trajectory)``.
+
+    Class attributes: ``kind`` (registry name), ``linear_in`` (``"inputs"``, ``"positions"`` or
+    None for nonlinear constraints) and ``needs`` (trajectory parts read).
+    """
+
+    kind = "constraint"
+    linear_in: str | None = None
+    needs: frozenset = frozenset({"positions"})
+
+    def check(self, problem) -> None:
+        """Raise :class:`~relaxmpc.errors.InvalidInputError` if the constraint does not fit."""
+
+    def structure_key(self) -> tuple:
+        return (self.kind, id(self))
+
+    def describe(self) -> str:
+        return f"constraint {self.kind!r}"
+
+    def values(self, trajectory) -> np.ndarray:
+        raise NotImplementedError
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        raise NotImplementedError
+
+    def parameters(self) -> np.ndarray:
+        return np.zeros(0)
+
+    def casadi_values(self, sym, params):
+        """The values as a CasADi expression (None: a callback is used)."""
+        return None
+
+    def is_linear(self, problem) -> bool:
+        """Whether the constraint is linear in the inputs for this problem's model."""
+        return self.linear_in == "inputs" or (self.linear_in == "positions" and problem.model.affine)
+
+
+def _vector(name: str, value, size: int | None = None, positive: bool = False) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(name, f"must be numeric, got {value!r}") from None
+    if size is not None and v.size != size:
+        raise InvalidInputError(name, f"needs {size} entries, got {v.size}")
+    if not np.all(np.isfinite(v)):
+        raise InvalidInputError(name, "contains NaN or infinite values")
+    if positive and np.any(v <= 0):
+        raise InvalidInputError(name, f"must be positive, got {v.tolist()}")
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class InputLimits(Constraint):
+    """Limits on the follower inputs and on their change per step (SPEC §3).
+
+    Parameters
+    ----------
+    upper : sequence of float (nu,)
+        Upper bound of each input component (box), or the norm limit v_lim repeated (norm).
+    rate : sequence of float (nu,)
+        Bound on ``|Δu|`` per step for each component (box: ``a_lim * Te``), or the norm limit.
+    lower : sequence of float (nu,), optional
+        Lower bound of each component (box only; default ``-upper``).
+    set : {"box", "norm"}
+        ``"box"``: componentwise (the paper's); ``"norm"``: ``||u_i|| <= v_lim`` and
+        ``||Δu_i|| <= rate`` per robot (second-order cones, matching the plant's saturation).
+    """
+
+    upper: tuple = (5.0, 5.0)
+    rate: tuple = (0.75, 0.75)
+    lower: tuple | None = None
+    set: str = "box"
+
+    kind = "input-limits"
+    linear_in = "inputs"
+    needs = frozenset({"inputs"})
+
+    def __post_init__(self) -> None:
+        if self.set not in INPUT_SETS:
+            raise InvalidInputError("input_set", f"must be one of {INPUT_SETS}, got {self.set!r}")
+        upper = _vector("limits.v_lim", self.upper)
+        rate = _vector("limits.a_lim", self.rate, upper.size, positive=True)
+        lower = -upper if self.lower is None else _vector("limits.lower", self.lower, upper.size)
+        if np.any(lower >= upper):
+            raise InvalidInputError("limits.v_lim", f"each lower bound must be below its upper bound "
+                                                    f"({lower.tolist()} vs {upper.tolist()})")
+        if self.set == "norm" and not (np.all(upper == upper[0]) and np.all(rate == rate[0])
+                                       and np.array_equal(lower, -upper)):
+            raise InvalidInputError("input_set", "the norm input set needs one symmetric limit for all components")
+        if self.set == "norm" and upper.size != 2:
+            raise InvalidInputError("input_set", "the norm input set is for planar (2-component) inputs")
+        for label, v in (("upper", upper), ("rate", rate), ("lower", lower)):
+            v.flags.writeable = False
+            object.__setattr__(self, label, v)
+        symmetric = bool(np.array_equal(lower, -upper))
+        object.__setattr__(self, "_symmetric", symmetric)
+        object.__setattr__(self, "_uniform", symmetric and bool(np.all(upper == upper[0]) and np.all(rate == rate[0])))
+        object.__setattr__(self, "_v", float(upper[0]))
+        object.__setattr__(self, "_rho", float(rate[0]))
+        object.__setattr__(self, "_vmax", float(np.max(np.abs(np.concatenate([upper, lower])))))
+        object.__setattr__(self, "_rmax", float(np.max(rate)))
+
+    @classmethod
+    def uniform(cls, v_lim: float, rate_limit: float, input_set: str = "box", n_inputs: int = 2) -> InputLimits:
+        """The paper's limits: ``|u| <= v_lim`` and ``|Δu| <= rate_limit`` (= a_lim Te) for every
+        component (box) or per robot (norm)."""
+        v = _positive_scalar("limits.v_lim", v_lim)
+        rho = _positive_scalar("limits.a_lim", rate_limit)
+        return cls(upper=(v,) * n_inputs, rate=(rho,) * n_inputs, set=input_set)
+
+    @property
+    def symmetric(self) -> bool:
+        return self._symmetric
+
+    @property
+    def uniform_limits(self) -> bool:
+        """Symmetric, with one value for all components (the paper's form)."""
+        return self._uniform
+
+    @property
+    def v_lim(self) -> float:
+        """The largest magnitude bound over the components."""
+        return self._vmax
+
+    @property
+    def rate_limit(self) -> float:
+        """The largest rate bound over the components."""
+        return self._rmax
+
+    def structure_key(self) -> tuple:
+        return ("input-limits", self.set, self.upper.size)
+
+    def describe(self) -> str:
+        return f"input limits ({self.set})"
+
+    def check(self, problem) -> None:
+        if self.upper.size != problem.n_inputs:
+            raise InvalidInputError("limits", f"give one limit per input component ({problem.n_inputs}), "
+                                              f"got {self.upper.size}")
+
+    def tiled(self, problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(lower, upper, rate)`` per entry of z (n,)."""
+        reps = problem.n_vars // self.upper.size
+        return np.tile(self.lower, reps), np.tile(self.upper, reps), np.tile(self.rate, reps)
+
+    def violation(self, problem, z: np.ndarray, increments: np.ndarray | None = None) -> float:
+        """Largest violation (0 when feasible); ``increments`` (Δu, flat) are computed when not given."""
+        if increments is None and self._uniform and self.set == "box":
+            from .kernels.distance import box_violation
+
+            return float(box_violation(z, problem.previous_inputs[1:].reshape(-1), self._v, self._rho,
+                                       problem.n_followers * problem.n_inputs))
+        if increments is None:
+            width = problem.n_followers * problem.n_inputs
+            increments = np.empty_like(z)
+            increments[:width] = z[:width] - problem.previous_inputs[1:].reshape(-1)
+            increments[width:] = z[width:] - z[:-width]
+        if self.set == "box":
+            if self._uniform:
+                return float(max(0.0, np.abs(z).max() - self._v, np.abs(increments).max() - self._rho))
+            lo, hi, rho = self.tiled(problem)
+            return float(max(0.0, np.max(z - hi), np.max(lo - z), np.max(np.abs(increments) - rho)))
+        size_u, size_du = np.hypot(z[0::2], z[1::2]), np.hypot(increments[0::2], increments[1::2])
+        return float(max(0.0, size_u.max() - self.upper[0], size_du.max() - self.rate[0]))
+
+    def values(self, trajectory) -> np.ndarray:
+        problem = trajectory.problem
+        z, inc = trajectory.inputs.reshape(-1), trajectory.increments.reshape(-1)
+        if self.set == "box":
+            lo, hi, rho = self.tiled(problem)
+            return np.concatenate([z - hi, lo - z, inc - rho, -rho - inc])
+        return np.concatenate([np.hypot(z[0::2], z[1::2]) - self.upper[0],
+                               np.hypot(inc[0::2], inc[1::2]) - self.rate[0]])
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        problem = trajectory.problem
+        n = problem.n_vars
+        D = problem.increment_matrix
+        if self.set == "box":
+            I = sp.eye(n, format="csr")
+            return TermJacobian(inputs=sp.vstack([I, -I, D, -D], format="csr"))
+        z, inc = trajectory.inputs.reshape(-1), trajectory.increments.reshape(-1)
+        rows = []
+        for vec, M in ((z, sp.eye(n, format="csr")), (inc, D)):
+            pairs = vec.reshape(-1, 2)
+            unit = pairs / np.maximum(np.linalg.norm(pairs, axis=1, keepdims=True), 1e-300)
+            S = sp.csr_matrix((unit.ravel(), (np.repeat(np.arange(len(pairs)), 2), np.arange(2 * len(pairs)))),
+                              shape=(len(pairs), 2 * len(pairs)))
+            rows.append(S @ M)
+        return TermJacobian(inputs=sp.vstack(rows, format="csr"))
+
+
+def _positive_scalar(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InvalidInputError(name, f"must be a number, got {value!r}") from None
+    if isinstance(value, bool) or not np.isfinite(v) or v <= 0:
+        raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class LinearInputConstraint(Constraint):
+    """``lower <= A z <= upper`` on the stacked inputs z (``(Nc, F, nu)`` flattened time-major).
+
+    Parameters
+    ----------
+    matrix : array (m, n)
+    upper : array (m,), optional (default +inf)
+    lower : array (m,), optional (default -inf)
+    name : str
+    """
+
+    matrix: np.ndarray = None  # type: ignore[assignment]
+    upper: np.ndarray | None = None
+    lower: np.ndarray | None = None
+    name: str = "linear"
+
+    kind = "linear"
+    linear_in = "inputs"
+    needs = frozenset({"inputs"})
+
+    def __post_init__(self) -> None:
+        A = np.asarray(self.matrix, dtype=float)
+        if A.ndim != 2 or not np.all(np.isfinite(A)):
+            raise InvalidInputError(f"{self.name}.matrix", "must be a finite 2-D array")
+        m = len(A)
+        upper = np.full(m, np.inf) if self.upper is None else np.asarray(self.upper, float).reshape(-1)
+        lower = np.full(m, -np.inf) if self.lower is None else np.asarray(self.lower, float).reshape(-1)
+        if upper.size != m or lower.size != m or np.any(np.isnan(upper)) or np.any(np.isnan(lower)):
+            raise InvalidInputError(f"{self.name}.upper", f"needs {m} bounds (no NaN)")
+        if np.any(lower > upper):
+            raise InvalidInputError(f"{self.name}.lower", "a lower bound exceeds its upper bound")
+        object.__setattr__(self, "matrix", A)
+        object.__setattr__(self, "upper", upper)
+        object.__setattr__(self, "lower", lower)
+
+    def describe(self) -> str:
+        return f"linear constraint {self.name!r}"
+
+    def structure_key(self) -> tuple:
+        return ("linear", self.matrix.shape)
+
+    def check(self, problem) -> None:
+        if self.matrix.shape[1] != problem.n_vars:
+            raise InvalidInputError(f"{self.name}.matrix", f"needs {problem.n_vars} columns, got {self.matrix.shape[1]}")
+
+    def rows(self, problem):
+        """``(A, lower, upper)`` in the inputs."""
+        return self.matrix, self.lower, self.upper
+
+    def values(self, trajectory) -> np.ndarray:
+        Az = self.matrix @ trajectory.inputs.reshape(-1)
+        return _two_sided(Az, self.lower, self.upper)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        return TermJacobian(inputs=_two_sided_jacobian(sp.csr_matrix(self.matrix), self.lower, self.upper))
+
+
+def _two_sided(values, lower, upper):
+    up, lo = np.isfinite(upper), np.isfinite(lower)
+    return np.concatenate([values[up] - upper[up], lower[lo] - values[lo]])
+
+
+def _two_sided_jacobian(M: sp.csr_matrix, lower, upper):
+    up, lo = np.isfinite(upper), np.isfinite(lower)
+    return sp.vstack([M[np.flatnonzero(up)], -M[np.flatnonzero(lo)]], format="csr")
+
+
+@dataclass(frozen=True, eq=False)
+class LinearPositionConstraint(Constraint):
+    """``lower <= A vec(P) <= upper`` on the predicted positions ``P`` (``(Np, N, 2)`` flattened
+    ``(k, i, d)``, k = 1..Np); linear in the inputs when the model is affine.
+
+    Subclasses may build ``A`` from the problem's shape by overriding :meth:`rows`.
+    """
+
+    matrix: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    lower: np.ndarray | None = None
+    name: str = "linear-position"
+
+    kind = "linear-position"
+    linear_in = "positions"
+    needs = frozenset({"positions"})
+
+    def describe(self) -> str:
+        return f"position constraint {self.name!r}"
+
+    def rows(self, problem):
+        """``(A, lower, upper)`` with A of shape ``(m, Np*N*2)``."""
+        A = np.asarray(self.matrix, dtype=float)
+        m = len(A)
+        upper = np.full(m, np.inf) if self.upper is None else np.asarray(self.upper, float).reshape(-1)
+        lower = np.full(m, -np.inf) if self.lower is None else np.asarray(self.lower, float).reshape(-1)
+        return sp.csr_matrix(A), lower, upper
+
+    def check(self, problem) -> None:
+        A, lower, upper = self.rows(problem)
+        width = problem.prediction_horizon * problem.n_robots * 2
+        if A.shape[1] != width:
+            raise InvalidInputError(f"{self.name}.matrix", f"needs {width} columns (Np*N*2), got {A.shape[1]}")
+        if lower.size != A.shape[0] or upper.size != A.shape[0]:
+            raise InvalidInputError(f"{self.name}.upper", f"needs {A.shape[0]} bounds")
+
+    def structure_key(self) -> tuple:
+        return (self.kind, id(self))
+
+    def values(self, trajectory) -> np.ndarray:
+        A, lower, upper = self.rows(trajectory.problem)
+        return _two_sided(A @ trajectory.positions.reshape(-1), lower, upper)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        A, lower, upper = self.rows(trajectory.problem)
+        return TermJacobian(positions=_two_sided_jacobian(sp.csr_matrix(A), lower, upper))
+
+    def casadi_values(self, sym, params):
+        import casadi as ca
+
+        A, lower, upper = self.rows(sym.problem)
+        up, lo = np.isfinite(upper), np.isfinite(lower)
+        Ap = ca.DM(sp.csc_matrix(A))
+        v = ca.mtimes(Ap, sym.positions)
+        return ca.vertcat(v[np.flatnonzero(up).tolist()] - ca.DM(upper[up]),
+                          ca.DM(lower[lo]) - v[np.flatnonzero(lo).tolist()])
+
+
+@dataclass(frozen=True, eq=False)
+class BearingCone(LinearPositionConstraint):
+    """Keep the direction of edges ``x_e = p_j - p_i`` within ``half_angle_deg`` of a desired
+    bearing b_e, at the prediction steps ``steps`` (1-based; default all): two half-planes per
+    edge and step, ``n1ᵀ x_e >= 0`` and ``n2ᵀ x_e >= 0`` with n1, n2 the inner normals of the cone's
+    sides. Linear in the positions (orientation constraints in the spirit of the paper's [6]).
+
+    Parameters
+    ----------
+    edges : sequence of (i, j)
+    bearings : array (m, 2), optional; or angles_deg : sequence of float
+    half_angle_deg : float in (0, 90)
+    steps : sequence of int, optional
+    """
+
+    edges: tuple = ()
+    bearings: np.ndarray | None = None
+    angles_deg: tuple | None = None
+    half_angle_deg: float = 20.0
+    steps: tuple | None = None
+
+    kind = "bearing-cone"
+
+    def __post_init__(self) -> None:
+        edges = tuple((int(a), int(b)) for a, b in self.edges)
+        if not edges:
+            raise InvalidInputError("bearing-cone.edges", "at least one edge is required")
+        if self.bearings is None:
+            if self.angles_deg is None:
+                raise InvalidInputError("bearing-cone.bearings", "give bearings or angles_deg")
+            ang = np.deg2rad(np.asarray(self.angles_deg, dtype=float).reshape(-1))
+            b = np.column_stack([np.cos(ang), np.sin(ang)])
+        else:
+            b = np.asarray(self.bearings, dtype=float).reshape(-1, 2)
+        if len(b) != len(edges) or not np.all(np.isfinite(b)) or np.any(np.linalg.norm(b, axis=1) <= 0):
+            raise InvalidInputError("bearing-cone.bearings", f"needs one non-zero direction per edge ({len(edges)})")
+        beta = float(self.half_angle_deg)
+        if not 0 < beta < 90:
+            raise InvalidInputError("bearing-cone.half_angle_deg", f"must be in (0, 90), got {self.half_angle_deg!r}")
+        object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "bearings", b / np.linalg.norm(b, axis=1, keepdims=True))
+        object.__setattr__(self, "name", "bearing-cone")
+
+    @classmethod
+    def from_formation(cls, formation, edges=None, half_angle_deg: float = 20.0, steps=None) -> BearingCone:
+        """Cones about the bearings of ``edges`` (default: those from the leader) in the formation."""
+        edges = tuple(edges) if edges is not None else tuple(e for e in formation.graph.edges if 0 in e)
+        P = formation.positions
+        return cls(edges=edges, bearings=np.array([P[b] - P[a] for a, b in edges]), half_angle_deg=half_angle_deg,
+                   steps=None if steps is None else tuple(steps))
+
+    def structure_key(self) -> tuple:
+        return ("bearing-cone", self.edges, self.steps)
+
+    def check(self, problem) -> None:
+        _check_edges(problem, self.edges, "bearing-cone.edges")
+        if self.steps is not None and not all(1 <= int(k) <= problem.prediction_horizon for k in self.steps):
+            raise InvalidInputError("bearing-cone.steps", f"steps must lie in 1..{problem.prediction_horizon}")
+
+    def normals(self) -> np.ndarray:
+        """Inner normals ``(m, 2, 2)`` of each cone's two sides."""
+        beta = np.deg2rad(self.half_angle_deg)
+        out = np.empty((len(self.edges), 2, 2))
+        for e, b in enumerate(self.bearings):
+            ang = np.arctan2(b[1], b[0])
+            right, left = ang - beta, ang + beta
+            out[e, 0] = [-np.sin(right), np.cos(right)]  # left of the right side
+            out[e, 1] = [np.sin(left), -np.cos(left)]  # right of the left side
+        return out
+
+    def rows(self, problem):
+        N, Np = problem.n_robots, problem.prediction_horizon
+        steps = range(1, Np + 1) if self.steps is None else sorted(int(k) for k in self.steps)
+        tail, head = _edge_columns(N, Np, self.edges)
+        normals = self.normals()
+        r, c, v = [], [], []
+        row = 0
+        for k in steps:
+            for e in range(len(self.edges)):
+                for side in range(2):
+                    for d in range(2):
+                        # -(nᵀ x_e) <= 0
+                        r += [row, row]
+                        c += [int(head[k - 1, e, d]), int(tail[k - 1, e, d])]
+                        v += [-normals[e, side, d], normals[e, side, d]]
+                    row += 1
+        A = sp.csr_matrix((v, (r, c)), shape=(row, Np * N * 2))
+        return A, np.full(row, -np.inf), np.zeros(row)
+
+
+@dataclass(frozen=True, eq=False)
+class NonlinearConstraint(Constraint):
+    """``function(trajectory) <= 0`` with its Jacobian, linearized inside the trust region at each
+    SCP step.
+
+    Parameters
+    ----------
+    value_function : callable
+        ``value_function(trajectory) -> g`` (1-D).
+    jacobian_function : callable
+        ``jacobian_function(trajectory) -> TermJacobian`` (or a dict of parts).
+    name : str
+    casadi_function : callable, optional
+        ``casadi_function(sym) -> expression`` for IPOPT (else a callback is used).
+    """
+
+    value_function: Callable = None  # type: ignore[assignment]
+    jacobian_function: Callable = None  # type: ignore[assignment]
+    name: str = "nonlinear"
+    casadi_function: Callable | None = None
+    needs: frozenset = field(default=frozenset({"positions", "states", "inputs"}))
+
+    kind = "nonlinear"
+    linear_in = None
+
+    def __post_init__(self) -> None:
+        if not callable(self.value_function) or not callable(self.jacobian_function):
+            raise InvalidInputError(self.name, "a nonlinear constraint needs callable values and jacobian")
+
+    def describe(self) -> str:
+        return f"nonlinear constraint {self.name!r}"
+
+    def values(self, trajectory) -> np.ndarray:
+        return np.asarray(self.value_function(trajectory), dtype=float).reshape(-1)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        out = self.jacobian_function(trajectory)
+        return TermJacobian(**out) if isinstance(out, dict) else out
+
+    def casadi_values(self, sym, params):
+        return None if self.casadi_function is None else self.casadi_function(sym)
+
+
+@dataclass(frozen=True, eq=False)
+class MinimumDistance(Constraint):
+    """``||p_j(k) - p_i(k)|| >= distance`` for the given pairs (default: every pair) at every
+    prediction step, as ``distance² - ||x||² <= 0`` (nonconvex: linearized per SCP step).
+
+    Parameters
+    ----------
+    distance : float
+        Minimum separation in metres.
+    pairs : sequence of (i, j), optional
+    """
+
+    distance: float = 0.5
+    pairs: tuple | None = None
+
+    kind = "minimum-distance"
+    linear_in = None
+    needs = frozenset({"positions"})
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "distance", _positive_scalar("minimum-distance.distance", self.distance))
+        if self.pairs is not None:
+            object.__setattr__(self, "pairs", tuple((int(a), int(b)) for a, b in self.pairs))
+
+    def _pairs(self, N: int) -> tuple:
+        if self.pairs is not None:
+            return self.pairs
+        return tuple((i, j) for i in range(N) for j in range(i + 1, N))
+
+    def check(self, problem) -> None:
+        _check_edges(problem, self._pairs(problem.n_robots), "minimum-distance.pairs")
+
+    def structure_key(self) -> tuple:
+        return ("minimum-distance", self.pairs)
+
+    def parameters(self) -> np.ndarray:
+        return np.array([self.distance**2])
+
+    def values(self, trajectory) -> np.ndarray:
+        X = _edge_vectors(trajectory, self._pairs(trajectory.problem.n_robots))
+        return (self.distance**2 - np.einsum("ked,ked->ke", X, X)).reshape(-1)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        from .terms import DistanceTracking
+
+        pairs = self._pairs(trajectory.problem.n_robots)
+        helper = DistanceTracking(edges=pairs, distances=np.ones(len(pairs)))
+        return helper.jacobian(trajectory)  # the same derivative as d(d² - ||x||²)
+
+    def casadi_values(self, sym, params):
+        pairs = self._pairs(sym.n_robots)
+        tail, head = _edge_columns(sym.n_robots, sym.prediction_horizon, pairs)
+        X = sym.positions[head.reshape(-1).tolist()] - sym.positions[tail.reshape(-1).tolist()]
+        return params[0] - (X[0::2] ** 2 + X[1::2] ** 2)
+
+
+CONSTRAINTS: Registry = Registry("constraint")
+"""Constraints by name (configuration files build them with ``kind = NAME``)."""
+for _cls in (InputLimits, LinearInputConstraint, LinearPositionConstraint, BearingCone, NonlinearConstraint,
+             MinimumDistance):
+    CONSTRAINTS.register(_cls.kind, _cls)

@@ -1,0 +1,149 @@
+"""The QP in CVXPY, parametrized (DPP) so that it is compiled once per QP shape: the readable
+reference every native route is tested against.
+
+    minimize    ||F x + f||²                    (a least-squares QP: the Gauss-Newton step, the
+                or ½ ||W x||² + qᵀx              centroid QP), else with P = WᵀW factored here
+    subject to  lb <= x <= ub,  l <= A x <= u,  ||M_c x + e_c|| <= ρ_c
+"""
+
+from __future__ import annotations
+
+import time
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg as la
+
+from ..errors import SolverNotFoundError, UnsupportedProblemError
+from . import QP, QPResult, dense
+
+# Tight tolerances: the SCP's stopping test relies on the QP's solution being accurate.
+SOLVER_OPTIONS = {
+    "clarabel": (cp.CLARABEL, {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
+                               "tol_ktratio": 1e-8, "max_iter": 200}),
+    "piqp": (cp.PIQP, {"eps_abs": 1e-10, "eps_rel": 1e-11, "max_iter": 500}),
+    "osqp": (cp.OSQP, {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000, "polishing": True,
+                       "polish_refine_iter": 10}),
+}
+SOC_CAPABLE = {"clarabel"}
+# CVXPY's OSQP warm start updates the lower and upper bounds in two calls; when the trust region
+# moves, the intermediate l > u is rejected by OSQP ("Problem data validation") and the old
+# bounds are kept, so OSQP is set up afresh for every solve.
+NO_WARM_START = {"osqp"}
+_STATUS = {cp.OPTIMAL: "optimal", cp.OPTIMAL_INACCURATE: "optimal_inaccurate", cp.INFEASIBLE: "infeasible",
+           cp.INFEASIBLE_INACCURATE: "infeasible", cp.USER_LIMIT: "max_iterations"}
+
+
+def psd_factor(P: np.ndarray) -> np.ndarray:
+    """W with ``WᵀW = P`` (Cholesky when P is positive definite, else from its eigenvalues)."""
+    try:
+        return la.cholesky(P, lower=False)
+    except la.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (P + P.T))
+        return (V * np.sqrt(np.maximum(w, 0.0))).T
+
+
+class _Compiled:
+    """One parametrized CVXPY problem for one QP signature."""
+
+    def __init__(self, qp: QP, solver: str):
+        n = qp.n
+        self.x = cp.Variable(n, name="x")
+        self.up = np.flatnonzero(np.isfinite(qp.ub))
+        self.lo = np.flatnonzero(np.isfinite(qp.lb))
+        self.ub = cp.Parameter(len(self.up), name="ub")
+        self.lb = cp.Parameter(len(self.lo), name="lb")
+        constraints = []
+        if len(self.up):
+            constraints.append(self.x[self.up] <= self.ub)
+        if len(self.lo):
+            constraints.append(self.x[self.lo] >= self.lb)
+        self.least_squares = qp.factor is not None
+        k = qp.factor[0].shape[0] if self.least_squares else n
+        self.F = cp.Parameter((k, n), name="F")
+        self.f = cp.Parameter(k, name="f")
+        w = cp.Variable(k, name="w")  # keeps each parameter outside the squared norm (DPP)
+        constraints.append(w == self.F @ self.x + self.f)
+        if self.least_squares:
+            objective = cp.sum_squares(w)
+        else:
+            self.q = cp.Parameter(n, name="q")
+            objective = 0.5 * cp.sum_squares(w) + self.q @ self.x
+        if qp.A is not None:
+            m = qp.A.shape[0]
+            self.A = cp.Parameter((m, n), name="A")
+            self.row_up = np.flatnonzero(np.isfinite(qp.u))
+            self.row_lo = np.flatnonzero(np.isfinite(qp.l))
+            self.u = cp.Parameter(len(self.row_up), name="u")
+            self.l = cp.Parameter(len(self.row_lo), name="l")
+            Ax = cp.Variable(m, name="Ax")
+            constraints.append(Ax == self.A @ self.x)
+            if len(self.row_up):
+                constraints.append(Ax[self.row_up] <= self.u)
+            if len(self.row_lo):
+                constraints.append(Ax[self.row_lo] >= self.l)
+        if qp.cones is not None:
+            c = len(qp.cones[2])
+            self.M = cp.Parameter((2 * c, n), name="M")
+            self.e = cp.Parameter(2 * c, name="e")
+            self.rho = cp.Parameter(c, nonneg=True, name="rho")
+            v = cp.Variable(2 * c, name="v")
+            constraints += [v == self.M @ self.x + self.e,
+                            cp.norm(cp.reshape(v, (c, 2), order="C"), 2, axis=1) <= self.rho]
+        self.problem = cp.Problem(cp.Minimize(objective), constraints)
+        assert self.problem.is_dpp()
+
+    def load(self, qp: QP) -> None:
+        if len(self.up):
+            self.ub.value = qp.ub[self.up]
+        if len(self.lo):
+            self.lb.value = qp.lb[self.lo]
+        if self.least_squares:
+            self.F.value = dense(qp.factor[0])
+            self.f.value = np.asarray(qp.factor[1], dtype=float)
+        else:
+            self.F.value = psd_factor(dense(qp.P))
+            self.f.value = np.zeros(qp.n)
+            self.q.value = np.asarray(qp.q, dtype=float)
+        if qp.A is not None:
+            self.A.value = dense(qp.A)
+            if len(self.row_up):
+                self.u.value = qp.u[self.row_up]
+            if len(self.row_lo):
+                self.l.value = qp.l[self.row_lo]
+        if qp.cones is not None:
+            M, e, rho = qp.cones
+            self.M.value, self.e.value, self.rho.value = dense(M), np.asarray(e, float), np.asarray(rho, float)
+
+
+class CvxpyRoute:
+    """Any :class:`~relaxmpc.qp.QP` through CVXPY with Clarabel, PIQP or OSQP."""
+
+    def __init__(self, solver: str = "clarabel"):
+        if solver not in SOLVER_OPTIONS:
+            raise SolverNotFoundError(f"unknown CVXPY solver {solver!r}; available: {', '.join(SOLVER_OPTIONS)}")
+        name = SOLVER_OPTIONS[solver][0]
+        if name not in cp.installed_solvers():
+            raise SolverNotFoundError(f"CVXPY solver {solver!r} is not installed (pip install {solver})")
+        self.solver = solver
+        self.compiled: dict = {}
+
+    def solve(self, qp: QP) -> QPResult:
+        if qp.cones is not None and self.solver not in SOC_CAPABLE:
+            raise UnsupportedProblemError(f"cvxpy-{self.solver}", ["second-order cones (input_set 'norm')"])
+        key = qp.signature()
+        if key not in self.compiled:
+            self.compiled[key] = _Compiled(qp, self.solver)
+        c = self.compiled[key]
+        c.load(qp)
+        name, options = SOLVER_OPTIONS[self.solver]
+        start = time.perf_counter()
+        try:
+            c.problem.solve(solver=name, warm_start=self.solver not in NO_WARM_START, **options)
+        except cp.SolverError as exc:
+            return QPResult(None, "solver_error", 0, time.perf_counter() - start, str(exc))
+        wall = time.perf_counter() - start
+        stats = c.problem.solver_stats
+        status = _STATUS.get(c.problem.status, "solver_error")
+        z = None if c.x.value is None else np.array(c.x.value)
+        return QPResult(z, status, int(stats.num_iters or 0), float(stats.solve_time or wall), "", wall_time=wall)

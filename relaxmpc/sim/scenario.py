@@ -1,0 +1,354 @@
+"""Closed-loop scenarios: the :class:`Scenario` dataclass and its TOML schema
+(``relaxmpc simulate --scenario FILE``; sweep configurations use the same schema).
+
+Schema (every key optional unless marked; unknown keys are refused)::
+
+    name = "paper"
+    strategy = "distance"            # a registered strategy (relaxmpc.STRATEGIES)
+    duration = 10.0                  # s
+    sample_time = 0.05               # s
+    epsilon = 0.05                   # m, convergence threshold
+    [horizon]     prediction = 20, control = 4
+    [weights]     q = 1.0, r = 0.05
+    [limits]      v_lim = 5.0, a_lim = 15.0, input_set = "box"
+    [formation]   kind = "isosceles" (leg, apex_deg, ahead) | "polygon" (n, side) |
+                  "positions" (positions) | "distances" (n, edges, distances);
+                  graph = "complete" | "minimally-rigid" | [[i, j], ...]
+    [initial]     positions = [[x, y], ...]  (required unless kind = "line": spacing, offset);
+                  headings_deg = [...]  (unicycle plants)
+    [path]        kind = "sine" | "line" | "circle" | "polyline" | a registered path, and its fields
+    [leader]      gain = 2.0
+    [model]       the MPC's prediction model: kind = "single-integrator" | "unicycle" | ...
+    [plant]       kind = "single-integrator" (drift = [[vx, vy], ...]) | "unicycle" | ...
+    [estimator]   kind = "perfect" | "delayed" (delay) | "drift" (gain)
+    [[costs]]     extra cost terms: kind = "bearing" | ... and the term's fields
+    [[constraints]] extra constraints: kind = "bearing-cone" | "minimum-distance" | ...
+    [solver]      method, backend, options = { ... }
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, field, replace
+from pathlib import Path as FilePath
+
+import numpy as np
+
+from ..constraints import CONSTRAINTS, InputLimits
+from ..errors import InvalidInputError
+from ..formation import Formation, Graph
+from ..models import MODELS, Model
+from ..registry import build_from
+from ..terms import COSTS
+from .estimators import ESTIMATORS
+from .paths import PATHS, Path, SinePath
+from .plant import PLANTS, ConstantDrift, SingleIntegratorPlant
+
+
+def _check_positive(name: str, value, integer: bool = False):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral if integer else numbers.Real):
+        raise InvalidInputError(name, f"must be {'an integer' if integer else 'a number'}, got {value!r}"[:100])
+    if not math.isfinite(value) or value <= 0:
+        raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a closed-loop run needs (defaults: SPEC §4, Table I).
+
+    Attributes
+    ----------
+    formation : Formation
+        The desired formation (frame R; row 0 the leader).
+    initial_positions : array (N, 2)
+        World-frame positions at t = 0.
+    path : Path
+        The leader's reference path.
+    duration, sample_time : float
+        Seconds.
+    prediction_horizon, control_horizon : int
+    q, r, v_lim, a_lim, input_set : the MPC's weights and limits (SPEC §3).
+    leader_gain : float
+        k_p of the leader's tracking law (1/s).
+    epsilon : float
+        Convergence threshold of the formation error (m).
+    strategy : str
+        A registered strategy (the problem builder).
+    model : Model, optional
+        The followers' prediction model (default: single integrator).
+    input_limits : InputLimits, optional
+        Replaces the limits built from v_lim and a_lim (e.g. a unicycle's).
+    plant : Plant, optional
+        Default :class:`~relaxmpc.sim.plant.SingleIntegratorPlant` (SPEC §1).
+    estimator : Estimator, optional
+        Default: perfect measurement.
+    leader_predictor : optional
+        An object with ``predict(t, position, previous_input, steps, Te, v_lim, rate)`` (and
+        optionally ``actual(...)``); default the tracking law rolled forward.
+    initial_headings : sequence of float, optional
+        Headings at t = 0 (rad, world frame) for plants with headings.
+    extra_costs, extra_constraints : sequences
+        Added to every problem the strategy builds.
+    method, backend : str, optional; solver_options : dict
+        The solver the loop uses (arguments of :func:`~relaxmpc.sim.simulate` override them).
+    """
+
+    formation: Formation
+    initial_positions: np.ndarray
+    path: Path = field(default_factory=SinePath)
+    duration: float = 10.0
+    sample_time: float = 0.05
+    prediction_horizon: int = 20
+    control_horizon: int = 4
+    q: float = 1.0
+    r: float = 0.05
+    v_lim: float = 5.0
+    a_lim: float = 15.0
+    leader_gain: float = 2.0
+    input_set: str = "box"
+    epsilon: float = 0.05
+    name: str = "paper"
+    strategy: str = "distance"
+    model: Model | None = None
+    input_limits: InputLimits | None = None
+    plant: object | None = None
+    estimator: object | None = None
+    leader_predictor: object | None = None
+    initial_headings: tuple | None = None
+    extra_costs: tuple = ()
+    extra_constraints: tuple = ()
+    method: str | None = None
+    backend: str | None = None
+    solver_options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.formation, Formation):
+            raise InvalidInputError("formation", f"must be a Formation, got {type(self.formation).__name__}")
+        try:
+            p = np.asarray(self.initial_positions, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidInputError("initial_positions", "must be an N x 2 array of numbers") from None
+        if p.shape != (self.formation.graph.n_robots, 2):
+            raise InvalidInputError(
+                "initial_positions", f"must be {self.formation.graph.n_robots} x 2, got {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise InvalidInputError("initial_positions", "contains NaN or infinite values")
+        object.__setattr__(self, "initial_positions", p)
+        for name in ("duration", "sample_time", "v_lim", "a_lim", "epsilon", "q", "r"):
+            _check_positive(name, getattr(self, name))
+        for name in ("prediction_horizon", "control_horizon"):
+            _check_positive(name, getattr(self, name), integer=True)
+        if isinstance(self.leader_gain, bool) or not isinstance(self.leader_gain, numbers.Real) or \
+                not math.isfinite(self.leader_gain) or self.leader_gain < 0:
+            raise InvalidInputError("leader.gain", f"must be a non-negative number, got {self.leader_gain!r}")
+        if not isinstance(self.path, Path):
+            raise InvalidInputError("path", f"must be a relaxmpc Path, got {type(self.path).__name__}")
+        if self.input_set not in ("box", "norm"):
+            raise InvalidInputError("limits.input_set", f"must be 'box' or 'norm', got {self.input_set!r}")
+        from ..limits import check_steps
+
+        steps = self.duration / self.sample_time
+        if steps < 1:
+            raise InvalidInputError("duration", f"must cover at least one sample of {self.sample_time:g} s, "
+                                                f"got {self.duration!r}")
+        check_steps(int(round(steps)), "duration")
+        if self.initial_headings is not None:
+            h = np.asarray(self.initial_headings, dtype=float).reshape(-1)
+            if h.size != len(p) or not np.all(np.isfinite(h)):
+                raise InvalidInputError("initial.headings_deg", f"needs {len(p)} finite headings")
+            object.__setattr__(self, "initial_headings", tuple(h.tolist()))
+        object.__setattr__(self, "extra_costs", tuple(self.extra_costs))
+        object.__setattr__(self, "extra_constraints", tuple(self.extra_constraints))
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.sample_time))
+
+    @property
+    def rate_limit(self) -> float:
+        return self.a_lim * self.sample_time
+
+    @property
+    def n_robots(self) -> int:
+        return self.formation.graph.n_robots
+
+    def with_(self, **changes) -> Scenario:
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+def paper_scenario(v_lim: float = 5.0, **changes) -> Scenario:
+    """SPEC §4: leader at (0, 1), followers at (-1.5, 1) and (1.5, 1), isosceles triangle ahead."""
+    base = Scenario(
+        formation=Formation.isosceles(leg=1.5, apex_deg=90.0, ahead=True),
+        initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0]]),
+        v_lim=v_lim,
+    )
+    return replace(base, **changes)
+
+
+# ---------------------------------------------------------------------------- the TOML schema
+TOP_KEYS = {"name", "strategy", "duration", "sample_time", "epsilon", "horizon", "weights", "limits", "formation",
+            "initial", "path", "leader", "model", "plant", "estimator", "costs", "constraints", "solver"}
+
+
+def _table(data: dict, key: str, keys: set, where: str = "") -> dict:
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise InvalidInputError(f"{where}{key}", "must be a table")
+    unknown = set(value) - keys
+    if unknown:
+        raise InvalidInputError(f"{where}{key}.{sorted(unknown)[0]}", f"unknown key; known: {', '.join(sorted(keys))}")
+    return value
+
+
+def _graph(spec, n: int, where: str):
+    if spec is None or spec == "complete":
+        return None
+    if spec == "minimally-rigid":
+        return Graph.minimally_rigid(n).edges
+    if isinstance(spec, list) and all(isinstance(e, list) and len(e) == 2 for e in spec):
+        return [tuple(e) for e in spec]
+    raise InvalidInputError(f"{where}graph", f"must be 'complete', 'minimally-rigid' or a list of [i, j], got {spec!r}"
+                            [:120])
+
+
+def formation_from_dict(spec: dict, where: str = "formation.") -> Formation:
+    """A :class:`~relaxmpc.formation.Formation` from a ``[formation]`` table."""
+    kind = spec.get("kind", "isosceles")
+    allowed = {"isosceles": {"kind", "leg", "apex_deg", "ahead"}, "polygon": {"kind", "n", "side", "graph"},
+               "positions": {"kind", "positions", "graph"}, "distances": {"kind", "n", "edges", "distances"}}
+    if kind not in allowed:
+        raise InvalidInputError(f"{where}kind", f"must be one of {', '.join(allowed)}, got {kind!r}"[:100])
+    unknown = set(spec) - allowed[kind]
+    if unknown:
+        raise InvalidInputError(f"{where}{sorted(unknown)[0]}", f"unknown key for kind {kind!r}")
+    if kind == "isosceles":
+        leg, apex, ahead = spec.get("leg", 1.5), spec.get("apex_deg", 90.0), spec.get("ahead", True)
+        _check_positive(f"{where}leg", leg)
+        _check_positive(f"{where}apex_deg", apex)
+        if not isinstance(ahead, bool):
+            raise InvalidInputError(f"{where}ahead", "must be true or false")
+        return Formation.isosceles(leg=leg, apex_deg=apex, ahead=ahead)
+    if kind == "polygon":
+        n, side = spec.get("n", 5), spec.get("side", 1.5)
+        _check_positive(f"{where}n", n, integer=True)
+        _check_positive(f"{where}side", side)
+        return Formation.regular_polygon(n, side, _graph(spec.get("graph"), n, where))
+    if kind == "positions":
+        positions = spec.get("positions")
+        if positions is None:
+            raise InvalidInputError(f"{where}positions", "is required")
+        p = np.asarray(positions, dtype=float)
+        return Formation.from_positions(p, _graph(spec.get("graph"), len(p), where))
+    n = spec.get("n")
+    _check_positive(f"{where}n", n, integer=True)
+    return Formation.from_distances(n, spec.get("edges", []), spec.get("distances", []))
+
+
+def _initial(spec: dict, formation: Formation) -> tuple[np.ndarray, tuple | None]:
+    n = formation.graph.n_robots
+    headings = spec.get("headings_deg")
+    headings = None if headings is None else tuple(np.deg2rad(np.asarray(headings, dtype=float)).tolist())
+    if spec.get("kind") == "line":
+        spacing, offset = spec.get("spacing", 1.5), spec.get("offset", [0.0, 1.0])
+        _check_positive("initial.spacing", spacing)
+        line = np.array([[0.0, 0.0]] + [[spacing * ((k + 2) // 2) * (-1) ** (k + 1), 0.0] for k in range(n - 1)])
+        return line + np.asarray(offset, dtype=float), headings
+    if "positions" not in spec:
+        raise InvalidInputError("initial.positions", "is required (or kind = 'line')")
+    return np.asarray(spec["positions"], dtype=float), headings
+
+
+def _parts(items, registry, where: str) -> tuple:
+    if not isinstance(items, list):
+        raise InvalidInputError(where, "must be an array of tables ([[...]])")
+    return tuple(build_from(registry, item, f"{where}[{i}]") for i, item in enumerate(items))
+
+
+def _plant(spec: dict, where: str = "plant"):
+    spec = dict(spec)
+    if spec.get("kind") == "single-integrator" and "drift" in spec:
+        drift = spec.pop("drift")
+        return SingleIntegratorPlant(disturbance=ConstantDrift(drift))
+    if "plant" in spec and isinstance(spec["plant"], dict):
+        spec["plant"] = _plant(spec["plant"], f"{where}.plant")
+    for key in ("model",):
+        if isinstance(spec.get(key), dict):
+            spec[key] = build_from(MODELS, spec[key], f"{where}.{key}")
+    return build_from(PLANTS, spec, where)
+
+
+def scenario_from_dict(data: dict, where: str = "") -> Scenario:
+    """A :class:`Scenario` from the TOML schema of the module docstring."""
+    if not isinstance(data, dict):
+        raise InvalidInputError(where or "scenario", "must be a table")
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise InvalidInputError(f"{where}{sorted(unknown)[0]}", f"unknown key; known: {', '.join(sorted(TOP_KEYS))}")
+    horizon = _table(data, "horizon", {"prediction", "control"}, where)
+    weights = _table(data, "weights", {"q", "r"}, where)
+    limits = _table(data, "limits", {"v_lim", "a_lim", "input_set"}, where)
+    leader = _table(data, "leader", {"gain"}, where)
+    solver = _table(data, "solver", {"method", "backend", "options"}, where)
+    formation = formation_from_dict(_table(data, "formation", {"kind", "leg", "apex_deg", "ahead", "n", "side",
+                                                               "positions", "graph", "edges", "distances"}, where),
+                                    f"{where}formation.")
+    initial, headings = _initial(_table(data, "initial", {"positions", "kind", "spacing", "offset", "headings_deg"},
+                                        where), formation)
+    fields = dict(formation=formation, initial_positions=initial, initial_headings=headings)
+    if "path" in data:
+        fields["path"] = build_from(PATHS, data["path"], f"{where}path")
+    for key, target in (("duration", "duration"), ("sample_time", "sample_time"), ("epsilon", "epsilon"),
+                        ("name", "name"), ("strategy", "strategy")):
+        if key in data:
+            fields[target] = data[key]
+    for table, mapping in ((horizon, {"prediction": "prediction_horizon", "control": "control_horizon"}),
+                           (weights, {"q": "q", "r": "r"}),
+                           (limits, {"v_lim": "v_lim", "a_lim": "a_lim", "input_set": "input_set"}),
+                           (leader, {"gain": "leader_gain"})):
+        for key, target in mapping.items():
+            if key in table:
+                fields[target] = table[key]
+    if "model" in data:
+        fields["model"] = build_from(MODELS, data["model"], f"{where}model")
+    if "plant" in data:
+        fields["plant"] = _plant(data["plant"], f"{where}plant")
+    if "estimator" in data:
+        fields["estimator"] = build_from(ESTIMATORS, data["estimator"], f"{where}estimator")
+    if "costs" in data:
+        fields["extra_costs"] = _parts(data["costs"], COSTS, f"{where}costs")
+    if "constraints" in data:
+        fields["extra_constraints"] = _parts(data["constraints"], CONSTRAINTS, f"{where}constraints")
+    for key in ("method", "backend"):
+        if key in solver:
+            if not isinstance(solver[key], str):
+                raise InvalidInputError(f"{where}solver.{key}", "must be a string")
+            fields[key] = solver[key]
+    if "options" in solver:
+        if not isinstance(solver["options"], dict):
+            raise InvalidInputError(f"{where}solver.options", "must be a table")
+        fields["solver_options"] = dict(solver["options"])
+    if isinstance(fields.get("strategy"), str):
+        from .strategies import STRATEGIES
+
+        if fields["strategy"] not in STRATEGIES:
+            raise InvalidInputError(f"{where}strategy", f"unknown strategy {fields['strategy']!r}; available: "
+                                                        f"{', '.join(STRATEGIES.names())}")
+    elif "strategy" in fields:
+        raise InvalidInputError(f"{where}strategy", "must be a string")
+    if fields.get("name") is not None and not isinstance(fields.get("name"), str):
+        raise InvalidInputError(f"{where}name", "must be a string")
+    try:
+        return Scenario(**fields)
+    except TypeError as exc:
+        raise InvalidInputError(where or "scenario", f"bad value: {exc}") from None
+
+
+def load_scenario(path: str | FilePath) -> Scenario:
+    """Read a scenario TOML file (see the module docstring); errors name the key."""
+    from ..io import parse_toml, read_text
+
+    text = read_text(path, "--scenario")
+    return scenario_from_dict(parse_toml(text, repr(str(path))))
