@@ -93,3 +93,15 @@ def test_shifted_geometric_mean_hand_worked():
 def test_unknown_method_in_compare_list_is_named():
     with pytest.raises(rm.InvalidInputError, match="nope"):
         parse_methods("scp,nope")
+
+
+def test_rerun_into_the_same_folder_adds_no_rows_for_entries_without_a_backend(tmp_path):
+    generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
+    entries = parse_methods("slsqp,scp,scp-local:native-piqp")
+    first = compare(tmp_path / "inst", tmp_path / "out", entries, progress=False, limit=3)
+    again = compare(tmp_path / "inst", tmp_path / "out", entries, progress=False, limit=3)
+    assert len(first) == len(again) == 9
+    with open(tmp_path / "out" / "results.csv") as fh:
+        assert len(fh.read().splitlines()) == 10
+    assert {r["entry"] for r in again} == {"slsqp", "scp", "scp-local:native-piqp"}
+    assert {r["backend"] for r in again if r["entry"] == "scp"} == {"native-daqp"}  # what actually ran

@@ -3,7 +3,7 @@ estimator, the leader's prediction, the path and the problem builder."""
 
 from .estimators import ESTIMATORS, DelayedMeasurement, DriftEstimator, Estimate, Estimator, PerfectMeasurement
 from .leader import BiasedLeaderPredictor, LeaderTracker
-from .loop import SimulationLog, mpc_problem, rotation, simulate
+from .loop import SimulationLog, initial_problem, mpc_problem, rotation, simulate
 from .paths import PATHS, CirclePath, Path, PolylinePath, SinePath, StraightPath
 from .plant import (
     PLANTS,
@@ -22,5 +22,5 @@ __all__ = ["BiasedLeaderPredictor", "CirclePath", "ConstantDrift", "DelayedMeasu
            "ESTIMATORS", "Estimate", "Estimator", "LeaderTracker", "LookaheadUnicyclePlant", "LossyChannel",
            "MPCContext", "PATHS", "PLANTS", "Path", "PerfectMeasurement", "Plant", "PolylinePath", "STRATEGIES",
            "Scenario", "SimulationLog", "SingleIntegratorPlant", "SinePath", "StraightPath", "UnicyclePlant",
-           "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate", "scenario_from_dict",
+           "initial_problem", "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate", "scenario_from_dict",
            "simulate"]

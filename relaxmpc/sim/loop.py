@@ -102,15 +102,29 @@ def _single_start(method, options: dict) -> None:
 
 
 def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarray,
-                previous_inputs: np.ndarray, plan: np.ndarray | None = None):
+                previous_inputs: np.ndarray, plan: np.ndarray | None = None, states: np.ndarray | None = None):
     """The MPC problem the leader solves at time ``t`` with perfect measurements (SPEC §3-4), in
     frame R, and the rotation that maps frame-R row vectors back to the world
-    (``u_world = u_R @ rotation.T``). ``positions``, ``previous_inputs`` (N x 2) and the optional
-    warm-start ``plan`` (Nc x N-1 x 2) are in the world frame."""
+    (``u_world = u_R @ rotation.T``).
+
+    ``positions``, ``previous_inputs`` (N x 2), the optional warm-start ``plan`` (Nc x N-1 x 2) and
+    the robots' full ``states`` (N x nx, for models with headings) are in the world frame.
+    """
     sc = scenario.with_(strategy=strategy)
-    estimate = PerfectMeasurement().update(t, 0, np.asarray(positions, float), {})
+    positions = np.asarray(positions, float)
+    measured = positions if states is None else np.column_stack([positions, np.asarray(states, float)[:, 2:]])
+    estimate = PerfectMeasurement().update(t, 0, measured, {})
     context, _ = _context(sc, t, 0, estimate, np.asarray(previous_inputs, float), plan, None, _predictor(sc))
     return STRATEGIES[sc.strategy](context), context.rotation
+
+
+def initial_problem(scenario: Scenario, strategy: str | None = None):
+    """The MPC problem of ``scenario`` at t = 0 (the plant's initial state, all inputs zero)."""
+    plant = scenario.plant or SingleIntegratorPlant()
+    state = plant.initial_state(scenario)
+    problem, _ = mpc_problem(scenario, strategy or scenario.strategy, 0.0, plant.positions(state),
+                             np.zeros((scenario.n_robots, 2)), None, state if state.shape[1] > 2 else None)
+    return problem
 
 
 def _predictor(sc: Scenario):

@@ -6,7 +6,8 @@ so that the rate limit and the input-rate cost are stage-local) and, for k < Np,
 ``u_k``. Dynamics ``x_{k+1} = (f(states_k, u_k), u_k)``; path constraints: the input limits and
 ``|u_k - u_{k-1}| <= rate`` for k < Nc, and the hold ``u_k = u_{k-1}`` for k >= Nc. Every built-in
 cost term is a sum over steps of a function of that step's positions (and inputs), so the
-objective is stage-separable. Variables are ordered ``x_0, u_0, x_1, u_1, ..., x_Np``.
+objective is stage-separable. Variables are ordered ``x_0, u_0, x_1, u_1, ..., x_Np``. Extra
+constraints and the "norm" input set are refused (see ``FATROP_CAPABILITIES``).
 """
 
 from __future__ import annotations
@@ -19,16 +20,16 @@ from functools import lru_cache
 import numpy as np
 
 from ..capabilities import Capabilities
-from ..constraints import InputLimits
 from ..errors import InvalidInputError
 from . import nlp
 from .nlp import SymbolicTrajectory
 from .result import SolveResult
 
 STAGEWISE_COSTS = {"distance", "centroid", "absolute", "bearing", "input-rate", "input-magnitude"}
-STAGEWISE_CONSTRAINTS = {"input-limits", "minimum-distance", "bearing-cone"}
-FATROP_CAPABILITIES = Capabilities(costs=STAGEWISE_COSTS, forms={"least-squares"},
-                                   constraints=STAGEWISE_CONSTRAINTS, requires_casadi=True)
+# Only the input limits become stage-wise path constraints here; FATROP stops without success on the
+# norm input set's quadratic rows (seen on random problems, where IPOPT converges), so box only.
+FATROP_CAPABILITIES = Capabilities(costs=STAGEWISE_COSTS, forms={"least-squares"}, constraints={"input-limits"},
+                                   input_sets={"box"}, requires_casadi=True)
 
 
 @dataclass(frozen=True)
@@ -107,9 +108,6 @@ def _staged(key, holder):
             if lim is not None:
                 g.append(u - prev)
                 lbg_kind.append(("rate", F * nu))
-                if lim.set == "norm":
-                    g.append(ca.vertcat(u[0::2] ** 2 + u[1::2] ** 2, (u - prev)[0::2] ** 2 + (u - prev)[1::2] ** 2))
-                    lbg_kind.append(("norm", F * nu))
         else:
             g.append(u - prev)
             lbg_kind.append(("eq", F * nu))
@@ -136,17 +134,6 @@ def _staged(key, holder):
         params = p[offset:offset + size]
         offset += size
         J = J + term.casadi_weight(params) * ca.sumsqr(term.casadi_residuals(sym, params))
-    extra = []
-    for con in problem.constraints:
-        if isinstance(con, InputLimits):
-            continue
-        size = len(con.parameters())
-        params = p[offset:offset + size]
-        offset += size
-        extra.append(con.casadi_values(sym, params))
-    if extra:
-        g.append(ca.vertcat(*extra))
-        lbg_kind.append(("le", int(ca.vertcat(*extra).numel())))
     nlp_dict = {"x": ca.vertcat(*w), "p": p, "f": J, "g": ca.vertcat(*g)}
     equality = [kind == "eq" for kind, size in lbg_kind for _ in range(size)]
     options = {"print_time": 0, "fatrop.print_level": 0, "fatrop.tol": tol, "fatrop.max_iter": max_iterations,
@@ -168,7 +155,7 @@ def _staged_bounds(problem, lbg_kind, width_x):
             lbw.append(np.full(width_x, -np.inf))
             ubw.append(np.full(width_x, np.inf))
         if k < Np:
-            if lim is not None and lim.set == "box":
+            if lim is not None:
                 lbw.append(np.tile(lim.lower, F))
                 ubw.append(np.tile(lim.upper, F))
             else:
@@ -179,16 +166,10 @@ def _staged_bounds(problem, lbg_kind, width_x):
         if kind == "eq":
             lbg.append(np.zeros(size))
             ubg.append(np.zeros(size))
-        elif kind == "rate":
-            rho = np.tile(lim.rate, F) if lim.set == "box" else np.full(size, np.inf)
+        else:  # rate rows
+            rho = np.tile(lim.rate, F)
             lbg.append(-rho)
             ubg.append(rho)
-        elif kind == "norm":
-            lbg.append(np.full(size, -np.inf))
-            ubg.append(np.concatenate([np.full(size // 2, lim.upper[0] ** 2), np.full(size // 2, lim.rate[0] ** 2)]))
-        else:
-            lbg.append(np.full(size, -np.inf))
-            ubg.append(np.zeros(size))
     return np.concatenate(lbw), np.concatenate(ubw), np.concatenate(lbg), np.concatenate(ubg)
 
 

@@ -28,9 +28,17 @@ IPOPT_STATUS = {
 
 
 def _smooth_terms_have_expressions(problem) -> list[str]:
-    return [f"{t.describe()} without a CasADi expression" for t in problem.costs
-            if isinstance(t, SmoothCost) and getattr(t, "casadi_function", None) is None
-            and type(t).casadi_value is SmoothCost.casadi_value]
+    """Smooth terms need a CasADi expression (IPOPT's callbacks carry first derivatives of
+    least-squares residuals only)."""
+    from ..terms import SmoothTerm
+
+    out = []
+    for t in problem.costs:
+        if isinstance(t, SmoothTerm) and t.casadi_function is None or \
+                isinstance(t, SmoothCost) and not isinstance(t, SmoothTerm) and \
+                type(t).casadi_value is SmoothCost.casadi_value:
+            out.append(f"{t.describe()} without a CasADi expression (give casadi_function)")
+    return out
 
 
 IPOPT_CAPABILITIES = Capabilities(requires_casadi=True, check=_smooth_terms_have_expressions)
