@@ -134,7 +134,7 @@ def cmd_solve(args) -> int:
 def cmd_reproduce(args) -> int:
     from .paper import reproduce
 
-    reproduce(Path(args.out), workers=args.workers, progress=True, certify=args.certify)
+    reproduce(Path(args.out), workers=args.workers, progress=sys.stderr.isatty(), certify=args.certify)
     print(f"wrote {args.out}/ (index: {args.out}/README.md)")
     return 0
 
@@ -143,7 +143,7 @@ def cmd_instances(args) -> int:
     from .instance_sets import generate
 
     rows = generate(Path(args.out), seed=args.seed, every=args.every, random_starts=args.random_starts,
-                    cold=args.cold, progress=True, family=args.family, sizes=_sizes(args.sizes))
+                    cold=args.cold, progress=sys.stderr.isatty(), family=args.family, sizes=_sizes(args.sizes))
     print(f"wrote {len(rows)} instances and manifest.csv to {args.out}/")
     return 0
 
@@ -169,7 +169,7 @@ def cmd_compare(args) -> int:
 
     entries = parse_methods(args.methods)
     _check_relaxation(args.bounds)
-    rows = compare(Path(args.instances), Path(args.out), entries, progress=True, limit=args.limit, bounds=args.bounds)
+    rows = compare(Path(args.instances), Path(args.out), entries, progress=sys.stderr.isatty(), limit=args.limit, bounds=args.bounds)
     for t in summary_table(rows):
         print(f"{t['method']:>14} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
               f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "
@@ -192,7 +192,7 @@ def cmd_bench(args) -> int:
         from .compare import parse_methods
 
         methods = parse_methods(args.methods)
-    rows = run_bench(sizes, progress=True, family=args.family, extra=methods)
+    rows = run_bench(sizes, progress=sys.stderr.isatty(), family=args.family, extra=methods)
     print(write_bench(rows, simulation_timing() if args.family == "steady" else {}, Path(args.out),
                       family=args.family), end="")
     print(f"wrote {args.out}/bench.csv, bench.txt, scaling.png")
@@ -209,7 +209,8 @@ def cmd_sweep(args) -> int:
 
         security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,
                             require_encryption=True)
-    rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler, progress=True,
+    rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler,
+                     progress=sys.stderr.isatty(),
                      security=security)
     print(f"{len(rows)} cases in {args.out}/results.csv")
     return 0

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .checks import array
 from .errors import InvalidInputError
 
 Edge = tuple[int, int]
@@ -29,31 +30,40 @@ class Graph:
     edges: tuple[Edge, ...]
 
     def __post_init__(self) -> None:
-        if int(self.n_robots) != self.n_robots or self.n_robots < 2:
-            raise InvalidInputError("n_robots", f"must be an integer >= 2, got {self.n_robots}")
-        seen: set[Edge] = set()
-        normalised = []
-        for index, edge in enumerate(self.edges):
-            if len(edge) != 2:
-                raise InvalidInputError(f"edges[{index}]", f"must be a pair, got {edge!r}")
-            i, j = (int(v) for v in edge)
-            if (i, j) != tuple(edge):
-                raise InvalidInputError(f"edges[{index}]", f"indices must be integers, got {edge!r}")
-            if i == j:
-                raise InvalidInputError(f"edges[{index}]", f"self-loop ({i}, {j})")
-            for v in (i, j):
-                if not 0 <= v < self.n_robots:
-                    raise InvalidInputError(
-                        f"edges[{index}]", f"robot {v} out of range 0..{self.n_robots - 1}"
-                    )
-            key = (min(i, j), max(i, j))
-            if key in seen:
-                raise InvalidInputError(f"edges[{index}]", f"duplicated edge {key}")
-            seen.add(key)
-            normalised.append((i, j))
-        if not normalised:
+        n = self.n_robots
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+            raise InvalidInputError("n_robots", f"must be an integer >= 2, got {n!r}"[:100])
+        edges = self.edges
+        try:
+            arr = np.array(edges)
+        except (TypeError, ValueError):
+            arr = np.zeros((0,))
+        if arr.ndim != 2 or (arr.size and arr.shape[1] != 2) or (arr.size and arr.dtype.kind not in "iu"):
+            for index, edge in enumerate(edges):  # find and name the bad edge
+                if not isinstance(edge, (tuple, list)) or len(edge) != 2:
+                    raise InvalidInputError(f"edges[{index}]", f"must be a pair, got {edge!r}"[:100])
+                if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in edge):
+                    raise InvalidInputError(f"edges[{index}]", f"indices must be integers, got {edge!r}"[:100])
+            if not len(edges):
+                raise InvalidInputError("edges", "the graph has no edges")
+        if not len(edges):
             raise InvalidInputError("edges", "the graph has no edges")
-        object.__setattr__(self, "edges", tuple(normalised))
+        i, j = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)
+        bad = np.flatnonzero(i == j)
+        if bad.size:
+            raise InvalidInputError(f"edges[{bad[0]}]", f"self-loop ({i[bad[0]]}, {j[bad[0]]})")
+        out = np.flatnonzero((np.minimum(i, j) < 0) | (np.maximum(i, j) >= n))
+        if out.size:
+            e = int(out[0])
+            v = i[e] if not 0 <= i[e] < n else j[e]
+            raise InvalidInputError(f"edges[{e}]", f"robot {v} out of range 0..{n - 1}")
+        keys = np.minimum(i, j) * n + np.maximum(i, j)
+        _, first = np.unique(keys, return_index=True)
+        if first.size != keys.size:
+            dup = int(np.setdiff1d(np.arange(keys.size), first)[0])
+            raise InvalidInputError(f"edges[{dup}]", f"duplicated edge {(int(min(i[dup], j[dup])), int(max(i[dup], j[dup])))}")
+        object.__setattr__(self, "n_robots", int(n))
+        object.__setattr__(self, "edges", tuple(zip(i.tolist(), j.tolist())))
 
     @property
     def n_edges(self) -> int:
@@ -84,15 +94,182 @@ class Graph:
             H[j, e] = 1.0
         return H
 
+    @classmethod
+    def grid_rigid(cls, rows: int, cols: int) -> Graph:
+        """A minimally rigid graph on a ``rows`` x ``cols`` grid (robot ``r * cols + c``), built by
+        Henneberg vertex additions with no three robots of a new triangle on a line: the first two
+        rows as a zigzag ladder, then each robot joined to the one below and its left neighbour
+        (the first of a row: the one below and below-right)."""
+        if rows < 2 or cols < 2:
+            raise InvalidInputError("grid", f"needs at least 2 rows and 2 columns, got {rows} x {cols}")
+        index = lambda r, c: r * cols + c  # noqa: E731
+        order = [index(r, c) for c in range(cols) for r in (0, 1)]  # the ladder
+        edges: list[Edge] = [(min(order[0], order[1]), max(order[0], order[1]))]
+        for k in range(2, len(order)):
+            for prev in (order[k - 1], order[k - 2]):
+                edges.append((min(prev, order[k]), max(prev, order[k])))
+        for r in range(2, rows):
+            for c in range(cols):
+                others = (index(r - 1, c), index(r, c - 1) if c > 0 else index(r - 1, c + 1))
+                edges += [(min(o, index(r, c)), max(o, index(r, c))) for o in others]
+        return cls(rows * cols, tuple(edges))
+
     def rigidity_matrix(self, positions: np.ndarray) -> np.ndarray:
         """Rigidity matrix (m x 2N): row e holds ``(p_j - p_i)`` at j and its negative at i."""
         positions = np.asarray(positions, dtype=float)
+        ii, jj = (np.array(v) for v in zip(*self.edges))
+        diff = positions[jj] - positions[ii]
         R = np.zeros((self.n_edges, 2 * self.n_robots))
-        for e, (i, j) in enumerate(self.edges):
-            diff = positions[j] - positions[i]
-            R[e, 2 * j : 2 * j + 2] = diff
-            R[e, 2 * i : 2 * i + 2] = -diff
+        e = np.arange(self.n_edges)
+        for dim in range(2):
+            R[e, 2 * jj + dim] = diff[:, dim]
+            R[e, 2 * ii + dim] = -diff[:, dim]
         return R
+
+    def neighbours(self) -> list[set]:
+        """The neighbours of each robot."""
+        out = [set() for _ in range(self.n_robots)]
+        for i, j in self.edges:
+            out[i].add(j)
+            out[j].add(i)
+        return out
+
+
+def _triangle_violation(g: Graph, d: np.ndarray, tol: float):
+    """The first triangle of the graph that violates the triangle inequality, or None (each
+    triangle enumerated once from its edges: O(sum of degree products), not O(N³))."""
+    index = {(min(e), max(e)): k for k, e in enumerate(g.edges)}
+    neighbours = g.neighbours()
+    n = g.n_robots
+    if g.n_edges == n * (n - 1) // 2 and n > 60:
+        return None  # complete graphs: classical MDS decides, and names the failure
+    for a, b in g.edges:
+        for c in neighbours[a] & neighbours[b]:
+            if c <= b:
+                continue
+            ks = [index[(min(a, b), max(a, b))], index[(min(a, c), max(a, c))], index[(min(b, c), max(b, c))]]
+            lengths = sorted(d[k] for k in ks)
+            if lengths[2] > lengths[0] + lengths[1] + tol * max(1.0, lengths[2]):
+                return (a, b, c), lengths
+    return None
+
+
+def _squared_residuals(g: Graph, d: np.ndarray, p: np.ndarray) -> np.ndarray:
+    ii, jj = (np.array(v) for v in zip(*g.edges))
+    return np.sum((p[jj] - p[ii]) ** 2, axis=1) - d**2
+
+
+def _placement_order(g: Graph) -> list[int] | None:
+    """An order in which every robot after the first two has at least two earlier neighbours
+    (greedy: most placed neighbours first), or None."""
+    n = g.n_robots
+    neighbours = g.neighbours()
+    a, b = g.edges[0]
+    order, placed = [a, b], {a, b}
+    count = np.zeros(n, dtype=int)
+    for v in neighbours[a] | neighbours[b]:
+        count[v] = len(neighbours[v] & placed)
+    while len(order) < n:
+        best = max((v for v in range(n) if v not in placed), key=lambda x: (count[x], -x))
+        if count[best] < 2:
+            return None
+        order.append(best)
+        placed.add(best)
+        for x in neighbours[best]:
+            count[x] += 1
+    return order
+
+
+def _trilaterate(g: Graph, d: np.ndarray, force: bool = False, budget: int = 40) -> np.ndarray | None:
+    """Positions by placing robots one at a time from two placed neighbours (an intersection of
+    two circles), keeping the candidate that fits the other placed neighbours; where both fit,
+    the side away from the robots already placed is tried first and the other on backtracking
+    (at most ``budget`` times the robots in placements). None when that fails, unless ``force``
+    (then a best-effort placement, as a start for least squares)."""
+    n = g.n_robots
+    length = {(min(e), max(e)): d[k] for k, e in enumerate(g.edges)}
+    neighbours = g.neighbours()
+    order = _placement_order(g)
+    if order is None:
+        return None
+    scale = max(1.0, float(np.max(d)))
+    tol = 1e-7 * scale
+    p = np.zeros((n, 2))
+    a, b = order[0], order[1]
+    p[b] = [length[(min(a, b), max(a, b))], 0.0]
+    position = {v: k for k, v in enumerate(order)}
+    earlier = [[u for u in neighbours[v] if position[u] < position[v]] for v in order]
+    choices: list[list] = [[], []]  # remaining alternatives at each placed index
+    k, steps = 2, 0
+    while k < n:
+        steps += 1
+        if steps > budget * n:
+            return p if force else None
+        if len(choices) <= k:  # place robot order[k] afresh
+            v = order[k]
+            known = earlier[k]
+            u, w = known[0], known[1]
+            c = _circles(p[u], length[(min(u, v), max(u, v))], p[w], length[(min(w, v), max(w, v))])
+            options = []
+            if c is not None:
+                for q in c:
+                    if all(abs(np.linalg.norm(q - p[x]) - length[(min(x, v), max(x, v))]) <= tol for x in known[2:]):
+                        options.append(q)
+                if len(options) == 2:  # undecided: away from the placed robots first
+                    placed_points = p[order[:k]]
+                    options.sort(key=lambda q: -float(np.min(np.linalg.norm(placed_points - q, axis=1))))
+            choices.append(options)
+        if choices[k]:
+            p[order[k]] = choices[k].pop(0)
+            k += 1
+            continue
+        # no candidate left: back to the last robot that still has an alternative
+        choices.pop()
+        k -= 1
+        while k >= 2 and not choices[k]:
+            choices.pop()
+            k -= 1
+        if k < 2:
+            return p if force else None
+    return p
+
+
+def _geodesic_embedding(g: Graph, d: np.ndarray) -> np.ndarray | None:
+    """Classical MDS of the shortest-path distances along the graph: a planar embedding close to
+    one with these edge lengths, as a start for least squares."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import shortest_path
+
+    n = g.n_robots
+    ii, jj = (np.array(v) for v in zip(*g.edges))
+    W = sp.csr_matrix((d, (ii, jj)), shape=(n, n))
+    G = shortest_path(W, directed=False)
+    if not np.all(np.isfinite(G)):
+        return None
+    C = np.eye(n) - np.ones((n, n)) / n
+    w, v = np.linalg.eigh(-0.5 * C @ (G**2) @ C)
+    return v[:, -2:] * np.sqrt(np.maximum(w[-2:], 0.0))
+
+
+def generically_rigid(g: Graph, seed: int = 0) -> bool:
+    """Whether the graph is rigid for generic positions (rank 2N - 3 at random positions: true
+    with probability one exactly when it holds generically)."""
+    p = np.random.default_rng(seed).normal(size=(g.n_robots, 2))
+    sigma = np.linalg.svd(g.rigidity_matrix(p), compute_uv=False)
+    return int(np.sum(sigma > 1e-9 * sigma[0])) >= 2 * g.n_robots - 3
+
+
+def _circles(c1, r1, c2, r2):
+    """The two intersections of two circles (None when they do not meet)."""
+    delta = c2 - c1
+    dist = float(np.hypot(*delta))
+    if dist <= 0 or dist > r1 + r2 + 1e-12 * max(1.0, dist) or dist < abs(r1 - r2) - 1e-12 * max(1.0, dist):
+        return None
+    a = (r1 * r1 - r2 * r2 + dist * dist) / (2 * dist)
+    h = np.sqrt(max(r1 * r1 - a * a, 0.0))
+    mid = c1 + a * delta / dist
+    perp = np.array([-delta[1], delta[0]]) / dist
+    return [mid + h * perp, mid - h * perp]
 
 
 @dataclass(frozen=True)
@@ -120,7 +297,10 @@ class Formation:
     positions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        d = np.asarray(self.distances, dtype=float).reshape(-1)
+        if not isinstance(self.graph, Graph):
+            raise InvalidInputError("graph", f"must be a Graph, got {type(self.graph).__name__}")
+        d = array("desired_distances", np.ravel(self.distances) if np.ndim(self.distances) else self.distances,
+                  (None,))
         if d.size != self.graph.n_edges:
             raise InvalidInputError(
                 "desired_distances",
@@ -136,25 +316,20 @@ class Formation:
             )
         object.__setattr__(self, "distances", d)
         if self.positions is not None:
-            p = np.asarray(self.positions, dtype=float)
-            if p.shape != (self.graph.n_robots, 2):
-                raise InvalidInputError(
-                    "desired_positions", f"must be {self.graph.n_robots} x 2, got {p.shape}"
-                )
-            _check_finite("desired_positions", p)
-            object.__setattr__(self, "positions", p)
+            object.__setattr__(self, "positions", array("desired_positions", self.positions,
+                                                        (self.graph.n_robots, 2)))
 
     # ------------------------------------------------------------------ constructors
     @classmethod
     def from_positions(cls, positions, edges=None) -> Formation:
         """Formation whose distances are those of ``positions`` (N x 2) on ``edges``
         (default: complete graph)."""
-        p = np.asarray(positions, dtype=float)
-        if p.ndim != 2 or p.shape[1] != 2:
-            raise InvalidInputError("desired_positions", f"must be N x 2, got shape {p.shape}")
-        _check_finite("desired_positions", p)
+        p = array("desired_positions", positions, (None, 2))
+        if len(p) < 2:
+            raise InvalidInputError("desired_positions", "needs at least two robots")
         graph = Graph.complete(len(p)) if edges is None else Graph(len(p), tuple(map(tuple, edges)))
-        d = np.array([np.linalg.norm(p[j] - p[i]) for i, j in graph.edges])
+        ii, jj = (np.array(v) for v in zip(*graph.edges))
+        d = np.linalg.norm(p[jj] - p[ii], axis=1)
         return cls(graph, d, p)
 
     @classmethod
@@ -195,33 +370,34 @@ class Formation:
         return cls.from_positions(p, edges)
 
     # ------------------------------------------------------------------ checks
-    def check_realizable(self, tol: float = 1e-6) -> CheckReport:
+    def check_realizable(self, tol: float = 1e-6, time_budget: float = 1.0) -> CheckReport:
         """Do points in the plane exist with these distances?
 
-        Triangles of the graph are checked against the triangle inequality first (naming the
-        failing triangle); a complete graph is then checked exactly by classical MDS (the Gram
-        matrix must be positive semidefinite of rank <= 2); other graphs by a multi-start
-        least-squares embedding whose worst residual names the edge that cannot be met.
+        The triangles of the graph are checked against the triangle inequality first (naming the
+        failing triangle). A complete graph is then checked exactly by classical MDS (the Gram
+        matrix must be positive semidefinite of rank <= 2). Other graphs: the formation's own
+        positions when it carries them; else a construction by trilateration (each robot placed
+        from two placed neighbours, as the robots of a Henneberg / minimally rigid graph are);
+        else a sparse least-squares embedding with the analytic Jacobian, whose worst residual
+        names the edge that cannot be met. Linear in the number of edges for Henneberg graphs.
+
+        Deciding realizability of a general graph is NP-hard (Saxe, 1979): when no embedding is
+        found within ``time_budget`` seconds the report is not ok and ``details["undecided"]`` is
+        True (the distances may still be realizable); a failed triangle inequality or MDS test is
+        a proof.
         """
         g, d = self.graph, self.distances
-        index = {tuple(sorted(e)): k for k, e in enumerate(g.edges)}
-        for a, b, c in itertools.combinations(range(g.n_robots), 3):
-            ks = [index.get((a, b)), index.get((a, c)), index.get((b, c))]
-            if None in ks:
-                continue
-            lengths = sorted(d[k] for k in ks)
-            if lengths[2] > lengths[0] + lengths[1] + tol * max(1.0, lengths[2]):
-                return CheckReport(
-                    False,
-                    f"triangle ({a}, {b}, {c}) violates the triangle inequality: "
-                    f"{lengths[2]:.6g} > {lengths[0]:.6g} + {lengths[1]:.6g}",
-                    {"triangle": (a, b, c)},
-                )
         n = g.n_robots
-        if g.n_edges == n * (n - 1) // 2:
+        complete = g.n_edges == n * (n - 1) // 2
+        bad = _triangle_violation(g, d, tol)
+        if bad is not None:
+            (a, b, c), lengths = bad
+            return CheckReport(False, f"triangle ({a}, {b}, {c}) violates the triangle inequality: "
+                                      f"{lengths[2]:.6g} > {lengths[0]:.6g} + {lengths[1]:.6g}", {"triangle": (a, b, c)})
+        if complete:
             D2 = np.zeros((n, n))
-            for (i, j), dij in zip(g.edges, d):
-                D2[i, j] = D2[j, i] = dij**2
+            ii, jj = np.array(g.edges).T
+            D2[ii, jj] = D2[jj, ii] = d**2
             C = np.eye(n) - np.ones((n, n)) / n
             gram = -0.5 * C @ D2 @ C
             w, v = np.linalg.eigh(gram)
@@ -229,69 +405,99 @@ class Formation:
             order = np.argsort(w)[::-1]
             w, v = w[order], v[:, order]
             if w[-1] < -tol * scale or (n > 2 and np.any(w[2:] > tol * scale)):
-                bad = w[2:] if n > 2 else w[-1:]
+                worst = w[2:] if n > 2 else w[-1:]
                 return CheckReport(
                     False,
                     "the distances are not those of a planar point set (classical MDS: Gram "
-                    f"eigenvalues beyond the first two are {np.array2string(bad, precision=4)})",
+                    f"eigenvalues beyond the first two up to {float(np.max(np.abs(worst))):.4g})",
                     {"gram_eigenvalues": w},
                 )
             pts = v[:, :2] * np.sqrt(np.maximum(w[:2], 0.0))
-            return CheckReport(True, "realizable", {"positions": pts - pts[0]})
-        return self._realize_by_least_squares(tol)
+            return CheckReport(True, "realizable", {"positions": pts - pts[0], "gram_eigenvalues": w})
+        scale = max(1.0, float(np.max(d**2)))
+        for candidate in (self.positions, _trilaterate(g, d)):
+            if candidate is not None and np.max(np.abs(_squared_residuals(g, d, candidate))) <= tol * scale:
+                return CheckReport(True, "realizable", {"positions": candidate - candidate[0]})
+        return self._realize_by_least_squares(tol, time_budget)
 
-    def _realize_by_least_squares(self, tol: float) -> CheckReport:
+    def _realize_by_least_squares(self, tol: float, time_budget: float) -> CheckReport:
+        import time
+
         from scipy.optimize import least_squares
 
         g, d = self.graph, self.distances
-        ii = np.array([e[0] for e in g.edges])
-        jj = np.array([e[1] for e in g.edges])
+        ii, jj = (np.array(v) for v in zip(*g.edges))
+        m, n = g.n_edges, g.n_robots
+        rows = np.repeat(np.arange(m), 4)
+        cols = np.column_stack([2 * ii, 2 * ii + 1, 2 * jj, 2 * jj + 1]).ravel()
 
         def residual(flat):
             p = flat.reshape(-1, 2)
             return np.sum((p[jj] - p[ii]) ** 2, axis=1) - d**2
 
+        def jacobian(flat):
+            import scipy.sparse as sp
+
+            p = flat.reshape(-1, 2)
+            x = 2.0 * (p[jj] - p[ii])
+            vals = np.column_stack([-x, x]).ravel()
+            return sp.csr_matrix((vals, (rows, cols)), shape=(m, 2 * n))
+
+        scale = max(1.0, float(np.max(d**2)))
         rng = np.random.default_rng(0)
+        starts = [_geodesic_embedding(g, d), _trilaterate(g, d, force=True)] + [
+            rng.normal(scale=float(np.mean(d)) * np.sqrt(n), size=(n, 2)) for _ in range(4)]
         best = None
-        for _ in range(20):
-            x0 = rng.normal(scale=float(np.mean(d)), size=2 * g.n_robots)
-            sol = least_squares(residual, x0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        deadline = time.perf_counter() + time_budget
+        for x0 in starts:
+            if x0 is None:
+                continue
+            if best is not None and time.perf_counter() > deadline:
+                break
+            sol = least_squares(residual, x0.ravel(), jac=jacobian, method="trf", tr_solver="lsmr", xtol=1e-15,
+                                ftol=1e-15, gtol=1e-15, max_nfev=200)
             if best is None or sol.cost < best.cost:
                 best = sol
-            if np.max(np.abs(sol.fun)) <= tol * max(1.0, float(np.max(d**2))):
+            if np.max(np.abs(sol.fun)) <= tol * scale:
                 pts = sol.x.reshape(-1, 2)
                 return CheckReport(True, "realizable", {"positions": pts - pts[0]})
         worst = int(np.argmax(np.abs(best.fun)))
         return CheckReport(
             False,
-            f"no planar point set found with these distances; edge {g.edges[worst]} misses its "
-            f"squared distance by {best.fun[worst]:.3g} m^2 at the best embedding",
-            {"edge": g.edges[worst]},
+            f"no planar point set found with these distances within {time_budget:g} s; edge {g.edges[worst]} misses "
+            f"its squared distance by {best.fun[worst]:.3g} m^2 at the best embedding",
+            {"edge": g.edges[worst], "undecided": True},
         )
 
-    def check_rigid(self, positions=None, tol: float = 1e-9) -> CheckReport:
+    def check_rigid(self, positions=None, tol: float = 1e-10) -> CheckReport:
         """Infinitesimal rigidity in 2-D: the rigidity matrix has rank ``2N - 3`` (SPEC §2).
 
-        Uses ``positions`` or the formation's own; names the robots left with free motions.
+        Uses ``positions`` or the formation's own. A degenerate formation (all robots on one line,
+        up to 1e-6 of its extent) is not rigid whatever the graph; otherwise the rank counts the
+        singular values above ``tol`` times the largest (noise in recovered positions stays far
+        below it, a thin but rigid strip of 200 robots far above). Names the robots left with
+        free motions.
         """
         p = self.positions if positions is None else np.asarray(positions, dtype=float)
         if p is None:
             return CheckReport(False, "no positions: the distances are not realizable")
         g = self.graph
+        spread = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+        if g.n_robots > 2 and spread[1] <= 1e-6 * max(spread[0], 1e-300):
+            return CheckReport(False, f"the formation is degenerate: its {g.n_robots} robots lie on one line, "
+                                      "so it can flex (not infinitesimally rigid)", {"rank": None})
         R = g.rigidity_matrix(p)
-        rank = np.linalg.matrix_rank(R, tol=tol * max(1.0, float(np.abs(R).max())))
+        sigma = np.linalg.svd(R, compute_uv=False)
+        rank = int(np.sum(sigma > tol * max(float(sigma[0]) if sigma.size else 0.0, 1e-300)))
         need = 2 * g.n_robots - 3
         if rank >= need:
             return CheckReport(True, f"infinitesimally rigid (rank {rank} = 2N-3)", {"rank": rank})
-        degree = np.zeros(g.n_robots, dtype=int)
-        for i, j in g.edges:
-            degree[i] += 1
-            degree[j] += 1
+        degree = np.bincount(np.array(g.edges).ravel(), minlength=g.n_robots)
         weak = [int(i) for i in np.flatnonzero(degree < 2)]
-        hint = f"; robots {weak} have fewer than 2 edges" if weak else ""
+        hint = f"; robots {weak[:8]}{'...' if len(weak) > 8 else ''} have fewer than 2 edges" if weak else ""
         return CheckReport(
             False,
-            f"edge set {list(g.edges)} is not infinitesimally rigid: rigidity matrix rank "
+            f"the graph ({g.n_edges} edges) is not infinitesimally rigid: rigidity matrix rank "
             f"{rank} < 2N-3 = {need}{hint}",
             {"rank": rank},
         )

@@ -17,7 +17,7 @@ RESULT_FORMAT = "relaxmpc-result/1"
 KINDS = {"distance": DistanceMPC, "centroid": CentroidMPC}
 COMMON_KEYS = {"format", "kind", "positions", "previous_inputs", "leader_inputs", "horizon", "sample_time",
                "weights", "limits", "input_set", "initial_guess"}
-KIND_KEYS = {"distance": {"edges", "desired_distances"}, "centroid": {"desired_positions"}}
+KIND_KEYS = {"distance": {"edges", "desired_distances", "desired_positions"}, "centroid": {"desired_positions"}}
 
 __all__ = ["INSTANCE_FORMAT", "RESULT_FORMAT", "atomic_write_bytes", "atomic_write_text", "load_instance",
            "problem_from_dict", "problem_to_dict", "result_to_dict", "save_instance"]
@@ -39,6 +39,10 @@ def problem_to_dict(problem: MPCProblem) -> dict[str, Any]:
     if isinstance(problem, DistanceMPC):
         data["edges"] = [list(e) for e in problem.edges]
         data["desired_distances"] = problem.desired_distances.tolist()
+        n = problem.n_robots
+        if problem.formation_positions is not None and len(problem.edges) < n * (n - 1) // 2:
+            # a realization of a non-complete graph: loading then needs no search (an optional key)
+            data["desired_positions"] = problem.formation_positions.tolist()
     else:
         data["desired_positions"] = problem.desired_positions.tolist()
     data.update({
@@ -127,7 +131,7 @@ def problem_from_dict(data: dict[str, Any], require_rigid: bool = False) -> MPCP
             if len(e) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in e):
                 raise InvalidInputError(f"edges[{index}]", f"must be a pair of integers, got {str(e)[:40]}")
         return DistanceMPC(edges=tuple(map(tuple, edges)), desired_distances=_get(data, "desired_distances"),
-                           require_rigid=require_rigid, **common)
+                           require_rigid=require_rigid, formation_positions=data.get("desired_positions"), **common)
     return CentroidMPC(desired_positions=_get(data, "desired_positions"), **common)
 
 

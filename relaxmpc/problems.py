@@ -16,7 +16,6 @@ into ``z``; inputs are held beyond Nc.
 from __future__ import annotations
 
 import dataclasses
-import numbers
 import warnings
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
@@ -24,6 +23,8 @@ from functools import cached_property, lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from .checks import array as _array
+from .checks import positive as _positive
 from .constraints import Constraint, InputLimits
 from .errors import InvalidInputError
 from .formation import Formation, Graph
@@ -43,76 +44,50 @@ INPUT_SETS = ("box", "norm")
 EVALUATION_METHODS = ("objective", "gradient", "predict", "constraint_violation", "residual_blocks")
 
 
-def _array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
-    """A read-only float array of the given shape (None: any size), finite, from real numbers only
-    (strings and booleans are refused, not converted)."""
-    if value is None:
-        raise InvalidInputError(name, "is required")
-    try:
-        raw = np.asarray(value)
-    except (TypeError, ValueError, OverflowError):
-        raise InvalidInputError(name, "must be a numeric array (rows of equal length)") from None
-    if raw.dtype.kind not in "iuf":
-        raise InvalidInputError(name, f"must contain numbers only, got {raw.dtype.kind!r} data")
-    try:
-        arr = np.array(raw, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        raise InvalidInputError(name, "must be numeric") from None
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-        want = " x ".join("?" if s is None else str(s) for s in shape)
-        raise InvalidInputError(name, f"must have shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(name, "contains NaN or infinite values")
-    arr.flags.writeable = False
-    return arr
-
-
-def _number(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InvalidInputError(name, f"must be a number, got {value!r}"[:120])
-    try:
-        return float(value)
-    except OverflowError:
-        raise InvalidInputError(name, "is too large") from None
-
-
-def _positive(name: str, value, integer: bool = False) -> float:
-    if integer:
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-            raise InvalidInputError(name, f"must be an integer, got {value!r}"[:120])
-        if value <= 0:
-            raise InvalidInputError(name, f"must be positive, got {value!r}")
-        return int(value)
-    v = _number(name, value)
-    if not np.isfinite(v) or v <= 0:
-        raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
-    return v
-
-
 class RigidityWarning(UserWarning):
     """The formation graph is not infinitesimally rigid: the formation is not locally unique."""
 
 
 @lru_cache(maxsize=1024)
-def _formation_report(n_robots: int, edges: tuple, distances: tuple) -> tuple[str | None, str | None]:
-    formation = Formation(Graph(n_robots, edges), np.array(distances))
+def _formation_report(n_robots: int, edges: tuple, distances: tuple, positions: tuple | None = None):
+    """(error, warning) messages of the realizability and rigidity checks, once per formation."""
+    formation = Formation(Graph(n_robots, edges), np.array(distances),
+                          None if positions is None else np.array(positions).reshape(n_robots, 2))
     realizable = formation.check_realizable()
     if not realizable.ok:
+        if realizable.details.get("undecided"):
+            return None, (f"{realizable.message} (give the formation's positions to skip the search)", "realizable")
         return realizable.message, None
     rigid = formation.check_rigid(realizable.details["positions"])
-    return None, None if rigid.ok else rigid.message
+    if rigid.ok:
+        return None, None
+    complete = len(edges) == n_robots * (n_robots - 1) // 2
+    if not complete and positions is None and rigid.details.get("rank") is not None:
+        from .formation import generically_rigid
+
+        if generically_rigid(formation.graph):  # the distances fix no realization: judge the graph
+            return None, None
+    return None, (rigid.message, "rigid")
 
 
-def check_formation(n_robots: int, edges: tuple, distances: tuple, require_rigid: bool = False) -> None:
+def check_formation(n_robots: int, edges: tuple, distances: tuple, require_rigid: bool = False,
+                    positions: np.ndarray | None = None) -> None:
     """Realizability is required; rigidity gives a :class:`RigidityWarning`, or an error when
-    ``require_rigid`` (results are cached per formation, so the closed loop checks once)."""
-    unrealizable, not_rigid = _formation_report(n_robots, edges, distances)
+    ``require_rigid`` (results are cached per formation, so the closed loop checks once).
+
+    ``positions``, a realization the caller knows (a formation built from positions), makes the
+    checks immediate. Without it, a non-complete graph is judged rigid when it is generically rigid
+    (the distances alone fix no realization); a complete graph by its unique realization (a
+    collinear one is degenerate)."""
+    key = None if positions is None else tuple(np.asarray(positions, dtype=float).ravel().tolist())
+    unrealizable, warning = _formation_report(n_robots, edges, distances, key)
     if unrealizable:
         raise InvalidInputError("desired_distances", unrealizable)
-    if not_rigid:
-        if require_rigid:
-            raise InvalidInputError("edges", not_rigid)
-        warnings.warn(not_rigid, RigidityWarning, stacklevel=4)
+    if warning:
+        message, what = warning
+        if what == "rigid" and require_rigid:
+            raise InvalidInputError("edges", message)
+        warnings.warn(message, RigidityWarning, stacklevel=4)
 
 
 @lru_cache(maxsize=128)
@@ -229,6 +204,24 @@ class MPCProblem:
         set_("_limits", limits[0] if limits else None)
         self.initial_states  # noqa: B018 (validates follower_states against the model)
         self._check_previous_inputs()
+        self._check_objective()
+
+    def _check_objective(self) -> None:
+        """The data must give a finite J (magnitudes like 1e308 overflow): checked at the default
+        start, before any method runs."""
+        from .errors import RelaxmpcError
+
+        try:
+            J0 = self.objective(self.default_guess())
+        except RelaxmpcError:
+            raise
+        except (FloatingPointError, OverflowError):
+            J0 = np.inf
+        except Exception as exc:  # a user term that fails on the problem's own data
+            raise InvalidInputError("costs", f"evaluating the objective failed: {type(exc).__name__}: {exc}"[:200]) \
+                from None
+        if not np.isfinite(J0):
+            raise InvalidInputError("positions", "the objective is not finite for these data (magnitudes too large?)")
 
     def _build_parts(self) -> None:
         """Hook for the named constructors: fill ``costs`` and ``constraints``."""
@@ -700,6 +693,7 @@ class DistanceMPC(FormationMPC):
     edges: tuple = ()
     desired_distances: np.ndarray = None  # type: ignore[assignment]
     require_rigid: bool = False
+    formation_positions: np.ndarray | None = None
 
     kind = "distance"
 
@@ -717,13 +711,18 @@ class DistanceMPC(FormationMPC):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_formation(self.n_robots, self.edges, tuple(self.desired_distances), self.require_rigid)
+        if self.formation_positions is not None:
+            object.__setattr__(self, "formation_positions",
+                               _array("desired_positions", self.formation_positions, (self.n_robots, 2)))
+        check_formation(self.n_robots, self.edges, tuple(self.desired_distances), self.require_rigid,
+                        self.formation_positions)
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> DistanceMPC:
         """The problem for a :class:`~relaxmpc.formation.Formation`; ``data`` are the other fields."""
         if not isinstance(formation, Formation):
             raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
+        data.setdefault("formation_positions", formation.positions)
         return cls(edges=formation.graph.edges, desired_distances=formation.distances, **data)
 
     @cached_property

@@ -35,14 +35,19 @@ def format_value(value, digits: int = 12) -> str:
     return str(value)
 
 
-def write_table(path: str | os.PathLike, rows: Iterable[dict], columns: list[str], digits: int = 12) -> None:
-    """Write ``rows`` as CSV with exactly ``columns`` (atomically)."""
+def table_text(rows: Iterable[dict], columns: list[str], digits: int = 12) -> str:
+    """``rows`` as CSV text with exactly ``columns``."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(columns)
     for row in rows:
         writer.writerow([format_value(row.get(c, ""), digits) for c in columns])
-    atomic_write_text(path, buffer.getvalue())
+    return buffer.getvalue()
+
+
+def write_table(path: str | os.PathLike, rows: Iterable[dict], columns: list[str], digits: int = 12) -> None:
+    """Write ``rows`` as CSV with exactly ``columns`` (atomically)."""
+    atomic_write_text(path, table_text(rows, columns, digits))
 
 
 def read_table(path: str | os.PathLike) -> list[dict]:

@@ -304,10 +304,22 @@ def run_sweep(config: SweepConfig, out: Path, workers: int | None = None, schedu
               progress: bool = True, client=None, security=None) -> list[dict]:
     """Run every case not yet in ``out/results.csv``; local pool by default, Dask with
     ``scheduler`` (an address such as ``tcp://host:8786``) or an existing ``client``."""
+
+    out = output_folder(out)
+    own = client is None and scheduler is not None
+    if own:
+        client = connect(scheduler, security)  # fail fast, before anything is written
+    try:
+        return _run_locked(config, out, workers, progress, client)
+    finally:
+        if own:
+            client.close()
+
+
+def _run_locked(config: SweepConfig, out: Path, workers, progress: bool, client) -> list[dict]:
     from .paper.runs import code_version
     from .pool import run_parallel
 
-    out = output_folder(out)
     with lock_folder(out, "sweep results"):
         _check_folder(out, config)
         atomic_write_text(out / "config.json", dumps(config.describe(), indent=1))
@@ -333,26 +345,20 @@ def run_sweep(config: SweepConfig, out: Path, workers: int | None = None, schedu
 
         code = code_version()
         try:
-            if todo and (scheduler or client is not None):
+            if todo and client is not None:
                 from dask.distributed import as_completed
 
-                own = client is None
-                client = client or connect(scheduler, security)
                 token = secrets.token_hex(8)  # keys unique per run: no other client's results are picked up
-                try:
-                    futures = client.map(run_case, todo, pure=False,
-                                         key=[f"relaxmpc-case-{c['case']}-{token}" for c in todo])
-                    index = {f.key: c for f, c in zip(futures, todo)}
-                    for future in as_completed(futures):
-                        case = index[future.key]
-                        row = future.result()
-                        if not _matches(row, case, code):
-                            raise InvalidInputError("--scheduler", f"the result of case {case['case']} does not "
-                                                                   "match its case (a foreign or stale result)")
-                        collect(row)
-                finally:
-                    if own:
-                        client.close()
+                futures = client.map(run_case, todo, pure=False,
+                                     key=[f"relaxmpc-case-{c['case']}-{token}" for c in todo])
+                index = {f.key: c for f, c in zip(futures, todo)}
+                for future in as_completed(futures):
+                    case = index[future.key]
+                    row = future.result()
+                    if not _matches(row, case, code):
+                        raise InvalidInputError("--scheduler", f"the result of case {case['case']} does not "
+                                                               "match its case (a foreign or stale result)")
+                    collect(row)
             elif todo:
                 run_parallel(run_case, todo, workers or os.cpu_count() or 1, lambda i, row: collect(row))
         finally:

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InvalidInputError
-from .instances import atomic_write_text
+from .io import atomic_write_text
+from .results import write_table
 from .sweep import read_results
 
 
@@ -84,9 +85,7 @@ def report(directory: str | Path) -> str:
                      f"| {c['claim2_holds_formation']:.0%} |")
     text = "\n".join(lines) + "\n"
     atomic_write_text(directory / "report.md", text)
-    csv_lines = [",".join(table[0].keys())] + [",".join(_fmt(v) if isinstance(v, float) else str(v)
-                                                        for v in t.values()) for t in table]
-    atomic_write_text(directory / "summary.csv", "\n".join(csv_lines) + "\n")
+    write_table(directory / "summary.csv", table, list(table[0]), digits=3)
 
     plt = plotting.plt
     sizes = sorted({int(r["n_robots"]) for r in rows})

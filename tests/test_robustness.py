@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import relaxmpc as rm
-from relaxmpc.paper import runs as experiments
 from relaxmpc.instance_sets import generate
 from relaxmpc.instances import atomic_write_text
+from relaxmpc.paper import runs as experiments
 from relaxmpc.sim import paper_scenario, simulate
 
 

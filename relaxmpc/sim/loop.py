@@ -10,8 +10,6 @@ the simulator, and the simulator never builds a QP.
 from __future__ import annotations
 
 import copy
-import csv
-import io
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -68,26 +66,24 @@ class SimulationLog:
 
     def to_csv(self) -> str:
         """One row per sample: time, positions, applied inputs, error and solver statistics."""
+        from ..results import table_text
+
         N = self.positions.shape[1]
-        out = io.StringIO()
-        writer = csv.writer(out, lineterminator="\n")
-        header = ["k", "t"] + [f"{c}{i}" for i in range(N) for c in ("px", "py")]
-        header += [f"{c}{i}" for i in range(N) for c in ("ux", "uy")]
+        pos = [f"{c}{i}" for i in range(N) for c in ("px", "py")]
+        inp = [f"{c}{i}" for i in range(N) for c in ("ux", "uy")]
         keys = ["status", "objective", "iterations", "qp_iterations", "solve_time_s", "fallback"]
-        header += ["formation_error_m"] + keys
-        writer.writerow(header)
+        rows = []
         for k, t in enumerate(self.times):
-            row = [k, f"{t:.4f}"] + [f"{v:.10g}" for v in self.positions[k].ravel()]
+            row = {"k": k, "t": f"{t:.4f}", "formation_error_m": float(self.error[k])}
+            row.update(zip(pos, map(float, self.positions[k].ravel())))
             if k < len(self.inputs):
-                row += [f"{v:.10g}" for v in self.inputs[k].ravel()]
+                row.update(zip(inp, map(float, self.inputs[k].ravel())))
                 rec = self.solver[k]
-                tail = [rec["status"], f"{rec['objective']:.10g}", rec["iterations"],
-                        rec["qp_iterations"], f"{rec['solve_time']:.6f}", int(rec["fallback"])]
-            else:
-                row += [""] * (2 * N)
-                tail = [""] * len(keys)
-            writer.writerow(row + [f"{self.error[k]:.10g}"] + tail)
-        return out.getvalue()
+                row.update(status=rec["status"], objective=float(rec["objective"]), iterations=rec["iterations"],
+                           qp_iterations=rec["qp_iterations"], solve_time_s=f"{rec['solve_time']:.6f}",
+                           fallback=int(rec["fallback"]))
+            rows.append(row)
+        return table_text(rows, ["k", "t"] + pos + inp + ["formation_error_m"] + keys, digits=10)
 
 
 def _single_start(method, options: dict) -> None:

@@ -146,7 +146,9 @@ class Scenario:
             raise InvalidInputError("path", f"must be a relaxmpc Path, got {type(self.path).__name__}")
         if self.input_set not in ("box", "norm"):
             raise InvalidInputError("limits.input_set", f"must be 'box' or 'norm', got {self.input_set!r}")
-        from ..limits import check_steps
+        from ..limits import check_problem_size, check_steps
+
+        check_problem_size(len(p), self.prediction_horizon, self.control_horizon)
 
         steps = self.duration / self.sample_time
         if steps < 1:
