@@ -140,10 +140,68 @@ def simulation_timing(repeats: int = 3) -> dict:
     return out
 
 
+TRANSIENT_COLUMNS = ["sweep", "n_robots", "graph", "sample", "prediction_horizon", "control_horizon", "n_vars",
+                     "n_edges", "method", "label", "status", "time_ms", "objective", "ipopt_objective", "gap_vs_ipopt",
+                     "no_worse", "speedup_vs_ipopt_raw", "iterations"]
+
+
+def write_transient_bench(rows: list[dict], out: Path) -> str:
+    """bench.csv (every state and solver), scaling.png and the summary table (returned, and in
+    bench.txt): per fleet size the median times, the median speed-up of single-start SCP over the
+    raw IPOPT call, how many of its answers are no worse than IPOPT's, and the fitted exponents."""
+    import datetime
+    import math
+
+    from . import plotting
+    from .transient import NO_WORSE, exponents, machine, summary
+
+    out = output_folder(out)
+    write_table(out / "bench.csv", rows, TRANSIENT_COLUMNS, digits=6)
+    table = summary(rows)
+    names = [("scp-local", "SCP"), ("ipopt-raw", "IPOPT raw"), ("ipopt", "IPOPT wrapper"), ("fatrop", "FATROP staged")]
+    names = [(k, v) for k, v in names if any(f"{k}_ms" in t for t in table)]
+
+    def ms(v):
+        return f"{v:.1f}" if v >= 10 or not math.isfinite(v) else f"{v:.2f}"
+
+    lines = [f"transient family, {datetime.date.today().isoformat()}, {machine()}",
+             "| N | states | " + " | ".join(f"{label} ms" for _, label in names)
+             + " | SCP speed-up vs IPOPT raw | SCP J no worse | SCP iterations |",
+             "|---" * (len(names) + 5) + "|"]
+    for t in table:
+        lines.append(f"| {t['n_robots']} | {t['states']} | "
+                     + " | ".join(ms(t.get(f"{k}_ms", math.nan)) for k, _ in names)
+                     + f" | {t['speedup']:.1f}x | {t['no_worse']}/{t['states']} | {t['scp_iterations']:.0f} |")
+    total = sum(t["states"] for t in table)
+    better = sum(t["no_worse"] for t in table)
+    e = exponents(rows)
+    lines += ["", f"SCP J no worse than IPOPT's (below J_ipopt (1 + {NO_WORSE:g})): {better}/{total} "
+              f"({100 * better / max(1, total):.0f} %)",
+              f"fitted exponents of the median SCP time: N^{e['N']:.2f} (N >= 10), Nc^{e['Nc']:.2f}, Np^{e['Np']:.2f} "
+              "(N = 50)"]
+    text = "\n".join(lines) + "\n"
+    atomic_write_text(out / "bench.txt", text)
+    plt = plotting.plt
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), constrained_layout=True)
+    for (key, label), style in zip(names, ("-o", "--s", ":^", "-.d")):
+        pts = [(t["n_robots"], t.get(f"{key}_ms", math.nan)) for t in table]
+        pts = [p for p in pts if math.isfinite(p[1])]
+        if len(pts) > 1:
+            ax.loglog(*zip(*pts), style, ms=4, lw=1, label=label)
+    ax.set_xlabel("number of robots N")
+    ax.set_ylabel("median solve time [ms] (transient states)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    plotting.save_png(fig, out / "scaling.png")
+    return text
+
+
 def write_bench(rows: list[dict], sim: dict, out: Path, family: str = "steady") -> str:
     """bench.csv, scaling.png and the printed table (returned)."""
     from . import plotting
 
+    if family == "transient":
+        return write_transient_bench(rows, out)
     out = output_folder(out)
     write_table(out / "bench.csv", rows, BENCH_COLUMNS, digits=6)
     plt = plotting.plt

@@ -169,7 +169,8 @@ def cmd_compare(args) -> int:
 
     entries = parse_methods(args.methods)
     _check_relaxation(args.bounds)
-    rows = compare(Path(args.instances), Path(args.out), entries, progress=sys.stderr.isatty(), limit=args.limit, bounds=args.bounds)
+    rows = compare(Path(args.instances), Path(args.out), entries, progress=sys.stderr.isatty(), limit=args.limit,
+                   bounds=args.bounds)
     for t in summary_table(rows):
         print(f"{t['method']:>14} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
               f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "

@@ -46,11 +46,11 @@ class Entry:
 
 # the default SCP (three starts), then every QP route on one SCP path from the given start
 # ("scp-local", like-for-like with the other local methods), the variants, and the references
-DEFAULT_ENTRIES = [Entry("scp", "native-daqp"),
+DEFAULT_ENTRIES = [Entry("scp", "native-piqp"),
                    *(Entry("scp-local", b) for b in ("native-daqp", "native-piqp", "native-clarabel",
                                                      "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")),
-                   Entry("scp-convex", "native-piqp"), Entry("scp-gn", "native-daqp"),
-                   Entry("scp-multistart", "native-daqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
+                   Entry("scp-convex", "native-piqp"), Entry("scp-gn", "native-piqp"),
+                   Entry("scp-multistart", "native-piqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
 
 
 def parse_methods(text: str | None) -> list[Entry]:
@@ -67,7 +67,8 @@ def parse_methods(text: str | None) -> list[Entry]:
             raise InvalidInputError("--methods", f"unknown method {method!r}; available: {', '.join(METHODS.names())}")
         if backend:
             if backend not in ROUTES:
-                raise InvalidInputError("--methods", f"unknown backend {backend!r}; available: {', '.join(ROUTES.names())}")
+                raise InvalidInputError("--methods",
+                                        f"unknown backend {backend!r}; available: {', '.join(ROUTES.names())}")
             if not METHODS[method].uses_backend:
                 raise InvalidInputError("--methods", f"method {method!r} does not use a QP route")
         entries.append(Entry(method, backend or None))
@@ -334,9 +335,11 @@ def summary_markdown(rows: list[dict], entries=None, skipped_rows=None) -> str:
         first = next(r for r in rows if r["entry"] == entry)
         lines.append(f"| {first['method']} | {first['backend']} | " + " | ".join(cells) + " |")
     if skipped_rows:
-        lines += ["", f"## Skipped ({len(skipped_rows)})", "", "| instance | file | field | error |", "|---|---|---|---|"]
+        lines += ["", f"## Skipped ({len(skipped_rows)})", "", "| instance | file | field | error |",
+                  "|---|---|---|---|"]
         for s in skipped_rows:
-            lines.append(f"| {s['instance']} | {s['file']} | {s['field']} | {' '.join(str(s['error']).split())[:160]} |")
+            error = " ".join(str(s["error"]).split())[:160]
+            lines.append(f"| {s['instance']} | {s['file']} | {s['field']} | {error} |")
     return "\n".join(lines) + "\n"
 
 

@@ -276,7 +276,8 @@ class LinearInputConstraint(Constraint):
 
     def check(self, problem) -> None:
         if self.matrix.shape[1] != problem.n_vars:
-            raise InvalidInputError(f"{self.name}.matrix", f"needs {problem.n_vars} columns, got {self.matrix.shape[1]}")
+            raise InvalidInputError(f"{self.name}.matrix",
+                                    f"needs {problem.n_vars} columns, got {self.matrix.shape[1]}")
 
     def rows(self, problem):
         """``(A, lower, upper)`` in the inputs."""

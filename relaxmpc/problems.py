@@ -552,8 +552,9 @@ class MPCProblem:
     # ------------------------------------------------------------------ structure
     @cached_property
     def _shape_key(self) -> tuple:
-        return (self.kind, self.drift is not None, self.n_robots, self.model.structure_key(), self.prediction_horizon, self.control_horizon,
-                tuple(t.structure_key() for t in self.costs), tuple(c.structure_key() for c in self.constraints))
+        return (self.kind, self.drift is not None, self.n_robots, self.model.structure_key(), self.prediction_horizon,
+                self.control_horizon, tuple(t.structure_key() for t in self.costs),
+                tuple(c.structure_key() for c in self.constraints))
 
     def shape_key(self) -> tuple:
         """Everything that fixes the structure of the optimization problem (not its data)."""

@@ -182,7 +182,8 @@ def _check_names(parsed: dict) -> None:
 
     for s in parsed.get("strategy", []):
         if s not in STRATEGIES:
-            raise InvalidInputError("grid.strategy", f"unknown strategy {s!r}; available: {', '.join(STRATEGIES.names())}")
+            raise InvalidInputError("grid.strategy",
+                                    f"unknown strategy {s!r}; available: {', '.join(STRATEGIES.names())}")
     for m in parsed.get("method", []):
         if m and m not in METHODS:
             raise InvalidInputError("grid.method", f"unknown method {m!r}; available: {', '.join(METHODS.names())}")

@@ -104,4 +104,4 @@ def test_rerun_into_the_same_folder_adds_no_rows_for_entries_without_a_backend(t
     with open(tmp_path / "out" / "results.csv") as fh:
         assert len(fh.read().splitlines()) == 10
     assert {r["entry"] for r in again} == {"slsqp", "scp", "scp-local:native-piqp"}
-    assert {r["backend"] for r in again if r["entry"] == "scp"} == {"native-daqp"}  # what actually ran
+    assert {r["backend"] for r in again if r["entry"] == "scp"} == {"native-piqp"}  # what actually ran

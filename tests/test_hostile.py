@@ -288,7 +288,8 @@ def test_bad_sweep_files_are_exit_2(tmp_path):
     for text in ('duration = "long"\n[grid]\nn_robots = [3]\n', 'random = 5\n[grid]\nn_robots = [3]\n',
                  "duration = 1e-9\n[grid]\nn_robots = [3]\n", "duration = 1e12\n[grid]\nn_robots = [3]\n",
                  "repetitons = 3\n[grid]\nn_robots = [3]\n", "[grid]\nn_robots = [3.7]\n",
-                 "[grid]\na_lim = [0.0]\n", '[grid]\nmethod = ["scpp"]\n', "repetitions = 10000000\n[grid]\nv_lim=[1.0]\n"):
+                 "[grid]\na_lim = [0.0]\n", '[grid]\nmethod = ["scpp"]\n',
+                 "repetitions = 10000000\n[grid]\nv_lim=[1.0]\n"):
         path = tmp_path / "c.toml"
         path.write_text(text)
         code, _, err = cli("sweep", str(path), "--out", str(tmp_path / "out"))

@@ -37,8 +37,8 @@ PROBLEMS = [lambda: random_problem("distance", 3), lambda: random_problem("dista
             lambda: _minimally_rigid_problem(5)]
 
 
-def _model(problem, z, curvature, dense=True):
-    ws = workspace(problem, dense)
+def _model(problem, z, curvature):
+    ws = workspace(problem)
     lay = ws.layout
     free = problem.free_features
     X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
@@ -82,16 +82,6 @@ def test_kernel_hessians_match_jacobian_products_and_finite_differences(make):
     np.testing.assert_allclose(H, fd, rtol=1e-6, atol=1e-5 * np.abs(fd).max())
 
 
-def test_sparse_layout_holds_the_dense_hessian():
-    problem = _minimally_rigid_problem(7, n_robots=8)
-    z = np.random.default_rng(2).uniform(-2, 2, problem.n_vars)
-    _, _, dense, _ = _model(problem, z, kernels.NEWTON, dense=True)
-    _, _, sparse, _ = _model(problem, z, kernels.NEWTON, dense=False)
-    np.testing.assert_allclose(sparse, dense, rtol=1e-13, atol=1e-13)
-    # the pattern is structural: followers not joined by an edge are not coupled
-    assert np.count_nonzero(dense) < dense.size
-
-
 def test_least_distance_form_is_the_same_qp():
     problem = random_problem("distance", 9)
     z = problem.default_guess().reshape(-1)
@@ -124,39 +114,113 @@ def test_stiffening_adds_curvature_only_along_tight_constraints():
     np.testing.assert_allclose(H, expected, atol=1e-15)
 
 
-def test_band_layout_holds_the_dense_hessian_in_a_narrow_band():
-    problem = _minimally_rigid_problem(11, n_robots=14)
+def _block_model(problem, z, curvature, alpha=1.0):
+    """The block workspace filled by the block kernel at z (its dense H, g and the workspace)."""
     ws = workspace(problem, dense=False)
-    assert ws.band is not None
-    band = ws.layout.band
-    assert band.kd == 2 * problem.control_horizon * 3 - 1  # a triangle strip: 3 followers wide, any N
+    lay = ws.layout
+    free = problem.free_features
+    X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
+    kernels.objective(z, free, lay.hold, lay.tail, lay.head, problem.squared_targets,
+                      problem.previous_inputs[1:].reshape(-1), problem.q, problem.r, problem.sample_time, X, res, inc)
+    kernels.model_blocks(X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time,
+                         curvature, alpha, lay.blocks.position, lay.blocks.edge_slot, ws.diag, ws.off, ws.g)
+    return ws, ws.matrix(), ws.g.copy(), inc
+
+
+def test_block_layout_holds_the_dense_hessian():
+    problem = _minimally_rigid_problem(11, n_robots=14)
     z = np.random.default_rng(4).uniform(-2, 2, problem.n_vars)
-    _, g_dense, dense, _ = _model(problem, z, kernels.NEWTON, dense=True)
-    _, g_band, banded, _ = _model(problem, z, kernels.NEWTON, dense=False)
-    np.testing.assert_allclose(banded, dense, rtol=1e-13, atol=1e-13)
-    np.testing.assert_allclose(g_band, g_dense, rtol=1e-13, atol=1e-13)
-    rows, cols = np.nonzero(band.lookup >= 0)
-    ws.H[band.lookup[rows, cols]] = dense[rows, cols]
-    x = np.random.default_rng(5).normal(size=problem.n_vars)
-    np.testing.assert_allclose(ws.band.product(ws.H, x), dense @ x, rtol=1e-12, atol=1e-12)
+    for curvature, alpha in ((kernels.NEWTON, 1.0), (kernels.NEWTON, 0.5), (kernels.GAUSS_NEWTON, 1.0)):
+        _, g_dense, dense, _ = _model(problem, z, curvature) if alpha == 1.0 else (None, None, None, None)
+        if alpha != 1.0:  # the dense kernel with the same damping
+            ws_d = workspace(problem)
+            lay = ws_d.layout
+            free = problem.free_features
+            X, res, inc = np.empty_like(free), np.empty(free.shape[:2]), np.empty(problem.n_vars)
+            kernels.objective(z, free, lay.hold, lay.tail, lay.head, problem.squared_targets,
+                              problem.previous_inputs[1:].reshape(-1), problem.q, problem.r, problem.sample_time,
+                              X, res, inc)
+            kernels.model(X, res, inc, lay.hold, lay.tail, lay.head, problem.q, problem.r, problem.sample_time,
+                          curvature, lay.lookup, ws_d.H, ws_d.g, alpha)
+            dense, g_dense = ws_d.matrix().copy(), ws_d.g.copy()
+        ws, blocked, g_block, _ = _block_model(problem, z, curvature, alpha)
+        np.testing.assert_allclose(blocked, dense, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(g_block, g_dense, rtol=1e-13, atol=1e-13)
+        x = np.random.default_rng(5).normal(size=problem.n_vars)
+        np.testing.assert_allclose(ws.product(x), dense @ x, rtol=1e-12, atol=1e-12)
+    # the stored blocks are the graph's: a block per follower-follower edge (plus zero fill)
+    lay = ws.layout.blocks
+    follower_edges = {(a, b) for a, b in problem.edges if a > 0}
+    assert int(lay.structural.sum()) == len(follower_edges)
+    assert np.all(ws.off[~lay.structural] == 0.0)
 
 
-def test_predicted_active_set_step_is_the_qp_solution():
-    """The band step on the active set of an independent solve (CVXPY + Clarabel) reproduces
-    that solution; a wrong active set is refused."""
+def test_block_stiffening_matches_the_dense_kernel():
+    problem = random_problem("distance", 11, v_lim=2.0, n_robots=6)
+    n, width = problem.n_vars, 2 * problem.n_followers
+    z = np.clip(np.random.default_rng(4).uniform(-3, 3, n), -2.0, 2.0)
+    inc = problem.increment_matrix @ z - problem.increment_offset
+    H = np.zeros(n * n)
+    kernels.stiffen_active(z, inc, problem.v_lim, problem.rate_limit, width, 1e-9, 3.0,
+                           np.arange(n * n).reshape(n, n), H)
+    ws = workspace(problem, dense=False)
+    ws.diag[:] = 0.0
+    kernels.stiffen_blocks(z, inc, problem.v_lim, problem.rate_limit, width, 1e-9, 3.0,
+                           ws.layout.blocks.position, ws.diag)
+    np.testing.assert_allclose(ws.matrix(), H.reshape(n, n), atol=1e-15)
+
+
+def test_block_cholesky_and_solve_match_numpy():
+    from relaxmpc.kernels import blocks
+    from relaxmpc.transient import grid_formation, transient_problem
+
+    problem = transient_problem(grid_formation(16), seed=3, prediction_horizon=8, control_horizon=3)
+    z = np.random.default_rng(1).uniform(-1, 1, problem.n_vars)
+    ws, H, _, _ = _block_model(problem, z, kernels.GAUSS_NEWTON)
+    lay = ws.layout.blocks
+    assert lay.n_off > lay.structural.sum()  # the elimination adds fill
+    rng = np.random.default_rng(2)
+    b = rng.normal(size=ws.n)
+    assert ws.positive_definite()
+    nb, F = lay.block, lay.n_followers
+    L = np.zeros((ws.n, ws.n))  # the factor in elimination order
+    for k in range(F):
+        L[k * nb:(k + 1) * nb, k * nb:(k + 1) * nb] = np.tril(ws.factor_diag[k])
+        for s in range(lay.colptr[k], lay.colptr[k + 1]):
+            i = lay.rows[s]
+            L[i * nb:(i + 1) * nb, k * nb:(k + 1) * nb] = ws.factor_off[s]
+    order = lay.zindex.reshape(-1)
+    np.testing.assert_allclose(L, np.linalg.cholesky(H[np.ix_(order, order)]), atol=1e-10)
+    ws.g[:] = -b
+    np.testing.assert_allclose(ws.free_step(), np.linalg.solve(H, b), rtol=1e-10, atol=1e-12)
+    # reduced blocks: the leading variables of each block only
+    size = rng.integers(0, lay.block + 1, lay.n_followers)
+    keep = np.concatenate([lay.zindex[k, :size[k]] for k in range(lay.n_followers)])
+    d, o = ws.diag.copy(), ws.off.copy()
+    assert blocks.cholesky(d, o, lay.colptr, lay.rows, lay.slot, size)
+    x = lay.to_blocks(b).copy()
+    blocks.solve(d, o, lay.colptr, lay.rows, size, x)
+    np.testing.assert_allclose(lay.to_z(x)[keep], np.linalg.solve(H[np.ix_(keep, keep)], b[keep]), rtol=1e-10,
+                               atol=1e-12)
+    # an indefinite matrix is reported
+    ws.diag[3, 2, 2] = -abs(ws.diag[3, 2, 2]) - 1e3
+    assert not ws.positive_definite()
+
+
+def _step_qp(problem, seed):
+    """A strictly convex step QP on the block layout whose solution has bounds, first-step rate
+    rows and later rate rows active, with its independent solution (CVXPY + Clarabel)."""
     import cvxpy as cp
 
-    problem = _minimally_rigid_problem(12, n_robots=14)
-    n, width = problem.n_vars, 2 * problem.n_followers
-    rng = np.random.default_rng(6)
+    n = problem.n_vars
+    rng = np.random.default_rng(seed)
     z = rng.uniform(-0.5, 0.5, n)
-    ws_h = workspace(problem, dense=False)
-    _, g, H, _ = _model(problem, z, kernels.CONVEXIFIED, dense=False)
-    H = H + np.eye(n)  # strictly convex
-    ws_h.H[:] = 0.0
-    rows, cols = np.nonzero(ws_h.layout.lookup >= 0)
-    ws_h.H[ws_h.layout.lookup[rows, cols]] = H[rows, cols]
+    ws, H, g, _ = _block_model(problem, z, kernels.CONVEXIFIED)
+    for k in range(ws.layout.blocks.n_followers):
+        ws.diag[k] += np.eye(ws.layout.blocks.block)
+    H = ws.matrix()
     g = g + rng.normal(scale=20.0, size=n)  # push the step onto the bounds
+    ws.g[:] = g
     lo, hi = -np.full(n, 0.3), np.full(n, 0.3)
     dlo, dhi = -np.full(n, 0.2), np.full(n, 0.2)
     D = problem.increment_matrix.toarray()
@@ -164,71 +228,101 @@ def test_predicted_active_set_step_is_the_qp_solution():
     cp.Problem(cp.Minimize(g @ d + 0.5 * cp.quad_form(d, cp.psd_wrap(H))),
                [d >= lo, d <= hi, D @ d >= dlo, D @ d <= dhi]).solve(solver="CLARABEL", tol_gap_abs=1e-12,
                                                                     tol_gap_rel=1e-12, tol_feas=1e-12)
-    reference = d.value
-    solver = ws_h.band
+    return ws, g, (lo, hi, dlo, dhi), d.value
+
+
+def test_predicted_active_set_step_is_the_qp_solution():
+    """The step on the active set of an independent solve (CVXPY + Clarabel) reproduces that
+    solution; a dropped constraint is put back by a correction; wrong sets are refused."""
+    problem = _minimally_rigid_problem(12, n_robots=14)
+    n, width = problem.n_vars, 2 * problem.n_followers
+    ws, g, (lo, hi, dlo, dhi), reference = _step_qp(problem, 6)
+    solver = ws.active_set
     solver.remember(reference, lo, hi, dlo, dhi)
     n_active = int(np.count_nonzero(solver.active))
     assert np.count_nonzero(solver.active[:n]) > 5 and np.count_nonzero(solver.active[n + width:]) > 5
     assert n_active < n  # a real test: bounds, first-step and later rate rows active, not all
-    step = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+    step = solver.solve(ws.diag, ws.off, g, lo, hi, dlo, dhi)
     assert step is not None
     np.testing.assert_allclose(step, reference, atol=1e-7)
     right = solver.active.copy()
-    # one active bound left out of the prediction: a primal-dual correction puts it back
     dropped = int(np.flatnonzero(solver.active)[0])
     solver.active[dropped] = 0
-    corrected = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+    corrected = solver.solve(ws.diag, ws.off, g, lo, hi, dlo, dhi)
     assert corrected is not None
     np.testing.assert_allclose(corrected, reference, atol=1e-7)
     assert solver.active[dropped] == right[dropped]
-    # badly wrong predictions: refused (the caller then solves the QP) or still the optimum
-    for seed in range(5):
+    for seed in range(5):  # badly wrong predictions: refused or still the optimum
         wrong_set = right.copy()
         pick = np.random.default_rng(seed).choice(2 * n, 12, replace=False)
         wrong_set[pick] = np.where(wrong_set[pick] == 0, 1, 0)
         solver.active = wrong_set
-        answer = solver.predicted_step(ws_h.H, g, lo, hi, dlo, dhi)
+        answer = solver.solve(ws.diag, ws.off, g, lo, hi, dlo, dhi)
         assert answer is None or np.allclose(answer, reference, atol=1e-7)
 
 
-def test_band_route_matches_the_dense_route():
+def test_interior_point_step_matches_clarabel_and_its_active_set_is_exact():
+    problem = _minimally_rigid_problem(14, n_robots=14)
+    from relaxmpc.kernels.interior import InteriorPointQP
+
+    ws, g, (lo, hi, dlo, dhi), reference = _step_qp(problem, 9)
+    x, active = InteriorPointQP(ws.layout.blocks, ws.width).solve(ws.diag, ws.off, g, lo, hi, dlo, dhi)
+    assert x is not None
+    np.testing.assert_allclose(x, reference, atol=1e-6)
+    # the active set the iterate points to, solved on: the exact solution
+    ws.active_set.active = active
+    exact = ws.active_set.solve(ws.diag, ws.off, g, lo, hi, dlo, dhi, 0)
+    assert exact is not None
+    np.testing.assert_allclose(exact, reference, atol=1e-7)
+
+
+def test_compiled_loop_gives_the_python_loops_iterates(monkeypatch):
+    """The trust-region iteration compiled end to end against the Python loop over the same
+    compiled step (from feasible and infeasible starts)."""
+    import relaxmpc as rm
+    from relaxmpc.transient import grid_formation, transient_problem
+
+    problems = [transient_problem(grid_formation(12), seed=s) for s in range(3)] + [random_problem("distance", 41)]
+    for problem in problems:
+        for start in (problem.default_guess(), np.zeros(problem.input_shape)):
+            compiled = rm.solve(problem, method="scp-local", initial_guess=start)
+            with monkeypatch.context() as m:
+                m.setattr(step_native.NativeDistanceStep, "run_compiled", lambda self, *a, **k: None)
+                python = rm.solve(problem, method="scp-local", initial_guess=start)
+            assert compiled.stats["compiled_iterations"] == compiled.iterations > 0
+            assert compiled.status == python.status and compiled.iterations == python.iterations
+            for a, b in zip(compiled.history, python.history):
+                for key in ("objective", "radius", "step", "predicted"):
+                    assert a[key] == pytest.approx(b[key], rel=1e-12, abs=1e-12, nan_ok=True), key
+                assert a["accepted"] == b["accepted"]
+
+
+def test_multistart_stops_dominated_starts_without_losing_the_best():
+    """A start stopped early (it entered the incumbent's basin, or cannot end below it) never
+    hides a better value: the same best value as running every start to the end."""
+    import relaxmpc as rm
+    from relaxmpc.solvers import scp
+
+    for seed in range(6):
+        problem = random_problem("distance", 60 + seed)
+        fast = rm.solve(problem, starts=4)
+        full = [rm.solve(problem, starts=1, initial_guess=z.reshape(problem.input_shape), initial_radius=_v(problem))
+                for z in scp.start_points(problem, problem.default_guess().reshape(-1), 4)]
+        assert fast.objective == pytest.approx(min(r.objective for r in full), rel=1e-9)
+
+
+def _v(problem):
+    return distance_parts(problem).v_lim
+
+
+def test_block_route_matches_the_dense_route():
     import relaxmpc as rm
 
     problem = _minimally_rigid_problem(13, n_robots=14)
-    band = rm.solve(problem, backend="native-piqp", starts=1)
+    blocked = rm.solve(problem, backend="native-piqp", starts=1)
     dense = rm.solve(problem, backend="native-daqp", starts=1)
-    assert band.status == dense.status == "optimal"
-    assert band.objective == pytest.approx(dense.objective, rel=1e-8)
-    k = min(5, len(band.history), len(dense.history))
-    np.testing.assert_allclose([h["objective"] for h in band.history[:k]],
+    assert blocked.status == dense.status == "optimal"
+    assert blocked.objective == pytest.approx(dense.objective, rel=1e-8)
+    k = min(5, len(blocked.history), len(dense.history))
+    np.testing.assert_allclose([h["objective"] for h in blocked.history[:k]],
                                [h["objective"] for h in dense.history[:k]], rtol=1e-8)
-
-
-def test_band_cholesky_and_solve_match_lapack():
-    from scipy.linalg import cho_solve_banded, cholesky_banded
-
-    from relaxmpc.kernels import banded
-
-    rng = np.random.default_rng(8)
-    n, kd = 40, 7
-    dense = np.zeros((n, n))
-    for d in range(kd + 1):
-        v = rng.normal(size=n - d)
-        dense += np.diag(v, d) + (np.diag(v, -d) if d else 0)
-    dense += (np.abs(dense).sum(axis=1).max() + 1.0) * np.eye(n)  # diagonally dominant: PD
-    ab = np.zeros((kd + 1, n))
-    for d in range(kd + 1):
-        ab[kd - d, d:] = np.diag(dense, d)
-    flat = ab.reshape(-1).copy()
-    assert banded.band_cholesky(flat, kd, n)
-    np.testing.assert_allclose(flat.reshape(kd + 1, n), cholesky_banded(ab), rtol=1e-12, atol=1e-12)
-    b = rng.normal(size=n)
-    x = b.copy()
-    banded.band_solve(flat, kd, n, x)
-    np.testing.assert_allclose(x, cho_solve_banded((cholesky_banded(ab), False), b), rtol=1e-12)
-    out = np.empty(n)
-    banded.band_product(ab.reshape(-1), kd, n, b, out)
-    np.testing.assert_allclose(out, dense @ b, rtol=1e-12)
-    indefinite = ab.copy()
-    indefinite[kd, 5] = -1.0
-    assert not banded.band_cholesky(indefinite.reshape(-1).copy(), kd, n)

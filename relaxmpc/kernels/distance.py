@@ -35,6 +35,9 @@ except ImportError:  # pragma: no cover - numba is a dependency; plain Python is
         return lambda f: f
 
 GAUSS_NEWTON, CONVEXIFIED, NEWTON = 0, 1, 2
+# the Newton model (then stiffened along the constraints tight at z), with its negative curvature
+# scaled by these in turn until it is positive definite; then the convexified model (0)
+DAMPING = (1.0, 0.5, 0.25)
 
 
 @njit(cache=True)
@@ -78,12 +81,50 @@ def objective(z, free, hold, tail, head, targets, previous, q, r, Te, X, res, in
 
 
 @njit(cache=True)
-def model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g):
+def edge_terms(X, res, hold, curvature, alpha):
+    """Per edge and input pair: ``W[j, e] = Σ_k M[k, j] r_ke x_e(k)`` (the gradient's sums) and
+    ``C[j, l, e] = Σ_k M[k, j] M[k, l] (8 x xᵀ - 4 c I)`` as (xx, xy, yy): the Hessian's.
+
+    ``curvature``: GAUSS_NEWTON, CONVEXIFIED or NEWTON (module docstring); for NEWTON, ``alpha``
+    scales the negative curvature of the edges that are too short (``c = alpha r`` where r > 0):
+    1 is the exact Hessian, 0 the convexified model."""
+    Np, m = X.shape[0], X.shape[1]
+    Nc = hold.shape[1]
+    W = np.zeros((Nc, m, 2))
+    C = np.zeros((Nc, Nc, m, 3))
+    for k in range(Np):
+        for e in range(m):
+            x0 = X[k, e, 0]
+            x1 = X[k, e, 1]
+            rr = res[k, e]
+            c = 0.0
+            if curvature == 2:
+                c = rr if rr < 0.0 else alpha * rr
+            elif curvature == 1 and rr < 0.0:
+                c = rr
+            for j in range(Nc):
+                hj = hold[k, j]
+                if hj == 0.0:
+                    continue
+                W[j, e, 0] += hj * rr * x0
+                W[j, e, 1] += hj * rr * x1
+                for l in range(Nc):
+                    w = hj * hold[k, l]
+                    if w == 0.0:
+                        continue
+                    C[j, l, e, 0] += w * (8.0 * x0 * x0 - 4.0 * c)
+                    C[j, l, e, 1] += w * (8.0 * x0 * x1)
+                    C[j, l, e, 2] += w * (8.0 * x1 * x1 - 4.0 * c)
+    return W, C
+
+
+@njit(cache=True)
+def model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g, alpha=1.0):
     """Gradient g (n) and Hessian model (into H through ``lookup``) at the point of X, res, inc.
 
-    ``curvature``: GAUSS_NEWTON, CONVEXIFIED or NEWTON (module docstring). H is zeroed first.
+    ``curvature`` and ``alpha``: see :func:`edge_terms`. H is zeroed first.
     """
-    Np, m = X.shape[0], X.shape[1]
+    m = X.shape[1]
     Nc = hold.shape[1]
     n = inc.size
     width = n // Nc
@@ -101,29 +142,7 @@ def model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g):
             s = lookup[i + width, i]
             if s >= 0:
                 H[s] -= 2.0 * r
-    W = np.zeros((Nc, m, 2))
-    C = np.zeros((Nc, Nc, m, 3))
-    for k in range(Np):
-        for e in range(m):
-            x0 = X[k, e, 0]
-            x1 = X[k, e, 1]
-            rr = res[k, e]
-            c = 0.0
-            if curvature == 2 or (curvature == 1 and rr < 0.0):
-                c = rr
-            for j in range(Nc):
-                hj = hold[k, j]
-                if hj == 0.0:
-                    continue
-                W[j, e, 0] += hj * rr * x0
-                W[j, e, 1] += hj * rr * x1
-                for l in range(Nc):
-                    w = hj * hold[k, l]
-                    if w == 0.0:
-                        continue
-                    C[j, l, e, 0] += w * (8.0 * x0 * x0 - 4.0 * c)
-                    C[j, l, e, 1] += w * (8.0 * x0 * x1)
-                    C[j, l, e, 2] += w * (8.0 * x1 * x1 - 4.0 * c)
+    W, C = edge_terms(X, res, hold, curvature, alpha)
     scale_g = -4.0 * q * Te
     scale_h = q * Te * Te
     ends = np.empty(2, np.int64)
@@ -161,6 +180,82 @@ def model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g):
                         s = lookup[row + 1, col + 1]
                         if s >= 0:
                             H[s] += sign * cyy
+
+
+@njit(cache=True)
+def model_blocks(X, res, inc, hold, tail, head, q, r, Te, curvature, alpha, position, edge_slot, diag, off, g):
+    """:func:`model` into block storage (:mod:`relaxmpc.kernels.blocks`): ``diag[k]`` the full
+    block of the follower eliminated k-th (local variable ``2 j + d``), ``off[s]`` the block of
+    an edge between followers (rows: the follower eliminated later). Both are zeroed first."""
+    m = X.shape[1]
+    Nc = hold.shape[1]
+    n = inc.size
+    width = n // Nc
+    diag[:] = 0.0
+    off[:] = 0.0
+    for i in range(n):
+        has_next = i + width < n
+        g[i] = 2.0 * r * (inc[i] - (inc[i + width] if has_next else 0.0))
+        j, rest = i // width, i % width
+        k, d = position[rest // 2], rest % 2
+        diag[k, 2 * j + d, 2 * j + d] += 2.0 * r * (2.0 if has_next else 1.0)
+        if has_next:
+            diag[k, 2 * j + d, 2 * j + 2 + d] -= 2.0 * r
+            diag[k, 2 * j + 2 + d, 2 * j + d] -= 2.0 * r
+    W, C = edge_terms(X, res, hold, curvature, alpha)
+    scale_g = -4.0 * q * Te
+    scale_h = q * Te * Te
+    for e in range(m):
+        fh, ft = head[e], tail[e]
+        for a in range(2):
+            fa = fh if a == 0 else ft
+            if fa < 0:
+                continue
+            sa = 1.0 if a == 0 else -1.0
+            for j in range(Nc):
+                row = j * width + 2 * fa
+                g[row] += scale_g * sa * W[j, e, 0]
+                g[row + 1] += scale_g * sa * W[j, e, 1]
+            ka = position[fa]
+            for j in range(Nc):  # the follower's own block
+                for l in range(Nc):
+                    diag[ka, 2 * j, 2 * l] += scale_h * C[j, l, e, 0]
+                    diag[ka, 2 * j, 2 * l + 1] += scale_h * C[j, l, e, 1]
+                    diag[ka, 2 * j + 1, 2 * l] += scale_h * C[j, l, e, 1]
+                    diag[ka, 2 * j + 1, 2 * l + 1] += scale_h * C[j, l, e, 2]
+        s = edge_slot[e]
+        if s < 0:
+            continue
+        # the coupling block -scale_h C: C is symmetric in (j, l) and in the 2 x 2 part, so the
+        # block reads the same whichever end's rows it holds
+        B = off[s]
+        for j in range(Nc):
+            for l in range(Nc):
+                B[2 * j, 2 * l] -= scale_h * C[j, l, e, 0]
+                B[2 * j, 2 * l + 1] -= scale_h * C[j, l, e, 1]
+                B[2 * j + 1, 2 * l] -= scale_h * C[j, l, e, 1]
+                B[2 * j + 1, 2 * l + 1] -= scale_h * C[j, l, e, 2]
+
+
+@njit(cache=True)
+def stiffen_blocks(z, inc, v_lim, rate, width, tol, weight, position, diag):
+    """:func:`stiffen_active` on block storage (all the added terms lie in diagonal blocks)."""
+    count = 0
+    for i in range(z.size):
+        j, rest = i // width, i % width
+        k, d = position[rest // 2], rest % 2
+        a = 2 * j + d
+        if abs(z[i]) >= v_lim - tol:
+            diag[k, a, a] += weight
+            count += 1
+        if abs(inc[i]) >= rate - tol:
+            diag[k, a, a] += weight
+            if j >= 1:
+                diag[k, a - 2, a - 2] += weight
+                diag[k, a, a - 2] -= weight
+                diag[k, a - 2, a] -= weight
+            count += 1
+    return count
 
 
 @njit(cache=True)
@@ -319,8 +414,9 @@ def prepare_dense_step(z, X, res, inc, hold, tail, head, q, r, Te, v_lim, rate, 
     """One dense SCP iteration up to the QP: bounds, model, and either the closed-form step or the
     least-distance data for DAQP.
 
-    The Newton model is used when its Hessian is positive definite, else with the constraints tight
-    at z stiffened (:func:`stiffen_active`), else the convexified model replaces it. Returns
+    The Newton model is used when it is positive definite, else stiffened along the constraints
+    tight at z (:func:`stiffen_active`), with its negative curvature scaled by ``DAMPING`` in turn
+    until one of them is; else the convexified model replaces it. Returns
     ``(curvature used, inside, step)``: with ``inside`` the unconstrained minimizer is feasible and
     ``step`` is the QP's solution; otherwise, if ``least_distance_form``, ``A``, ``f`` hold the
     least-distance problem.
@@ -331,18 +427,27 @@ def prepare_dense_step(z, X, res, inc, hold, tail, head, q, r, Te, v_lim, rate, 
     lo = lower[:n]
     hi = upper[:n]
     Hm = H.reshape((n, n))
-    model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g)
     used = curvature
-    definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
-    if not definite and curvature == NEWTON:
-        weight = 1.0
-        for i in range(n):
-            weight = max(weight, abs(Hm[i, i]))
-        if stiffen_active(z, inc, v_lim, rate, width, active_tol, weight, lookup, H) > 0:
+    if curvature != NEWTON:
+        model(X, res, inc, hold, tail, head, q, r, Te, curvature, lookup, H, g, 1.0)
+        definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
+    else:
+        definite = False
+        for alpha in DAMPING:
+            model(X, res, inc, hold, tail, head, q, r, Te, NEWTON, lookup, H, g, alpha)
             definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
+            if definite:
+                break
+            weight = 1.0
+            for i in range(n):
+                weight = max(weight, abs(Hm[i, i]))
+            if stiffen_active(z, inc, v_lim, rate, width, active_tol, weight, lookup, H) > 0:
+                definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
+                if definite:
+                    break
         if not definite:
             used = CONVEXIFIED
-            model(X, res, inc, hold, tail, head, q, r, Te, CONVEXIFIED, lookup, H, g)
+            model(X, res, inc, hold, tail, head, q, r, Te, CONVEXIFIED, lookup, H, g, 0.0)
             definite, inside, step, L = free_step(Hm, g, lo, hi, inc, rate, width, tol)
     if definite and not inside and least_distance_form:
         least_distance(L, g, width, A, f)
@@ -389,7 +494,7 @@ def warm_up() -> None:
     H = np.zeros(n * n)
     upper, lower, A = np.zeros(2 * n), np.zeros(2 * n), np.zeros((2 * n, n))
     objective(z, free, hold, tail, head, np.ones(m), z, 1.0, 1.0, 0.1, X, res, inc)
-    model(X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, NEWTON, lookup, H, g)
+    model(X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, NEWTON, lookup, H, g, 1.0)
     prepare_dense_step(z, X, res, inc, hold, tail, head, 1.0, 1.0, 0.1, 1.0, 1.0, 1.0, NEWTON, lookup, H, g,
                        upper, lower, A, f, 1e-12, 1e-9, True)
     advance(z, z, A, H, g, 1.0, 1.0, free, hold, tail, head, np.ones(m), z, 1.0, 1.0, 0.1, X, res, inc)

@@ -22,5 +22,5 @@ __all__ = ["BiasedLeaderPredictor", "CirclePath", "ConstantDrift", "DelayedMeasu
            "ESTIMATORS", "Estimate", "Estimator", "LeaderTracker", "LookaheadUnicyclePlant", "LossyChannel",
            "MPCContext", "PATHS", "PLANTS", "Path", "PerfectMeasurement", "Plant", "PolylinePath", "STRATEGIES",
            "Scenario", "SimulationLog", "SingleIntegratorPlant", "SinePath", "StraightPath", "UnicyclePlant",
-           "initial_problem", "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate", "scenario_from_dict",
-           "simulate"]
+           "initial_problem", "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate",
+           "scenario_from_dict", "simulate"]

@@ -86,15 +86,18 @@ class SimulationLog:
         return table_text(rows, ["k", "t"] + pos + inp + ["formation_error_m"] + keys, digits=10)
 
 
-def _single_start(method, options: dict) -> None:
-    """The closed loop runs SCP from its warm start alone (``starts=1``) unless asked otherwise
-    (see the README, "Choices")."""
+def _single_start(method, options: dict, v_lim: float) -> None:
+    """The closed loop runs SCP from its warm start alone (``starts=1``), with the whole input
+    box as its first trust region (``initial_radius=v_lim``, as in the paper runs), unless asked
+    otherwise (see the README, "Choices")."""
     entry = METHODS[method] if isinstance(method, str) and method in METHODS else None
     if entry is None or entry.settings is None:
         return
     fields = getattr(entry.settings, "__dataclass_fields__", {})
     if "starts" in fields and "starts" not in entry.preset:
         options.setdefault("starts", 1)
+    if "initial_radius" in fields and "initial_radius" not in entry.preset:
+        options.setdefault("initial_radius", v_lim)
 
 
 def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarray,
@@ -185,7 +188,8 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     name = strategy or sc.strategy
     if builder is None:
         if name not in STRATEGIES:
-            raise InvalidInputError("strategy", f"unknown strategy {name!r}; available: {', '.join(STRATEGIES.names())}")
+            raise InvalidInputError("strategy",
+                                    f"unknown strategy {name!r}; available: {', '.join(STRATEGIES.names())}")
         builder = STRATEGIES[name]
     method = method if method is not None else sc.method
     backend = backend if backend is not None else sc.backend
@@ -245,7 +249,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
             problem = builder(context)
             if first_method is None:
                 first_method = method or default_method(problem)
-                _single_start(first_method, options)
+                _single_start(first_method, options, sc.v_lim)
             result = solve_fn(problem, method=method, backend=backend, **options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
             # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent

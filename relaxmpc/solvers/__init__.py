@@ -22,7 +22,7 @@ import numpy as np
 from ..capabilities import ANY, Capabilities
 from ..errors import InvalidInputError, RelaxmpcError, SolverError, SolverNotFoundError, UnsupportedProblemError
 from ..problems import MPCProblem, as_problem
-from ..qp import ROUTES, check_backend
+from ..qp import ROUTES
 from ..registry import Registry
 from .result import FEASIBILITY_TOL, STATUSES, SolveResult
 

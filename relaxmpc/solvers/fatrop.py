@@ -143,7 +143,7 @@ def _staged(key, holder):
 
 
 def _staged_bounds(problem, lbg_kind, width_x):
-    F, Np, nu, nx = problem.n_followers, problem.prediction_horizon, problem.n_inputs, problem.model.state_dim
+    F, Np, nu = problem.n_followers, problem.prediction_horizon, problem.n_inputs
     lim = problem.input_limits
     x0 = np.concatenate([problem.initial_states.ravel(), problem.previous_inputs[1:].ravel()])
     lbw, ubw = [], []

@@ -98,6 +98,7 @@ def raw_call(problem, z0: np.ndarray, tol: float = 1e-8, max_iterations: int = 3
     def call():
         return solver(x0=z0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
 
+    call.solver = solver
     return call
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-STATUSES = ("optimal", "max_iterations", "time_limit", "infeasible", "solver_error", "invalid_input")
+STATUSES = ("optimal", "max_iterations", "time_limit", "infeasible", "solver_error", "invalid_input", "dominated")
 FEASIBILITY_TOL = 1e-6  # an answer violating a constraint by more is never "optimal"
 
 
@@ -19,6 +19,8 @@ class SolveResult:
     status : str
         One of ``STATUSES``. ``"optimal"`` means a finite, feasible (violation <= 1e-6) answer at
         which the method's own optimality test passed (a local optimum for nonconvex problems).
+        ``"dominated"`` marks one start of a multi-start SCP stopped because it could not end
+        below a better start (never the status of the returned result).
     objective : float
         The problem's own J evaluated at ``inputs`` (:meth:`relaxmpc.MPCProblem.objective`), so
         that values compare across methods.

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from .result import SolveResult
 from .step_generic import GenericStep
 
 MODELS = ("gauss-newton", "convexified", "newton")
+LOCAL_RADIUS = 0.1  # default initial trust radius from the given start, relative to v_lim
 
 
 def _check(name: str, value, kind: str, low=None, high=None, strict_low: bool = False, allow_none: bool = False):
@@ -55,8 +57,10 @@ class SCPSettings:
     Attributes
     ----------
     model : {"newton", "gauss-newton", "convexified"}
-        "newton" (the default): the exact Hessian when it is positive definite, else with the
-        input limits tight at the iterate stiffened, else the convexified model.
+        "newton" (the default): the exact Hessian when it is positive definite, else stiffened
+        along the input limits tight at the iterate (which leaves the QP's solution unchanged
+        while they stay active); the negative curvature of too-short edges scaled by 1, 0.5,
+        0.25 in turn until one of them is positive definite; else the convexified model.
         "gauss-newton": linearized residuals alone (method ``scp-gn``; linear convergence on
         large-residual steps). "convexified": Gauss-Newton plus the positive-semidefinite part of
         the residual curvature (for distances: the exact Hessian of edges that are too long).
@@ -64,8 +68,13 @@ class SCPSettings:
     max_iterations : int
         Iteration limit per start (status ``max_iterations``).
     initial_radius, max_radius : float, optional
-        Trust radius (m/s, infinity norm on the inputs) at the start and its cap; default
-        ``v_lim`` and ``2 v_lim``.
+        Trust radius (m/s, infinity norm on the inputs) at the start and its cap. Default
+        radius: ``0.1 v_lim`` for a single start (``starts=1``, the closed loop's warm start and
+        ``scp-local``), which keeps the method in that start's basin (on the transient family the
+        whole box, ``v_lim``, cost 35 % more time and jumped basins more often), and ``v_lim``
+        for every start of a multi-start call, whose purpose is to explore (on the steady
+        comparison set a small first radius lowered the three-start reach from 99.6 % to
+        99.2 %). Default cap ``2 v_lim``.
     min_radius : float
         The method stops (optimal: no decrease possible) when the radius falls below it.
     rho0, rho1, rho2, shrink, grow : float
@@ -129,12 +138,18 @@ def start_points(problem, given: np.ndarray, count: int, seed: int = 0) -> list[
     then seeded random points of the input box (a duplicate is replaced by the next point)."""
     held = np.repeat(problem.previous_inputs[1:][None], problem.control_horizon, axis=0).reshape(-1)
     candidates = [given.reshape(-1), np.zeros(problem.n_vars), held]
-    rng = np.random.default_rng(seed)
-    lim = problem.input_limits
-    lo, hi = (lim.tiled(problem)[:2] if lim is not None else (np.full(problem.n_vars, -1.0), np.ones(problem.n_vars)))
+    rng = None
     unique: list[np.ndarray] = []
     while len(unique) < count:
-        p = candidates.pop(0) if candidates else rng.uniform(lo, hi)
+        if candidates:
+            p = candidates.pop(0)
+        else:
+            if rng is None:
+                rng = np.random.default_rng(seed)
+                lim = problem.input_limits
+                lo, hi = (lim.tiled(problem)[:2] if lim is not None
+                          else (np.full(problem.n_vars, -1.0), np.ones(problem.n_vars)))
+            p = rng.uniform(lo, hi)
         if not any(np.array_equal(p, q) for q in unique):
             unique.append(p)
     return unique
@@ -154,24 +169,33 @@ def solve_scp(problem, request) -> SolveResult:
     return _single(problem, request, request.initial_guess)
 
 
-def _single(problem, request, z0: np.ndarray) -> SolveResult:
+def _single(problem, request, z0: np.ndarray, local: bool = True, incumbent=None) -> SolveResult:
+    """One SCP run from z0 (``local``: the default radius keeps it in z0's basin; ``incumbent``:
+    ``(z, J)`` of a better earlier start, which lets the compiled loop stop a start that cannot
+    beat it)."""
     settings = request.settings
     start = time.perf_counter()
     backend = request.backend
-    if backend is None:
-        backend = default_backend(problem.input_set, problem.n_vars)
+    parts = distance_parts(problem)
+    if backend is None:  # the compiled block step for the paper's problem (fastest at every size)
+        native = parts is not None and parts.input_set == "box"
+        backend = "native-piqp" if native else default_backend(problem.input_set, problem.n_vars)
     else:
         check_backend(backend, problem.input_set == "norm")
-    parts = distance_parts(problem)
     if step_native.supports(problem, parts, backend):
         model = step_native.NativeDistanceStep(problem, parts, backend, settings.model, request.workspace)
     else:
         model = GenericStep(problem, backend, settings.model, settings.penalty, request.workspace)
     v = _v_lim(problem)
-    radius = settings.initial_radius or v
+    radius = settings.initial_radius or (LOCAL_RADIUS * v if local else v)
     max_radius = settings.max_radius or 2.0 * v
-    outcome = trust_region.run(model, np.asarray(z0, dtype=float).reshape(-1), settings, radius, max_radius,
-                               lambda z: v + float(np.max(np.abs(z))) + 1.0, request.deadline)
+    unbounded = lambda z: v + float(np.max(np.abs(z))) + 1.0  # noqa: E731
+    outcome = None
+    if isinstance(model, step_native.NativeDistanceStep) and request.deadline == math.inf:
+        outcome = model.run_compiled(z0, settings, radius, max_radius, unbounded, incumbent)
+    if outcome is None:
+        outcome = trust_region.run(model, np.asarray(z0, dtype=float).reshape(-1), settings, radius, max_radius,
+                                   unbounded, request.deadline)
     U = outcome.z.reshape(problem.input_shape)
     status, message = outcome.status, outcome.message
     if status == "optimal" and problem.extra_constraints_present:
@@ -191,19 +215,28 @@ def _single(problem, request, z0: np.ndarray) -> SolveResult:
     return result
 
 
+@lru_cache(maxsize=64)
+def _one_start(settings: SCPSettings) -> SCPSettings:
+    return replace(settings, starts=1)
+
+
 def _best_of_starts(problem, request) -> SolveResult:
-    """Best of single-start SCP runs from :func:`start_points` (ties: the earlier start);
-    iterations and times are totals, the history is the best run's."""
+    """Best of single-start SCP runs from :func:`start_points` (ties: the earlier start); a start
+    that cannot end below the best so far is stopped early (status ``dominated``); iterations
+    and times are totals, the history is the best run's."""
     settings = request.settings
-    single = replace(request, settings=replace(settings, starts=1))
+    single = replace(request, settings=_one_start(settings))
     start = time.perf_counter()
-    results = []
+    results, incumbent = [], None
     for z0 in start_points(problem, request.initial_guess, settings.starts, settings.seed):
-        result = _single(problem, single, z0)
-        result.objective = problem.objective(result.inputs)
+        result = _single(problem, single, z0, local=False, incumbent=incumbent)
+        if not getattr(result, "_verified", False):
+            result.objective = problem.objective(result.inputs)
         results.append(result)
         if result.status == "time_limit":
             break
+        if result.status == "optimal" and (incumbent is None or result.objective < incumbent[1]):
+            incumbent = (result.inputs.reshape(-1), result.objective)
     best = min(results, key=lambda r: (r.status != "optimal", r.objective))
     best.iterations = sum(r.iterations for r in results)
     best.qp_iterations = sum(r.qp_iterations for r in results)

@@ -24,11 +24,12 @@ import scipy.linalg as la
 import scipy.sparse as sp
 
 from ..constraints import InputLimits
+from ..kernels.distance import DAMPING
 from ..qp import QP, get_route
 from ..terms import LeastSquaresCost, SmoothCost
 from .trust_region import Step
 
-ACTIVE_TOL = 1e-9
+ACTIVE_TOL = 1e-6  # as the compiled step: a limit this close counts as tight (and is stiffened)
 ROUNDING_TOL = 1e-12
 SLACK_CURVATURE = 1e-8  # makes the slack block strictly convex (DAQP needs a definite Hessian)
 
@@ -100,14 +101,14 @@ class GenericStep:
         self.soft = [c for c in problem.constraints if not isinstance(c, InputLimits)]
         self.relative_penalty = penalty
         self.penalty = penalty
-        self.current = self.trial = None
+        self.current = self.trial = self.step0 = None
         n = problem.n_vars
         if self.limits is not None and self.limits.set == "box":
             self.lo, self.hi, self.rho = self.limits.tiled(problem)
         else:
             self.lo, self.hi = np.full(n, -np.inf), np.full(n, np.inf)
             self.rho = None if self.limits is None else np.full(n, self.limits.rate[0])
-        self.newton_steps = self.stiffened = self.convexified = 0
+        self.newton_steps = self.damped = self.convexified = 0
 
     # ------------------------------------------------------------------ protocol
     def _limits_violation(self, z: np.ndarray) -> float:
@@ -131,11 +132,25 @@ class GenericStep:
     def evaluate(self) -> float:
         return self.trial.merit
 
+    def extend(self, tau: float):
+        """The trial moved to ``z + tau (trial0 - z)`` when that satisfies the input limits and
+        lowers the merit below the trial's; returns the new merit, else None."""
+        if self.step0 is None:
+            self.step0 = self.trial.z - self.current.z
+        z = self.current.z + tau * self.step0
+        if self._limits_violation(z) > ROUNDING_TOL:
+            return None
+        point = Point(self.problem, z, self.soft, self.penalty)
+        if not point.merit < self.trial.merit:
+            return None
+        self.trial = point
+        return point.merit
+
     def accept(self) -> None:
         self.current = self.trial
 
     def stats(self) -> dict:
-        return {"newton_steps": self.newton_steps, "stiffened_steps": self.stiffened,
+        return {"newton_steps": self.newton_steps, "damped_steps": self.damped,
                 "convexified_steps": self.convexified, "penalty": self.penalty}
 
     # ------------------------------------------------------------------ the model
@@ -163,22 +178,28 @@ class GenericStep:
             factor = (F, f)
         if self.model == "gauss-newton":
             return self._definite(H), g, factor
-        exact = self._curvature(point, convex_only=False) if self.model == "newton" else None
-        if exact is not None:
-            Hn = H + exact
-            if positive_definite(Hn):
-                self.newton_steps += 1
-                return Hn, g, None
-            Hs = Hn + self._stiffening(point.z, point.inc, Hn)
-            if positive_definite(Hs):
-                self.stiffened += 1
-                return Hs, g, None
-        self.convexified += 1
         psd = self._curvature(point, convex_only=True)
+        if self.model == "newton":
+            exact = self._curvature(point, convex_only=False)
+            if exact is not None:
+                # then stiffened along the tight input limits; the negative curvature scaled down
+                # until the model is convex
+                for alpha in DAMPING:
+                    Hn = H + (exact if alpha == 1.0 else psd + alpha * (exact - psd))
+                    for H_try in (Hn, None):
+                        if H_try is None:
+                            H_try = Hn + self._stiffening(point.z, point.inc, Hn)
+                        if positive_definite(H_try):
+                            if alpha == 1.0:
+                                self.newton_steps += 1
+                            else:
+                                self.damped += 1
+                            return H_try, g, None
+        self.convexified += 1
         return self._definite(H if psd is None else H + psd), g, None
 
     def _curvature(self, point: Point, convex_only: bool):
-        p, t = self.problem, point.trajectory
+        t = point.trajectory
         total = None
         for term, r in point.blocks:
             C = term.curvature(t, r, convex_only)
@@ -271,6 +292,6 @@ class GenericStep:
             slack = np.maximum(0.0, np.concatenate(soft_c) + np.vstack(soft_J) @ delta)
             model_value += self.penalty * float(np.sum(slack))
         predicted = point.penalty_value - model_value
-        self.trial = Point(p, z_new, self.soft, self.penalty)
+        self.trial, self.step0 = Point(p, z_new, self.soft, self.penalty), None
         return Step(z_new, float(np.max(np.abs(delta))), predicted, self.trial.merit, out.iterations,
                     out.solve_time)

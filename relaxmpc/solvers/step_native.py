@@ -6,13 +6,16 @@ The model of J at z, ``m(z + δ) = J(z) + gᵀδ + ½ δᵀHδ``, comes from
 step δ, first in closed form when H is positive definite and its unconstrained minimizer is
 feasible (then it is the QP's solution). Otherwise:
 
-* ``native-daqp`` (the default up to 64 variables): H dense, the QP in least-distance form on a
-  persistent DAQP workspace;
-* ``native-piqp`` (the default above): H in band storage, followers in reverse Cuthill-McKee
-  order (:mod:`relaxmpc.kernels.banded`; for minimally rigid strips the bandwidth does not grow
-  with N). The step is tried on the previous QP's active set, corrected by a few primal-dual
-  active-set steps, and kept when it satisfies the QP's optimality conditions; only when that
-  fails is PIQP called (sparse, H's fixed pattern, set up once per shape, updated in place).
+* ``native-piqp`` (the default): H in block storage on the follower graph, followers in
+  minimum-degree order (:mod:`relaxmpc.kernels.blocks`). The step is tried on the previous QP's
+  active set, corrected by a few primal-dual active-set steps, and kept when it satisfies the
+  QP's optimality conditions (:mod:`relaxmpc.kernels.activeset`); else the compiled
+  interior-point method's active set is checked the same way (:mod:`relaxmpc.kernels.interior`);
+  only when all of that fails is PIQP called (sparse, H's fixed pattern, set up once per
+  shape, updated in place). From a feasible start the whole trust-region iteration then runs
+  compiled (:func:`relaxmpc.kernels.blockstep.run_loop`), with the same iterates;
+* ``native-daqp``: H dense, the QP in least-distance form on a persistent DAQP workspace (the
+  dense reference of the compiled step; small problems).
 
 It is checked against the generic step model (:mod:`relaxmpc.solvers.step_generic`, CVXPY routes)
 to 1e-8 in the iterates' objectives.
@@ -20,48 +23,51 @@ to 1e-8 in the iterates' objectives.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
 
-from ..kernels import banded
+from ..kernels import activeset, blocks, blockstep, interior
 from ..kernels import distance as kernels
-from ..kernels.banded import BandLayout, BandStepSolver, band_layout
+from ..kernels.activeset import ActiveSetQP
+from ..kernels.blocks import BlockLayout, block_layout
 from ..qp.daqp_ import DaqpLeastDistanceQP
 from ..qp.piqp_ import PiqpStepQP
+from . import trust_region
 from .trust_region import Step
 
 CURVATURE = {"gauss-newton": kernels.GAUSS_NEWTON, "convexified": kernels.CONVEXIFIED, "newton": kernels.NEWTON}
 NATIVE_STEP_BACKENDS = ("native-daqp", "native-piqp")
-FEASIBILITY_TOL = 1e-12
-ROUNDING_TOL = 1e-12  # rate-limit excess accepted as rounding (magnitudes are clipped exactly)
-ACTIVE_TOL = 1e-9  # a constraint this close to its bound counts as tight
+FEASIBILITY_TOL, ROUNDING_TOL, ACTIVE_TOL = blockstep.FEASIBILITY_TOL, blockstep.ROUNDING_TOL, blockstep.ACTIVE_TOL
+DOMINATED = ("dominated", "stopped: this start cannot end below a better start's value")
 
 
 @dataclass(frozen=True)
 class Layout:
-    """Shape-only data of the compiled model: edge endpoints, hold matrix, Hessian slots."""
+    """Shape-only data of the compiled model: edge endpoints, hold matrix, and the Hessian's
+    storage (dense: ``lookup`` the row-major slot of each entry; else block storage)."""
 
     tail: np.ndarray  # follower index of each edge's first robot (-1: the leader)
     head: np.ndarray
     hold: np.ndarray
-    lookup: np.ndarray  # (n, n) slot of each Hessian entry in the output array, -1: not stored
+    lookup: np.ndarray | None  # (n, n) slot of each Hessian entry (dense layouts)
     dense: bool
-    pattern: tuple | None  # (indices, indptr): H's structural upper triangle (band layouts, for PIQP)
-    band: BandLayout | None = None  # band storage (non-dense layouts)
+    pattern: tuple | None = None  # (indices, indptr): H's structural upper triangle (block layouts, for PIQP)
+    gather: np.ndarray | None = None  # slot of each pattern entry in the flat block storage
+    blocks: BlockLayout | None = None
 
     @property
     def diagonal(self) -> np.ndarray:
-        """Slots of the diagonal entries."""
+        """Slots of the diagonal entries (dense layouts)."""
         return np.diagonal(self.lookup)
 
 
 @lru_cache(maxsize=64)
 def layout(n_robots: int, edges: tuple, prediction_horizon: int, control_horizon: int, dense: bool) -> Layout:
-    """The compiled model's layout for one problem shape: dense (row-major n x n) or band storage
-    (:func:`relaxmpc.kernels.banded.band_layout`, followers coupled by an edge or equal)."""
+    """The compiled model's layout for one problem shape: dense (row-major n x n) or block storage
+    (:func:`relaxmpc.kernels.blocks.block_layout`)."""
     from ..models import hold_matrix
 
     tail, head = kernels.edge_endpoints(edges)
@@ -70,12 +76,10 @@ def layout(n_robots: int, edges: tuple, prediction_horizon: int, control_horizon
     hold = hold_matrix(prediction_horizon, control_horizon)
     if dense:
         return Layout(tail, head, hold, np.arange(n * n).reshape(n, n), True, None)
-    coupled = np.eye(F, dtype=bool)
-    for a, b in edges:
-        if a > 0:
-            coupled[a - 1, b - 1] = coupled[b - 1, a - 1] = True
-    band = band_layout(coupled, Nc)
-    return Layout(tail, head, hold, band.lookup, False, band.pattern, band)
+    del F, n
+    lay = block_layout(n_robots, edges, Nc)
+    pattern, gather = lay.sparse_upper()
+    return Layout(tail, head, hold, None, False, pattern, gather, lay)
 
 
 def supports(problem, parts, backend: str) -> bool:
@@ -88,22 +92,33 @@ class NativeWorkspace:
 
     def __init__(self, problem, parts, backend: str, dense: bool | None = None):
         n = problem.n_vars
-        if dense is None:  # DAQP (least-distance form) and the model alone: dense; PIQP: band
+        if dense is None:  # DAQP (least-distance form) and the model alone: dense; PIQP: blocks
             dense = backend != "native-piqp"
         self.layout = layout(problem.n_robots, parts.edges, problem.prediction_horizon, problem.control_horizon,
                              dense)
-        band = self.layout.band
-        self.H = np.zeros(n * n if self.layout.dense else band.size)
-        self.band = BandStepSolver(band, 2 * problem.n_followers) if band else None
+        lay = self.layout.blocks
         self.g = np.zeros(n)
         self.n, self.width = n, 2 * problem.n_followers
+        if lay is None:
+            self.H = np.zeros(n * n)
+            self.active_set = None
+        else:
+            F, b = lay.n_followers, lay.block
+            self.diag, self.off = np.zeros((F, b, b)), np.zeros((lay.n_off, b, b))
+            self.factor_diag, self.factor_off = np.zeros_like(self.diag), np.zeros_like(self.off)
+            self.work = tuple(np.zeros_like(a) for _ in range(2) for a in (self.diag, self.off))  # face, interior
+            self.full = lay.full
+            self.H = None
+            self.active_set = ActiveSetQP(lay, self.width)
+        self.paths = dict.fromkeys(blockstep.PATHS, 0)
+        self.counts = np.zeros(6, dtype=np.int64)  # step_qp paths, face solves, interior-point iterations
         self.least_distance = backend == "native-daqp"
         self.A = np.zeros((2 * n, n) if self.least_distance else (0, n))  # least-distance data (DAQP)
         self.f = np.zeros(n)
         if self.least_distance:
             self.qp = DaqpLeastDistanceQP(n)
         elif backend == "native-piqp":
-            self.qp = PiqpStepQP(n, problem.increment_matrix, None if self.layout.dense else self.layout.pattern)
+            self.qp = PiqpStepQP(n, problem.increment_matrix, self.layout.pattern)
         else:  # the model alone
             self.qp = None
 
@@ -119,18 +134,37 @@ class NativeWorkspace:
         return self.sparse_full().toarray()
 
     def sparse_data(self) -> np.ndarray:
-        """H's values on the sparse upper pattern (``layout.pattern``; band layouts)."""
-        return self.H[self.layout.band.gather]
+        """H's values on the sparse upper pattern (``layout.pattern``; block layouts)."""
+        return np.concatenate([self.diag.reshape(-1), self.off.reshape(-1)])[self.layout.gather]
 
     def sparse_full(self) -> sp.csc_matrix:
-        """H (band layout) as a full symmetric CSC matrix."""
+        """H (block layout) as a full symmetric CSC matrix."""
         indices, indptr = self.layout.pattern
         upper = sp.csc_matrix((self.sparse_data(), indices, indptr), shape=(self.n, self.n))
         return sp.csc_matrix(upper + sp.triu(upper, 1).T)
 
     def positive_definite(self) -> bool:
-        """Whether the band H is positive definite (its Cholesky factor is then kept)."""
-        return self.band.positive_definite(self.H)
+        """Whether the block H is positive definite (its Cholesky factor is then kept)."""
+        lay = self.layout.blocks
+        np.copyto(self.factor_diag, self.diag)
+        np.copyto(self.factor_off, self.off)
+        return blocks.cholesky(self.factor_diag, self.factor_off, lay.colptr, lay.rows, lay.slot, self.full)
+
+    def free_step(self) -> np.ndarray:
+        """The unconstrained minimizer ``-H⁻¹g`` (after a successful :meth:`positive_definite`)."""
+        lay = self.layout.blocks
+        x = -lay.to_blocks(self.g)
+        blocks.solve(self.factor_diag, self.factor_off, lay.colptr, lay.rows, self.full, x)
+        return lay.to_z(x)
+
+    def product(self, x: np.ndarray) -> np.ndarray:
+        """H @ x (z order)."""
+        if self.layout.dense:
+            return self.H.reshape(self.n, self.n) @ x
+        lay = self.layout.blocks
+        out = np.empty((lay.n_followers, lay.block))
+        blocks.product(self.diag, self.off, lay.colptr, lay.rows, lay.structural, lay.to_blocks(x), out)
+        return lay.to_z(out)
 
     def solve_step(self, upper, lower):
         """The step QP's solution (None on failure) and the QP result; ``upper``, ``lower`` from
@@ -142,29 +176,31 @@ class NativeWorkspace:
             return out.z, out
         H = self.H.reshape(n, n) if self.layout.dense else self.sparse_data()
         out = self.qp.solve(H, self.g, lower[:n], upper[:n], lower[n:], upper[n:])
-        if self.band and out.z is not None:
-            self.band.remember(out.z, lower[:n], upper[:n], lower[n:], upper[n:])
+        if self.active_set is not None and out.z is not None:
+            self.active_set.remember(out.z, lower[:n], upper[:n], lower[n:], upper[n:])
         return out.z, out
 
-    def band_step(self, definite: bool, upper, lower):
-        """Band layouts: the QP's solution without PIQP when H is positive definite and either
-        its unconstrained minimizer is feasible or an active set predicted from the previous QP
-        (the first time: the constraints tight at z) is optimal after at most a few
-        corrections (None otherwise)."""
+    def block_step(self, definite: bool, upper, lower):
+        """Block layouts: the QP's solution by :func:`relaxmpc.kernels.blockstep.step_qp` when H is
+        positive definite (None when not, or when every compiled way fails: the caller then
+        solves the QP with PIQP)."""
         if not definite:
             return None
-        n, g = self.n, self.g
-        lo, hi, dlo, dhi = lower[:n], upper[:n], lower[n:], upper[n:]
-        step = self.band.free_step(g)
-        Dstep = self.band.rate_rows(step)
-        tol = FEASIBILITY_TOL
-        if np.all(step <= hi + tol) and np.all(step >= lo - tol) and np.all(Dstep <= dhi + tol) and \
-                np.all(Dstep >= dlo - tol):
-            self.band.active = None
-            return step
-        if self.band.active is None:  # no QP solved yet: start from the constraints tight at z
-            self.band.remember(np.zeros(n), lo, hi, dlo, dhi)
-        return self.band.predicted_step(self.H, g, lo, hi, dlo, dhi)
+        n, lay, qp = self.n, self.layout.blocks, self.active_set
+        has_act = qp.active is not None
+        act = qp.active if has_act else np.zeros(2 * n, np.int8)
+        path, step, act, faces, its = blockstep.step_qp(
+            self.diag, self.off, self.factor_diag, self.factor_off, self.g, lower[:n], upper[:n], lower[n:],
+            upper[n:], lay.colptr, lay.rows, lay.slot, lay.structural, lay.zindex, lay.position, self.full,
+            self.width, act, has_act, *self.work)
+        self.counts[4] += faces
+        self.counts[5] += its
+        if path == blockstep.FAILED:
+            return None
+        self.counts[path] += 1
+        self.paths[blockstep.PATHS[path]] += 1
+        qp.active = None if path == blockstep.CLOSED_FORM else act
+        return step
 
 
 def workspace_key(problem, backend: str) -> tuple:
@@ -174,7 +210,10 @@ def workspace_key(problem, backend: str) -> tuple:
 _prepare_dense_step, _advance = kernels.prepare_dense_step, kernels.advance
 _SHARED: dict = {}
 kernels.warm_up()  # at import: the first timed solve should not load the compiled kernels
-banded.warm_up()
+blocks.warm_up()
+activeset.warm_up()
+interior.warm_up()
+blockstep.warm_up()
 
 
 def get_workspace(problem, parts, backend: str, workspace: dict | None) -> NativeWorkspace:
@@ -187,25 +226,16 @@ def get_workspace(problem, parts, backend: str, workspace: dict | None) -> Nativ
     return store[key]
 
 
-def band_model(ws: NativeWorkspace, problem, parts, z, X, res, inc, curvature: int) -> bool:
-    """Fill ``ws.H``, ``ws.g`` (band layout) with the model at z, chosen as
-    :func:`~relaxmpc.kernels.distance.prepare_dense_step` chooses it for dense layouts: the Newton
-    model when its Hessian is positive definite, else with the constraints tight at z stiffened,
-    else the convexified model. Returns whether the H left is positive definite (its Cholesky
+def block_model(ws: NativeWorkspace, problem, parts, z, X, res, inc, curvature: int) -> bool:
+    """Fill ``ws.diag``, ``ws.off``, ``ws.g`` (block layout) with the model at z
+    (:func:`relaxmpc.kernels.blockstep.choose_model`, as :func:`~relaxmpc.kernels.distance.prepare_dense_step`
+    chooses it for dense layouts). Returns whether the H left is positive definite (its Cholesky
     factor is then kept)."""
-    lay, H, g = ws.layout, ws.H, ws.g
-    args = (X, res, inc, lay.hold, lay.tail, lay.head, parts.q, parts.r, problem.sample_time)
-    kernels.model(*args, curvature, lay.lookup, H, g)
-    if curvature != kernels.NEWTON:
-        return ws.positive_definite()
-    if ws.positive_definite():
-        return True
-    weight = max(1.0, float(np.max(np.abs(H[lay.diagonal]))))
-    if kernels.stiffen_active(z, inc, parts.v_lim, parts.rate_limit, ws.width, ACTIVE_TOL, weight,
-                              lay.lookup, H) and ws.positive_definite():
-        return True
-    kernels.model(*args, kernels.CONVEXIFIED, lay.lookup, H, g)
-    return ws.positive_definite()
+    lay = ws.layout
+    bl = lay.blocks
+    return blockstep.choose_model(X, res, inc, z, lay.hold, lay.tail, lay.head, parts.q, parts.r, problem.sample_time,
+                                  curvature, parts.v_lim, parts.rate_limit, bl.position, bl.edge_slot, bl.colptr,
+                                  bl.rows, bl.slot, ws.diag, ws.off, ws.g, ws.factor_diag, ws.factor_off, ws.full)
 
 
 class NativeDistanceStep:
@@ -222,12 +252,16 @@ class NativeDistanceStep:
         self.previous = np.ascontiguousarray(problem.previous_inputs[1:].reshape(-1))
         self.X, self.res, self.inc = np.empty_like(self.free), np.empty(self.free.shape[:2]), np.empty(n)
         self.X_new, self.res_new, self.inc_new = np.empty_like(self.X), np.empty_like(self.res), np.empty(n)
+        self.X_ext, self.res_ext, self.inc_ext = np.empty_like(self.X), np.empty_like(self.res), np.empty(n)
+        self.step0 = None
         self.upper, self.lower = np.empty(2 * n), np.empty(2 * n)
         self.no_basis = ws.A[:0]
         self.closed_form = 0
-        self.verified_before = ws.band.verified if ws.band else 0
-        if ws.band:  # no active set carried over from another solve: each call stands alone
-            ws.band.active = None
+        self.verified_before = ws.active_set.verified if ws.active_set else 0
+        self.paths_before = dict(ws.paths)
+        self.compiled_iterations = 0
+        if ws.active_set:  # no active set carried over from another solve: each call stands alone
+            ws.active_set.active = None
         self.Te = problem.sample_time
         self.z = None
         self.z_new = None
@@ -261,8 +295,8 @@ class NativeDistanceStep:
                 ws.least_distance)
         else:
             kernels.step_bounds(z, self.inc, v, rate, radius, upper, lower)
-            definite = band_model(ws, self.problem, p, z, self.X, self.res, self.inc, self.curvature)
-            step = ws.band_step(definite, upper, lower)
+            definite = block_model(ws, self.problem, p, z, self.X, self.res, self.inc, self.curvature)
+            step = ws.block_step(definite, upper, lower)
             inside = step is not None
         if inside:
             self.closed_form += 1
@@ -279,28 +313,90 @@ class NativeDistanceStep:
         else:
             z_new = np.clip(z + step, -v, v)
             step = z_new - z
-            predicted = -float(g @ step + 0.5 * step @ ws.band.product(H, step))
+            predicted = -float(g @ step + 0.5 * step @ ws.product(step))
             size = float(np.max(np.abs(step)))
             violation = kernels.box_violation(z_new, self.previous, v, rate, ws.width)
         if violation > ROUNDING_TOL:  # the QP solution left the feasible set by more than rounding
             z_new = self.problem.repair(z_new)
             step = z_new - z
-            Hs = ws.matrix() @ step if lay.dense else ws.band.product(H, step)
+            Hs = ws.product(step)
             predicted = -float(g @ step + 0.5 * step @ Hs)
             size = float(np.max(np.abs(step)))
             J_new = None
-        self.z_new = z_new
+        self.z_new, self.J_new, self.step0 = z_new, J_new, None
         return Step(z_new, size, predicted, J_new, qp_iterations, qp_time)
 
     def evaluate(self) -> float:
-        return self._evaluate(self.z_new, self.X_new, self.res_new, self.inc_new)
+        self.J_new = self._evaluate(self.z_new, self.X_new, self.res_new, self.inc_new)
+        return self.J_new
+
+    def extend(self, tau: float):
+        """The trial moved to ``z + tau (trial0 - z)`` (trial0 the QP's trial point) when that
+        satisfies the input limits and lowers J below the trial's; returns the new J, else None."""
+        p = self.parts
+        if self.step0 is None:  # (J_new: from the step, or from evaluate())
+            self.step0 = self.z_new - self.z
+        z = self.z + tau * self.step0
+        if kernels.box_violation(z, self.previous, p.v_lim, p.rate_limit, self.ws.width) > ROUNDING_TOL:
+            return None
+        X, res, inc = self.X_ext, self.res_ext, self.inc_ext
+        J = self._evaluate(z, X, res, inc)
+        if not J < self.J_new:
+            return None
+        self.z_new, self.J_new = z, J
+        self.X_new, self.X_ext, self.res_new, self.res_ext, self.inc_new, self.inc_ext = (
+            X, self.X_new, res, self.res_new, inc, self.inc_new)
+        return J
 
     def accept(self) -> None:
         self.z = self.z_new
         self.X, self.X_new, self.res, self.res_new, self.inc, self.inc_new = (
             self.X_new, self.X, self.res_new, self.res, self.inc_new, self.inc)
 
+    def run_compiled(self, z0, settings, radius: float, max_radius: float, unbounded_radius, incumbent=None):
+        """The whole trust-region iteration in one compiled call
+        (:func:`relaxmpc.kernels.blockstep.run_loop`) for block layouts from a feasible start, or
+        None (the caller runs :func:`~relaxmpc.solvers.trust_region.run`). Where the compiled
+        step hands over, the Python loop continues from that point. ``incumbent``: ``(z, J)`` of
+        the best earlier start of a multi-start call; the run stops (status ``dominated``) once it
+        cannot end below it (:func:`~relaxmpc.kernels.blockstep.run_loop`)."""
+        ws, p = self.ws, self.parts
+        lay = ws.layout
+        if lay.dense or lay.blocks is None:
+            return None
+        z0 = np.ascontiguousarray(z0, dtype=float).reshape(-1)
+        bl = lay.blocks
+        history = np.empty((settings.max_iterations + 1, 7))
+        feasible = kernels.box_violation(z0, self.previous, p.v_lim, p.rate_limit, ws.width) <= 1e-9
+        end, z, J, its, radius = blockstep.run_loop(
+            z0, self.free, lay.hold, lay.tail, lay.head, self.targets, self.previous, p.q, p.r, self.Te, p.v_lim,
+            p.rate_limit, self.curvature, bl.position, bl.edge_slot, bl.colptr, bl.rows, bl.slot, bl.structural,
+            bl.zindex, ws.full, ws.diag, ws.off, ws.factor_diag, ws.factor_off, *ws.work, ws.g, radius, max_radius,
+            settings.min_radius, settings.rho0, settings.rho1, settings.rho2, settings.shrink, settings.grow,
+            settings.tol_decrease, settings.tol_step, settings.max_iterations, history, ws.counts,
+            *(incumbent if incumbent is not None else (z0, np.inf)))
+        for k, name in enumerate(blockstep.PATHS):
+            ws.paths[name] = int(ws.counts[k])
+        records = [{"iteration": int(h[0]), "objective": h[1], "predicted": h[2], "actual": h[3], "radius": h[4],
+                    "step": h[5], "accepted": h[6] > 0.5} for h in history[:its + 1].tolist()]
+        self.compiled_iterations = its
+        if end == blockstep.HANDOVER:
+            if its == 0 and not feasible:
+                return None  # the Python loop's restart from an interior point, from the start
+            rest = replace(settings, max_iterations=max(1, settings.max_iterations - its))
+            outcome = trust_region.run(self, z, rest, radius, max_radius, unbounded_radius)
+            for h in outcome.history[1:]:
+                h["iteration"] += its
+            outcome.history = records + outcome.history[1:]
+            return outcome
+        status, message = {blockstep.CONVERGED: trust_region.CONVERGED, blockstep.COLLAPSED: trust_region.COLLAPSED,
+                           blockstep.ITERATION_LIMIT: trust_region.unfinished(settings),
+                           blockstep.DOMINATED: DOMINATED}[end]
+        self.z = z
+        return trust_region.LoopOutcome(z, float(J), status, message, records, 0, 0.0, True)
+
     def stats(self) -> dict:
         ws = self.ws
-        return {"closed_form_steps": self.closed_form,
-                "active_set_steps": ws.band.verified - self.verified_before if ws.band else 0}
+        return {"closed_form_steps": self.closed_form, "compiled_iterations": self.compiled_iterations,
+                "active_set_steps": ws.active_set.verified - self.verified_before if ws.active_set else 0,
+                **{f"{k}_steps": v - self.paths_before[k] for k, v in ws.paths.items() if k != "closed_form"}}

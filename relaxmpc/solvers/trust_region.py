@@ -9,6 +9,8 @@ A step model holds the current point and offers
   predicted decrease (and the trial's merit when it was computed on the way);
 * ``evaluate() -> J``: the merit at the trial point;
 * ``accept()``: make the trial point current;
+* ``extend(tau) -> bool`` (optional): move the trial point to ``z + tau (trial - z)`` if that
+  is feasible and lowers the merit further (see :func:`run`);
 * ``restart() -> J``: move to a strictly feasible point (after a failed QP from an infeasible start).
 
 Implementations: :class:`relaxmpc.solvers.step_native.NativeDistanceStep` (compiled kernels, the
@@ -22,6 +24,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ..kernels.blockstep import EXTEND_MAX, EXTEND_RATIO, converged_rule, ratio_rule
 
 CONVERGED = ("optimal", "predicted decrease and step below tolerance")
 COLLAPSED = ("optimal", "trust region collapsed: no further decrease possible")
@@ -54,22 +58,17 @@ class LoopOutcome:
 def converged(settings, feasible: bool, predicted: float, step: float, objective: float) -> bool:
     """Stop: the QP predicts less decrease than ``tol_decrease * max(1, J)`` and the step is
     shorter than ``tol_step`` (from a feasible iterate)."""
-    return feasible and predicted <= settings.tol_decrease * max(1.0, objective) and step <= settings.tol_step
+    return bool(converged_rule(settings.tol_decrease, settings.tol_step, feasible, predicted, step, objective))
 
 
 def ratio_test(settings, feasible: bool, predicted: float, actual: float, radius: float, step: float,
                max_radius: float) -> tuple[bool, float]:
     """``(accepted, new radius)`` from the ratio of actual to predicted decrease: reject below
     rho0, shrink below rho1, grow above rho2. From an infeasible start the step is accepted and
-    the radius kept."""
-    rho = actual / predicted if predicted > 0 else (1.0 if actual >= 0 else -np.inf)
-    if not feasible:
-        return True, radius
-    if rho < settings.rho1:
-        radius = settings.shrink * min(radius, step)
-    elif rho > settings.rho2:
-        radius = min(max_radius, max(radius, settings.grow * step))
-    return rho >= settings.rho0, radius
+    the radius kept (:func:`relaxmpc.kernels.blockstep.ratio_rule`, the compiled loop's rule)."""
+    accepted, radius = ratio_rule(settings.rho0, settings.rho1, settings.rho2, settings.shrink, settings.grow,
+                                  feasible, predicted, actual, radius, step, max_radius)
+    return bool(accepted), float(radius)
 
 
 def unfinished(settings) -> tuple[str, str]:
@@ -103,9 +102,10 @@ def run(model, z0: np.ndarray, settings, radius: float, max_radius: float, unbou
     history = [record(0, J, radius)]
     qp_iterations, qp_time = 0, 0.0
     status, message = unfinished(settings)
-    tol_decrease, tol_step, min_radius = settings.tol_decrease, settings.tol_step, settings.min_radius
+    min_radius = settings.min_radius
     timed = deadline < np.inf
     step_of, evaluate, accept = model.step, model.evaluate, model.accept
+    extend = getattr(model, "extend", None)
     for iteration in range(1, settings.max_iterations + 1):
         if timed and time.perf_counter() > deadline:
             status, message = "time_limit", f"time limit of {settings.time_limit:g} s reached"
@@ -123,13 +123,24 @@ def run(model, z0: np.ndarray, settings, radius: float, max_radius: float, unbou
             status, message = qp_failed(step.failure, iteration)
             break
         predicted, size = step.predicted, step.size
-        # converged(): the QP predicts less decrease than tol_decrease * max(1, J), and a short step
-        if feasible and predicted <= tol_decrease * max(1.0, J) and size <= tol_step:
+        if converged(settings, feasible, predicted, size, J):
             status, message = CONVERGED
             history.append(record(iteration, J, used_radius, size, predicted, accepted=False))
             break
         J_new = step.merit if step.merit is not None else evaluate()
         actual = J - J_new
+        if extend is not None and feasible and predicted > 0 and actual >= EXTEND_RATIO * predicted:
+            # the model is too conservative along this step (its curvature there is the damped or
+            # stiffened one): try the step doubled, while that keeps lowering J, up to the radius
+            tau = 2.0
+            while tau * size <= used_radius and tau <= EXTEND_MAX:
+                merit = extend(tau)
+                if merit is None:
+                    break
+                J_new, tau = merit, 2.0 * tau
+            if tau > 2.0:
+                size *= tau / 2.0
+                actual = J - J_new
         accepted, radius = ratio_test(settings, feasible, predicted, actual, radius, size, max_radius)
         history.append(record(iteration, J_new if accepted else J, used_radius, size, predicted, actual,
                               accepted))
