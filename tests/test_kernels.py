@@ -326,3 +326,36 @@ def test_block_route_matches_the_dense_route():
     k = min(5, len(blocked.history), len(dense.history))
     np.testing.assert_allclose([h["objective"] for h in blocked.history[:k]],
                                [h["objective"] for h in dense.history[:k]], rtol=1e-8)
+
+
+def test_dual_active_set_method_matches_clarabel():
+    """The compiled Goldfarb-Idnani method on random step QPs (bounds and rate rows, variables
+    in a permuted order) against CVXPY + Clarabel, and its active rows against the solution."""
+    import cvxpy as cp
+
+    from relaxmpc.kernels import dual
+
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        w, steps = 4, int(rng.integers(1, 5))
+        n = w * steps
+        A = rng.normal(size=(n, n))
+        H, g = A @ A.T + 0.1 * np.eye(n), 10.0 * rng.normal(size=n)
+        lo, hi = -rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+        dlo, dhi = -rng.uniform(0, 0.5, n), rng.uniform(0, 0.5, n)
+        at = rng.permutation(n)
+        Hs = np.empty((n, n))
+        Hs[np.ix_(at, at)] = H
+        gs = np.empty(n)
+        gs[at] = g
+        ok, x, rows = dual.solve_dense(np.linalg.cholesky(Hs), gs, lo, hi, dlo, dhi, w, at.astype(np.int64))
+        D = np.eye(n) - np.eye(n, k=-w)
+        d = cp.Variable(n)
+        cp.Problem(cp.Minimize(g @ d + 0.5 * cp.quad_form(d, cp.psd_wrap(H))),
+                   [d >= lo, d <= hi, D @ d >= dlo, D @ d <= dhi]).solve(solver="CLARABEL", tol_gap_abs=1e-12,
+                                                                        tol_gap_rel=1e-12, tol_feas=1e-12)
+        assert ok
+        np.testing.assert_allclose(x, d.value, atol=1e-7)
+        values = np.concatenate([x, -x, D @ x, -(D @ x)])
+        bounds = np.concatenate([lo, -hi, dlo, -dhi])
+        np.testing.assert_allclose(values[rows == 1], bounds[rows == 1], atol=1e-9)

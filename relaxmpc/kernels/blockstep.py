@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import activeset, blocks, interior
+from . import activeset, blocks, dual, interior
 from .distance import CONVEXIFIED, DAMPING, NEWTON, box_violation, model_blocks, njit, objective, stiffen_blocks
 
 FEASIBILITY_TOL = 1e-12  # the unconstrained minimizer is the QP's solution within this
@@ -26,12 +26,14 @@ ROUNDING_TOL = 1e-12  # rate-limit excess accepted as rounding (magnitudes are c
 INTERIOR_LOOSE = 1e-4  # the interior-point method's tolerance before its active set is checked ...
 INTERIOR_TIGHT = 1e-12  # ... and on its last attempt (it stops earlier at rounding level)
 POLISH_CORRECTIONS = 4
+DUAL_MAX_VARS = 64  # up to this size the dual active-set method solves the QP (dense, exact) when ...
+SMALL_CORRECTIONS = 1  # ... the previous QP's active set, with this many corrections, is not optimal
 EXTEND_RATIO = 1.5  # actual decrease over predicted above which an accepted step is extended ...
 EXTEND_MAX = 1024.0  # ... by doubling, at most this far
 
 # step_qp's paths
-CLOSED_FORM, ACTIVE_SET, INTERIOR_POLISHED, INTERIOR, FAILED = 0, 1, 2, 3, -1
-PATHS = ("closed_form", "active_set", "interior_polished", "interior")
+CLOSED_FORM, ACTIVE_SET, INTERIOR_POLISHED, INTERIOR, DUAL, FAILED = 0, 1, 2, 3, 4, -1
+PATHS = ("closed_form", "active_set", "interior_polished", "interior", "dual")
 # run_loop's end states
 CONVERGED, COLLAPSED, ITERATION_LIMIT, HANDOVER, DOMINATED = 0, 1, 2, 3, 4
 BASIN = 1e-3  # a start this close (max norm, m/s) to the incumbent's solution is in its basin
@@ -105,6 +107,7 @@ def step_qp(diag, off, fdiag, foff, g, lo, hi, dlo, dhi, colptr, rows, slot, str
     * CLOSED_FORM: the unconstrained minimizer is feasible;
     * ACTIVE_SET: the working set ``act`` (the previous QP's, or the constraints tight at z when
       ``has_act`` is False) is optimal after at most a few corrections;
+    * DUAL: (up to ``DUAL_MAX_VARS`` variables) the dual active-set method's solution;
     * INTERIOR_POLISHED: the interior-point method to ``INTERIOR_LOOSE``, its active set then
       checked as above (exact), or the same to ``INTERIOR_TIGHT``;
     * INTERIOR: the interior-point solution itself;
@@ -129,11 +132,42 @@ def step_qp(diag, off, fdiag, foff, g, lo, hi, dlo, dhi, colptr, rows, slot, str
             break
     if feasible:
         return CLOSED_FORM, step, act, 0, 0
+    faces = 0
+    if n <= DUAL_MAX_VARS:
+        if has_act:  # a right prediction costs one face solve
+            ok, step, act2, faces = activeset.solve_predicted(diag, off, colptr, rows, slot, structural, zindex,
+                                                              position, g, lo, hi, dlo, dhi, act, width, rdiag,
+                                                              roff, SMALL_CORRECTIONS)
+            if ok:
+                return ACTIVE_SET, step, act2, faces, 0
+        # ... else the dual active-set method from the factor in hand, in elimination order
+        L = np.zeros((n, n))
+        for k in range(F):
+            for a in range(b):
+                for c in range(a + 1):
+                    L[k * b + a, k * b + c] = fdiag[k, a, c]
+            for s_ in range(colptr[k], colptr[k + 1]):
+                i = rows[s_]
+                for a in range(b):
+                    for c in range(b):
+                        L[i * b + a, k * b + c] = foff[s_, a, c]
+        at = np.empty(n, np.int64)
+        gs = np.empty(n)
+        for k in range(F):
+            for l in range(b):
+                at[zindex[k, l]] = k * b + l
+                gs[k * b + l] = g[zindex[k, l]]
+        ok, step, rows4 = dual.solve_dense(L, gs, lo, hi, dlo, dhi, width, at)
+        if ok:
+            for i in range(n):
+                act[i] = 1 if rows4[n + i] else (-1 if rows4[i] else 0)
+                act[n + i] = 1 if rows4[3 * n + i] else (-1 if rows4[2 * n + i] else 0)
+            return DUAL, step, act, faces, 0
     if not has_act:
         act = activeset.predict_active(np.zeros(n), lo, hi, dlo, dhi, width)
-    ok, step, act, faces = activeset.solve_predicted(diag, off, colptr, rows, slot, structural, zindex, position, g,
-                                                     lo, hi, dlo, dhi, act, width, rdiag, roff,
-                                                     activeset.CORRECTIONS)
+    ok, step, act, more = activeset.solve_predicted(diag, off, colptr, rows, slot, structural, zindex, position, g,
+                                                    lo, hi, dlo, dhi, act, width, rdiag, roff, activeset.CORRECTIONS)
+    faces += more
     if ok:
         return ACTIVE_SET, step, act, faces, 0
     iterations = 0
@@ -175,7 +209,7 @@ def run_loop(z, free, hold, tail, head, targets, previous, q, r, Te, v_lim, rate
     non-binding radius ``v_lim + max|z| + 1`` and is accepted whatever J does (it restores
     feasibility). ``history`` (max_iterations + 1,
     7) receives (iteration, objective, predicted, actual, radius, step, accepted) rows; counts
-    (6) the steps per path of :func:`step_qp` (4), face solves, interior-point iterations.
+    (7) the steps per path of :func:`step_qp` (5), face solves, interior-point iterations.
 
     End state HANDOVER: the next step needs what only the Python loop does (a QP that every
     compiled way failed, or a repair of a trial point): the caller continues from z and
@@ -217,8 +251,8 @@ def run_loop(z, free, hold, tail, head, targets, previous, q, r, Te, v_lim, rate
         path, step, new_act, faces, its = step_qp(diag, off, fdiag, foff, g, lo, hi, dlo, dhi, colptr, rows, slot,
                                                   structural, zindex, position, full, width, act, has_act, rdiag,
                                                   roff, kdiag, koff)
-        counts[4] += faces
-        counts[5] += its
+        counts[5] += faces
+        counts[6] += its
         if path == FAILED:
             return HANDOVER, z, J, it - 1, radius
         counts[path] += 1
@@ -304,4 +338,4 @@ def warm_up() -> None:
     run_loop(np.zeros(n), free, hold, tail, head, np.ones(m), np.zeros(n), 1.0, 0.1, 0.1, 1.0, 0.5, NEWTON,
              lay.position, lay.edge_slot, lay.colptr, lay.rows, lay.slot, lay.structural, lay.zindex, lay.full,
              diag, off, *work, np.zeros(n), 1.0, 2.0, 1e-9, 0.01, 0.25, 0.75, 0.5, 2.0, 1e-12, 1e-6, 5, history,
-             np.zeros(6, dtype=np.int64), np.zeros(n), np.inf)
+             np.zeros(7, dtype=np.int64), np.zeros(n), np.inf)

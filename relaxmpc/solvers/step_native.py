@@ -29,7 +29,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from ..kernels import activeset, blocks, blockstep, interior
+from ..kernels import activeset, blocks, blockstep, dual, interior
 from ..kernels import distance as kernels
 from ..kernels.activeset import ActiveSetQP
 from ..kernels.blocks import BlockLayout, block_layout
@@ -111,7 +111,7 @@ class NativeWorkspace:
             self.H = None
             self.active_set = ActiveSetQP(lay, self.width)
         self.paths = dict.fromkeys(blockstep.PATHS, 0)
-        self.counts = np.zeros(6, dtype=np.int64)  # step_qp paths, face solves, interior-point iterations
+        self.counts = np.zeros(7, dtype=np.int64)  # step_qp paths, face solves, interior-point iterations
         self.least_distance = backend == "native-daqp"
         self.A = np.zeros((2 * n, n) if self.least_distance else (0, n))  # least-distance data (DAQP)
         self.f = np.zeros(n)
@@ -193,8 +193,8 @@ class NativeWorkspace:
             self.diag, self.off, self.factor_diag, self.factor_off, self.g, lower[:n], upper[:n], lower[n:],
             upper[n:], lay.colptr, lay.rows, lay.slot, lay.structural, lay.zindex, lay.position, self.full,
             self.width, act, has_act, *self.work)
-        self.counts[4] += faces
-        self.counts[5] += its
+        self.counts[5] += faces
+        self.counts[6] += its
         if path == blockstep.FAILED:
             return None
         self.counts[path] += 1
@@ -213,6 +213,7 @@ kernels.warm_up()  # at import: the first timed solve should not load the compil
 blocks.warm_up()
 activeset.warm_up()
 interior.warm_up()
+dual.warm_up()
 blockstep.warm_up()
 
 
