@@ -3,12 +3,14 @@
 For each fleet size (minimally rigid graphs; complete graphs up to N = 10) the states of a short
 closed loop driven by the default SCP are taken as instances, each with the warm start the loop
 used. Every method solves each instance from that start; step times are wall-clock times of the
-whole ``relaxmpc.solve`` call (median of repeats), and gaps are relative to IPOPT's objective.
+whole ``relaxmpc.solve`` call (median of repeats), speed-ups are against the bare CasADi call of
+IPOPT on the same NLP (its wrapper, ``relaxmpc.solve(method="ipopt")``, is timed beside it), and
+gaps are relative to IPOPT's objective. The transient family (:mod:`relaxmpc.transient`) is
+reported separately (:func:`write_transient_bench`).
 """
 
 from __future__ import annotations
 
-import platform
 import time
 from pathlib import Path
 
@@ -19,9 +21,9 @@ from .io import atomic_write_text, output_folder
 from .results import write_table
 from .sim import paper_scenario, simulate
 from .sim.loop import mpc_problem
-from .solvers import solve
+from .solvers import METHODS, solve
 
-BENCH_COLUMNS = ["n_robots", "graph", "method", "backend", "instances", "median_ms", "p90_ms", "speedup_vs_ipopt",
+BENCH_COLUMNS = ["n_robots", "graph", "method", "backend", "instances", "median_ms", "p90_ms", "speedup_vs_ipopt_raw",
                  "median_gap", "worst_gap", "worse_than_ipopt", "median_iterations"]
 
 
@@ -63,15 +65,41 @@ SLOW = {"cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp"}  # timed once per instance
 
 def methods_for(n_robots: int) -> list[tuple[str, str | None, dict]]:
     """What runs at each size: everything small; the slow CVXPY routes and SLSQP where they
-    finish in reasonable time (OSQP at 1e-10 needs thousands of iterations per QP)."""
-    one = {"starts": 1}  # from the same start as IPOPT: the closed loop's warm-started step
-    entries = [("scp", None, one), ("scp-gn", None, one)]
+    finish in reasonable time (OSQP at 1e-10 needs thousands of iterations per QP). ``scp`` is
+    the default three-start SCP; ``scp-local`` the single start (the closed loop's
+    warm-started step, from the same start as IPOPT); ``ipopt-raw`` the bare CasADi call of the
+    same NLP, beside IPOPT through ``relaxmpc.solve``."""
+    one = {"starts": 1}
+    entries = [("scp", None, {}), ("scp-local", None, {}), ("scp-gn", None, one)]
     if n_robots <= 10:
-        entries += [("scp", "cvxpy-clarabel", one), ("scp", "cvxpy-piqp", one), ("slsqp", None, {})]
+        entries += [("scp-local", "cvxpy-clarabel", {}), ("scp-local", "cvxpy-piqp", {}), ("slsqp", None, {})]
     if n_robots <= 5:
-        entries.append(("scp", "cvxpy-osqp", one))
-    entries.append(("ipopt", None, {"tol": 1e-8}))
+        entries.append(("scp-local", "cvxpy-osqp", {}))
+    entries += [("ipopt", None, {"tol": 1e-8}), ("ipopt-raw", None, {"tol": 1e-8})]
     return entries
+
+
+class _RawResult:
+    """What the benchmark reads from a result, for the raw CasADi call."""
+
+    def __init__(self, problem, out, solver):
+        stats = solver.stats()
+        self.objective = problem.objective(np.array(out["x"]).reshape(-1))
+        self.iterations = int(stats["iter_count"])
+        self.solver = "ipopt (raw CasADi call)"
+
+
+def _timed_raw(problem, repeats, tol):
+    from .solvers import ipopt
+
+    call = ipopt.raw_call(problem, problem.default_guess().reshape(-1), tol=tol)
+    call()
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = call()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)), _RawResult(problem, out, call.solver)
 
 
 def run_bench(sizes=None, progress: bool = True, family: str = "steady", extra=None) -> list[dict]:
@@ -103,8 +131,12 @@ def run_bench(sizes=None, progress: bool = True, family: str = "steady", extra=N
         results = {}
         for method, backend, options in methods_for(n) + [(e.method, e.backend, {}) for e in (extra or [])]:
             reps = 1 if backend in SLOW else repeats
+            if method == "ipopt-raw":
+                if "ipopt" in METHODS:
+                    results[(method, backend)] = [_timed_raw(p, reps, options["tol"]) for p in problems]
+                continue
             results[(method, backend)] = [_timed(p, method, backend, reps, **options) for p in problems]
-        ipopt = results[("ipopt", None)]
+        ipopt = results[("ipopt-raw", None)] if ("ipopt-raw", None) in results else results[("ipopt", None)]
         ipopt_time = np.median([t for t, _ in ipopt])
         for (method, backend), outs in results.items():
             times = np.array([t for t, _ in outs])
@@ -114,7 +146,7 @@ def run_bench(sizes=None, progress: bool = True, family: str = "steady", extra=N
                 "n_robots": n, "graph": graph, "method": method,
                 "backend": backend or outs[0][1].solver, "instances": len(outs),
                 "median_ms": 1e3 * float(np.median(times)), "p90_ms": 1e3 * float(np.percentile(times, 90)),
-                "speedup_vs_ipopt": float(ipopt_time / np.median(times)),
+                "speedup_vs_ipopt_raw": float(ipopt_time / np.median(times)),
                 "median_gap": float(np.median(gaps)), "worst_gap": float(np.max(gaps)),
                 "worse_than_ipopt": int(np.sum(gaps > 1e-6)),
                 "median_iterations": float(np.median([r.iterations for _, r in outs])),
@@ -217,13 +249,17 @@ def write_bench(rows: list[dict], sim: dict, out: Path, family: str = "steady") 
     ax.axhline(50, color="0.5", lw=0.6, ls=":")
     ax.legend(fontsize=6, ncol=2)
     plotting.save_png(fig, out / "scaling.png")
-    lines = [f"machine: {platform.machine()} {platform.processor() or ''}, Python {platform.python_version()}",
-             f"{'N':>3} {'graph':>15} {'method':>11} {'backend':>15} {'median ms':>10} {'x IPOPT':>8} "
+    import datetime
+
+    from .transient import machine
+
+    lines = [f"steady family, {datetime.date.today().isoformat()}, {machine()}",
+             f"{'N':>3} {'graph':>15} {'method':>11} {'backend':>15} {'median ms':>10} {'x IPOPT raw':>11} "
              f"{'worst gap':>10} {'worse':>5} {'iters':>5}"]
     for r in rows:
         lines.append(f"{r['n_robots']:>3} {r['graph']:>15} {r['method']:>11} {r['backend']:>15} "
                      f"{r['median_ms']:>10.3f} "
-                     f"{r['speedup_vs_ipopt']:>8.2f} {r['worst_gap']:>10.1e} {r['worse_than_ipopt']:>5} "
+                     f"{r['speedup_vs_ipopt_raw']:>11.2f} {r['worst_gap']:>10.1e} {r['worse_than_ipopt']:>5} "
                      f"{r['median_iterations']:>5.0f}")
     lines.append(f"200-step paper simulation: distance {sim['distance']:.2f} s, centroid {sim['centroid']:.2f} s")
     text = "\n".join(lines) + "\n"
