@@ -85,6 +85,30 @@ def orientation_flips(log, threshold_deg: float = 90.0) -> int:
     return int(np.sum(np.abs(np.diff(np.degrees(angles))) > threshold_deg))
 
 
+def shape_measures(log) -> dict:
+    """Table III measurements after convergence: orientation spread, shape, scale and
+    position errors."""
+    k = convergence_index(log.error, log.scenario.epsilon)
+    k = 0 if k is None else k
+    f = log.scenario.formation
+    ii = [e[0] for e in f.graph.edges]
+    jj = [e[1] for e in f.graph.edges]
+    p = log.positions[k:]
+    ratio = np.linalg.norm(p[:, jj] - p[:, ii], axis=2) / f.distances
+    scale = np.mean(ratio, axis=1)
+    shape = np.std(ratio / scale[:, None], axis=1)
+    ang = np.unwrap(orientation(log.positions, log.headings)[k:])
+    R = [np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]]) for h in log.headings[k:]]
+    centroid = np.array([(log.positions[k + j].mean(0) - log.positions[k + j, 0]) @ R[j]
+                         for j in range(len(R))])
+    return {
+        "orientation_range_deg": float(np.degrees(ang.max() - ang.min())) if len(ang) else 0.0,
+        "shape_error": float(shape.max()),
+        "scale_error": float(np.max(np.abs(scale - 1))),
+        "centroid_spread_m": float(np.max(np.linalg.norm(centroid - centroid.mean(0), axis=1))),
+    }
+
+
 def summarize(log) -> dict:
     """Metrics of a :class:`~relaxmpc.sim.SimulationLog` as a flat dict (JSON-friendly)."""
     eps = log.scenario.epsilon

@@ -86,6 +86,23 @@ def inputs_figure(logs, titles=None):
     return fig
 
 
+def error_figure(logs, labels, title: str | None = None, ax=None, log_scale: bool = True):
+    """Formation error over time, one line per log (e.g. controllers compared)."""
+    fig = None
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(6.2, 3.0), constrained_layout=True)
+    for log, label in zip(logs, labels):
+        ax.plot(log.times, log.error, lw=1.1, label=label)
+    if log_scale:
+        ax.set_yscale("log")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("formation error [m]")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7)
+    return fig or ax.figure
+
+
 def sensitivity_figure(rows: list[dict]):
     """Per factor value: convergence time (top; x = did not converge) for both strategies and both
     v_lim, and convergence energy at v_lim = 5 m/s (bottom), the two quantities of claim 1."""

@@ -1,6 +1,9 @@
-"""The paper reproduction (``relaxmpc reproduce``): Section IV's tables and figures and the
-studies built on them."""
+"""The paper reproduction (``relaxmpc reproduce``): Section IV's tables and figures, the studies
+built on them, and the paper's perspectives as experiments (:mod:`relaxmpc.paper.extensions`).
+:class:`Run` and :func:`run_all` run closed loops on a local process pool with a resumable
+data-only cache, for studies of one's own."""
 
 from .reproduction import five_robot_scenario, paper_problem, reproduce
+from .runs import Run, run_all
 
-__all__ = ["five_robot_scenario", "paper_problem", "reproduce"]
+__all__ = ["Run", "five_robot_scenario", "paper_problem", "reproduce", "run_all"]

@@ -124,6 +124,7 @@ All CSVs except their timing columns (`*_ms`) are deterministic and checked by t
 | `table3.md` | Table III with measured shape, scale, position and orientation regulation | Table III |
 | `five_robots.csv`, `five_robots.png/.pdf` | N = 5 (Table I): regular pentagon of side 1.5 m, leader at the rear vertex, complete graph | not in the paper (its figures show 3 robots) |
 | `sensitivity.csv`, `sensitivity.png/.pdf` | convergence time when one unspecified choice changes; claims evaluated per case | robustness of the paper's two claims |
+| `extensions/` ([README](extensions/README.md)) | the paper's perspectives as experiments: orientation regulation (`orientation.csv`), offset-free MPC (`integral_action.csv`), unicycle followers (`unicycle.csv`), the absolute formalism (`absolute.csv`), imperfect communication (`communication.csv`), a figure each | Section V's future work and Table III's third row, which the paper does not simulate |
 
 ## Table II
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..formation import Formation
 from ..io import output_folder
-from ..metrics import convergence_energy, convergence_index, orientation
+from ..metrics import convergence_energy, convergence_index, shape_measures
 from ..results import write_table
 from ..sim import Scenario, SinePath, paper_scenario
 from ..sim.loop import mpc_problem
@@ -65,30 +65,6 @@ def claims(rows: list[dict]) -> dict:
     claim2 = math.isfinite(d2["conv_time_s"]) and (
         not math.isfinite(c2["conv_time_s"]) or c2["conv_time_s"] > 2 * d2["conv_time_s"])
     return {"faster_and_cheaper_at_5": claim1, "holds_formation_at_2.3": claim2}
-
-
-def shape_measures(log) -> dict:
-    """Table III measurements after convergence: orientation spread, shape, scale and
-    position errors."""
-    k = convergence_index(log.error, log.scenario.epsilon)
-    k = 0 if k is None else k
-    f = log.scenario.formation
-    ii = [e[0] for e in f.graph.edges]
-    jj = [e[1] for e in f.graph.edges]
-    p = log.positions[k:]
-    ratio = np.linalg.norm(p[:, jj] - p[:, ii], axis=2) / f.distances
-    scale = np.mean(ratio, axis=1)
-    shape = np.std(ratio / scale[:, None], axis=1)
-    ang = np.unwrap(orientation(log.positions, log.headings)[k:])
-    R = [np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]]) for h in log.headings[k:]]
-    centroid = np.array([(log.positions[k + j].mean(0) - log.positions[k + j, 0]) @ R[j]
-                         for j in range(len(R))])
-    return {
-        "orientation_range_deg": float(np.degrees(ang.max() - ang.min())) if len(ang) else 0.0,
-        "shape_error": float(shape.max()),
-        "scale_error": float(np.max(np.abs(scale - 1))),
-        "centroid_spread_m": float(np.max(np.linalg.norm(centroid - centroid.mean(0), axis=1))),
-    }
 
 
 # ---------------------------------------------------------------------------- sensitivity
@@ -187,7 +163,8 @@ COMPUTE_COLUMNS = ["strategy", "backend", "mean_solve_ms", "median_solve_ms", "p
 
 
 def reproduce(out: Path, workers: int | None = None, progress: bool = True, certify: bool = False) -> dict:
-    """Regenerate every table and figure of the paper's Section IV into ``out``.
+    """Regenerate every table and figure of the paper's Section IV into ``out``, and the
+    perspectives' experiments into ``out/extensions`` (:mod:`relaxmpc.paper.extensions`).
 
     Finished runs are cached in ``out/.cache`` while the command runs, so a killed reproduction
     resumes; the cache is removed when everything is written.
@@ -220,6 +197,9 @@ def reproduce(out: Path, workers: int | None = None, progress: bool = True, cert
     summary = {"table2": rows, "claims": claims(rows), "five_robots": five_rows,
                "five_claims": claims(five_rows), "sensitivity": sens, "compute": compute,
                "measures": measures, "measures_2.3": measures_23}
+    from .extensions import run_extensions
+
+    summary["extensions"] = run_extensions(out / "extensions", workers, progress, cache)
     write_reports(out, summary)
     shutil.rmtree(cache, ignore_errors=True)
     return summary

@@ -31,7 +31,8 @@ LOG_ARRAYS = ("times", "positions", "inputs", "commands", "headings", "error", "
 @dataclass(frozen=True)
 class Run:
     """One closed-loop run; ``keep_log`` returns the whole log, else metrics only; ``method``,
-    ``backend`` and ``solver_options`` go to :func:`relaxmpc.sim.simulate`."""
+    ``backend``, ``solver_options`` and ``solve_fn`` (a module-level function, so that the run
+    can go to a worker process) go to :func:`relaxmpc.sim.simulate`."""
 
     scenario: Scenario
     strategy: str
@@ -40,12 +41,13 @@ class Run:
     tags: dict = field(default_factory=dict)
     method: str | None = None
     solver_options: tuple = ()
+    solve_fn: object = None
 
 
 def execute(run: Run):
     """``(metrics, log or None)`` of one run."""
     log = simulate(run.scenario, run.strategy, method=run.method, backend=run.backend,
-                   solver_options=dict(run.solver_options))
+                   solver_options=dict(run.solver_options), solve_fn=run.solve_fn)
     return log.metrics(), (log if run.keep_log else None)
 
 

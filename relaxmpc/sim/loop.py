@@ -94,7 +94,8 @@ def _single_start(method, options: dict, v_lim: float) -> None:
     if entry is None or entry.settings is None:
         return
     fields = getattr(entry.settings, "__dataclass_fields__", {})
-    if "starts" in fields and "starts" not in entry.preset:
+    counted = "starts" in fields and isinstance(fields["starts"].default, int)  # (IPOPT's is "given" | "best")
+    if counted and "starts" not in entry.preset:
         options.setdefault("starts", 1)
     if "initial_radius" in fields and "initial_radius" not in entry.preset:
         options.setdefault("initial_radius", v_lim)

@@ -250,7 +250,7 @@ class NativeDistanceStep:
         n = ws.n
         self.free = parts.free_features
         self.targets = parts.squared_targets
-        self.previous = np.ascontiguousarray(problem.previous_inputs[1:].reshape(-1))
+        self.previous = np.array(problem.previous_inputs[1:].reshape(-1))  # writeable: the kernels' warm-up types
         self.X, self.res, self.inc = np.empty_like(self.free), np.empty(self.free.shape[:2]), np.empty(n)
         self.X_new, self.res_new, self.inc_new = np.empty_like(self.X), np.empty_like(self.res), np.empty(n)
         self.X_ext, self.res_ext, self.inc_ext = np.empty_like(self.X), np.empty_like(self.res), np.empty(n)
