@@ -9,15 +9,32 @@ from .relaxations import RELAXATIONS, bound
 from .sim.loop import mpc_problem
 
 
+def sample_data(log, k: int) -> tuple:
+    """``(scenario, t, positions, previous_inputs, warm-start plan)`` of sample ``k`` of a logged
+    run (world frame): what :func:`logged_problem` needs, picklable for worker processes."""
+    sc = log.scenario
+    if k:
+        previous = log.inputs[k - 1]
+    else:
+        previous = np.zeros_like(log.inputs[0]) if sc.initial_inputs is None else np.asarray(sc.initial_inputs)
+    plan = None if k == 0 else np.concatenate([log.plans[k - 1][1:], log.plans[k - 1][-1:]])
+    return sc, k * sc.sample_time, np.asarray(log.positions[k]), np.asarray(previous), plan
+
+
+def logged_problem(data: tuple, strategy: str = "distance"):
+    """The MPC problem a perfectly measured closed loop solved at a sample (:func:`sample_data`)."""
+    sc, t, positions, previous, plan = data
+    problem, _ = mpc_problem(sc, strategy, t, positions, previous, plan)
+    return problem
+
+
 def bounds_along(log, every: int = 10, relaxation: str = "shor-rlt", solver: str = "clarabel") -> list[dict]:
     """Rows ``(k, t, objective, lower_bound, certified, certified_gap, bound_time_s)`` at every
     ``every``-th sample of a distance-strategy run with perfect measurements."""
     rows = []
     sc = log.scenario
     for k in range(0, len(log.inputs), every):
-        previous = log.inputs[k - 1] if k else np.zeros_like(log.inputs[0])
-        plan = None if k == 0 else np.concatenate([log.plans[k - 1][1:], log.plans[k - 1][-1:]])
-        problem, _ = mpc_problem(sc, "distance", k * sc.sample_time, log.positions[k], previous, plan)
+        problem = logged_problem(sample_data(log, k))
         name = relaxation if problem.input_set in RELAXATIONS[relaxation].capabilities.input_sets else "shor"
         b = bound(problem, name, solver)
         objective = log.solver[k]["objective"] if log.strategy == "distance" else np.nan

@@ -60,10 +60,20 @@ def _reject_constant(token: str):
     raise ValueError(f"{token} is not valid JSON")
 
 
+def _unique_keys(pairs):
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
 def parse_json(text: str, where: str) -> Any:
-    """Strict JSON (no NaN/Infinity tokens), with one-line errors naming ``where``."""
+    """Strict JSON (no NaN/Infinity tokens, no duplicate keys), with one-line errors naming
+    ``where``."""
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         raise InvalidInputError("instance", f"{where} is not valid JSON (line {exc.lineno}, column {exc.colno}: "
                                             f"{exc.msg})") from None

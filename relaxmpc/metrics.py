@@ -85,6 +85,28 @@ def orientation_flips(log, threshold_deg: float = 90.0) -> int:
     return int(np.sum(np.abs(np.diff(np.degrees(angles))) > threshold_deg))
 
 
+def handedness_flips(positions: np.ndarray, significant: float = 0.1) -> int:
+    """How often the formation changes handedness (becomes its mirror image): sign changes of the
+    signed area of robots 0, 1, 2, counted only where ``|area|`` exceeds ``significant`` times its
+    largest value over the run (collinear moments do not count)."""
+    p = np.asarray(positions, dtype=float)
+    if p.shape[1] < 3:
+        return 0
+    a, b = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    area = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    scale = float(np.max(np.abs(area))) if area.size else 0.0
+    signs = np.sign(area[np.abs(area) > significant * scale]) if scale > 0 else np.array([])
+    return int(np.sum(signs[1:] != signs[:-1]))
+
+
+def max_input_change(inputs: np.ndarray) -> float:
+    """The largest ``||u_i(k) - u_i(k-1)||_2`` over followers and samples (m/s), the first
+    sample counted from rest."""
+    u = np.asarray(inputs, dtype=float)[:, 1:]
+    du = np.diff(np.concatenate([np.zeros_like(u[:1]), u]), axis=0)
+    return float(np.max(np.linalg.norm(du, axis=-1))) if du.size else 0.0
+
+
 def shape_measures(log) -> dict:
     """Table III measurements after convergence: orientation spread, shape, scale and
     position errors."""

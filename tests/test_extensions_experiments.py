@@ -77,9 +77,10 @@ def test_drift_estimate_converges_to_the_true_drift():
 
 
 def test_ipopt_runs_in_the_closed_loop():
-    log = rm.simulate(rm.paper_scenario(duration=0.3), "distance", method="ipopt")
+    sc = rm.paper_scenario(duration=0.3, solve_mode="warm-start")  # both from the warm start alone
+    log = rm.simulate(sc, "distance", method="ipopt")
     assert all(r["status"] == "optimal" for r in log.solver)
-    reference = rm.simulate(rm.paper_scenario(duration=0.3), "distance")
+    reference = rm.simulate(sc, "distance")
     np.testing.assert_allclose(log.positions, reference.positions, atol=1e-5)  # the same MPC, another solver
 
 

@@ -117,6 +117,15 @@ def test_deeply_nested_and_huge_integer_json_are_exit_2(tmp_path):
         assert one_line_error(code, err), err
 
 
+def test_duplicate_json_keys_are_refused_naming_the_key(tmp_path, instance):
+    """A file with a key given twice is ambiguous (json.loads keeps the last one silently)."""
+    text = json.dumps(instance)[:-1] + ', "sample_time": 0.1}'
+    path = tmp_path / "dup.json"
+    path.write_text(text)
+    code, _, err = cli("solve", str(path))
+    assert one_line_error(code, err) and "duplicate key 'sample_time'" in err, err
+
+
 def test_resource_estimates_refuse_before_allocating():
     big = rm.Formation.regular_polygon(2000, 1.0, rm.Graph.minimally_rigid(2000).edges)
     with pytest.raises(rm.ResourceLimitError, match="robots exceed"):

@@ -176,9 +176,19 @@ def test_default_scp_escapes_the_paper_problems_worse_stationary_point(paper_fir
     assert default.stats["starts"] == 3  # given = held = zero at t = 0: two seeded random starts
 
 
-def test_closed_loop_runs_scp_from_its_warm_start_alone():
+def test_closed_loop_solve_modes():
+    """The default multi-start mode is SCP's default starts; warm-start mode is one start; an
+    explicit ``starts`` wins over the mode."""
     sc = rm.sim.paper_scenario().with_(duration=0.15)
-    default, single = rm.sim.simulate(sc), rm.sim.simulate(sc, solver_options={"starts": 1})
-    multi = rm.sim.simulate(sc, solver_options={"starts": 3})
-    np.testing.assert_array_equal(default.inputs, single.inputs)
-    assert not np.allclose(default.inputs[0], multi.inputs[0])  # t = 0: another basin
+    default, multi = rm.sim.simulate(sc), rm.sim.simulate(sc, solver_options={"starts": 3})
+    warm = rm.sim.simulate(sc, solve_mode="warm-start")
+    single = rm.sim.simulate(sc, solver_options={"starts": 1})
+    np.testing.assert_array_equal(default.inputs, multi.inputs)
+    np.testing.assert_array_equal(warm.inputs, single.inputs)
+    assert not np.allclose(default.inputs[0], warm.inputs[0])  # t = 0: another basin
+    assert default.solver[0]["objective"] == pytest.approx(49.0153, abs=1e-3)  # the certified optimum
+    assert warm.solver[0]["objective"] == pytest.approx(59.2653, abs=1e-3)
+    with pytest.raises(rm.InvalidInputError, match="solve_mode"):
+        rm.sim.simulate(sc, solve_mode="best")
+    with pytest.raises(rm.InvalidInputError, match="solver.mode"):
+        sc.with_(solve_mode="best")

@@ -38,10 +38,16 @@ STATIC_WINDOW = 2.0  # s: static error = mean formation error over the last seco
 OMEGA_MAX = (1.0, 2.0, 4.0)  # rad/s
 DELAYS = (0, 1, 2, 4)
 LOSSES = (0.0, 0.1, 0.3)
+SOLVE_MODE = "warm-start"  # the Section IV runs' mode, so that each baseline row is Table II's
+
+
+def scenario(**changes):
+    """The paper scenario (SPEC defaults) in the Section IV runs' solve mode, with ``changes``."""
+    return rm.paper_scenario(**{"solve_mode": SOLVE_MODE, **changes})
 
 
 def _formation() -> rm.Formation:
-    return rm.paper_scenario().formation
+    return scenario().formation
 
 
 def leader_bearings(formation: rm.Formation) -> np.ndarray:
@@ -87,10 +93,10 @@ def orientation_runs() -> list[Run]:
     f = _formation()
     term = rm.BearingTracking.from_formation(f, weight=BEARING_WEIGHT)
     cone = rm.BearingCone(edges=((0, 1), (0, 2)), bearings=leader_bearings(f), half_angle_deg=CONE_HALF_ANGLE,
-                          steps=(rm.paper_scenario().prediction_horizon,))
+                          steps=(scenario().prediction_horizon,))
     runs = []
     for v in (5.0, 2.3):
-        base = rm.paper_scenario(v_lim=v)
+        base = scenario(v_lim=v)
         tags = {"experiment": "orientation", "v_lim": v}
         runs += [Run(base, "distance", keep_log=True, tags={**tags, "strategy": "distance", "variant": "none"}),
                  Run(base.with_(extra_costs=(term,)), "distance", keep_log=True,
@@ -117,7 +123,7 @@ def integral_runs() -> list[Run]:
     truly static steady state) and on the paper's sine path."""
     runs = []
     for path_name, path in (("straight", rm.sim.StraightPath()), ("sine", rm.sim.SinePath())):
-        base = rm.paper_scenario(path=path)
+        base = scenario(path=path)
         cases = [("none", 0.0, base)]
         cases += [("drift", d, base.with_(plant=rm.sim.SingleIntegratorPlant(disturbance=drifts(d))))
                   for d in DRIFT_LEVELS]
@@ -140,11 +146,11 @@ def unicycle_runs(include_ipopt: bool = True) -> list[Run]:
     for omega in OMEGA_MAX:
         model = rm.Unicycle(v_max=5.0, omega_max=omega, a_max=15.0, alpha_max=30.0)
         tags = {"experiment": "unicycle", "omega_max": omega}
-        lookahead = rm.paper_scenario(plant=rm.sim.LookaheadUnicyclePlant(model=model),
+        lookahead = scenario(plant=rm.sim.LookaheadUnicyclePlant(model=model),
                                       initial_headings=(0.0, 0.0, 0.0))
         runs.append(Run(lookahead, "distance", keep_log=True,
                         tags={**tags, "controller": "holonomic-lookahead", "method": "scp"}))
-        mpc = rm.paper_scenario(model=model, input_limits=model.input_limits(0.05),
+        mpc = scenario(model=model, input_limits=model.input_limits(0.05),
                                 plant=rm.sim.UnicyclePlant(model=model), initial_headings=(0.0, 0.0, 0.0))
         runs.append(Run(mpc, "distance", keep_log=True, tags={**tags, "controller": "unicycle-mpc", "method": "scp"}))
         if include_ipopt and "ipopt" in rm.METHODS:
@@ -155,7 +161,7 @@ def unicycle_runs(include_ipopt: bool = True) -> list[Run]:
 
 def absolute_runs() -> list[Run]:
     """The three formalisms of Table III at v_lim 5 and 2.3."""
-    return [Run(rm.paper_scenario(v_lim=v), s, keep_log=True, tags={"experiment": "absolute", "strategy": s,
+    return [Run(scenario(v_lim=v), s, keep_log=True, tags={"experiment": "absolute", "strategy": s,
                                                                      "v_lim": v})
             for v in (5.0, 2.3) for s in ("absolute", "centroid", "distance")]
 
@@ -169,7 +175,7 @@ def communication_runs() -> list[Run]:
             for p in LOSSES:
                 plant = rm.sim.LossyChannel(loss_probability=p, seed=7) if p > 0 else None
                 estimator = rm.sim.DelayedMeasurement(delay=d) if d > 0 else None
-                sc = rm.paper_scenario(plant=plant, estimator=estimator)
+                sc = scenario(plant=plant, estimator=estimator)
                 runs.append(Run(sc, strategy, keep_log=True,
                                 tags={"experiment": "communication", "strategy": strategy, "delay_samples": d,
                                       "loss_probability": p}))
@@ -331,9 +337,13 @@ def readme(tables: dict, verdict: dict) -> str:
               "degrees that can be met from the current state (`tightest_cone`); `cones held` is the share of "
               f"samples after convergence at which both leader edges lie within {CONE_HALF_ANGLE:g} degrees. The "
               "formation then converges in shape first and turns into its orientation afterwards, so the largest "
-              "orientation error after convergence stays well above the cost term's: a different trade-off "
-              "(at 5 m/s it even converges sooner and with less energy than without regulation), not the 0.2x "
-              "the cost term reaches.", "",
+              "orientation error after convergence stays well above the cost term's: a different trade-off, not "
+              "the 0.2x the cost term reaches (at 5 m/s: "
+              f"{_fmt(o[('distance', 'constraint', 5.0)]['conv_time_s'], 2)} s and energy "
+              f"{_fmt(o[('distance', 'constraint', 5.0)]['energy'], 1)} against "
+              f"{_fmt(o[('distance', 'none', 5.0)]['conv_time_s'], 2)} s and "
+              f"{_fmt(o[('distance', 'none', 5.0)]['energy'], 1)} without regulation; at 2.3 m/s "
+              f"{_fmt(o[('distance', 'constraint', 2.3)]['conv_time_s'], 2)} s).", "",
               "## Offset-free MPC (`integral_action.csv`, `integral_action.png`)", "",
               "Disturbances: heterogeneous constant follower drifts (follower i at `level (1 - 0.4 (i - 1))` m/s, "
               "each in its own direction) and a leader prediction biased by a constant input error; `offset-free` "

@@ -124,6 +124,9 @@ All CSVs except their timing columns (`*_ms`) are deterministic and checked by t
 | `table3.md` | Table III with measured shape, scale, position and orientation regulation | Table III |
 | `five_robots.csv`, `five_robots.png/.pdf` | N = 5 (Table I): regular pentagon of side 1.5 m, leader at the rear vertex, complete graph | not in the paper (its figures show 3 robots) |
 | `sensitivity.csv`, `sensitivity.png/.pdf` | convergence time when one unspecified choice changes; claims evaluated per case | robustness of the paper's two claims |
+| `table2_modes.csv` | Table II by solve mode (warm-start, multi-start, certified) with continuity (largest input change, orientation and handedness flips), the closed-loop cost Σ_k J_k and the samples certified globally optimal | beside Table II: see "Solve modes" below |
+| `table2_certificates.csv`, `table2_certificates.json` | per sample of the multi-start runs: J, the Shor-RLT and moment2 lower bounds, the gap; the JSON stores the bounds (recomputed by `relaxmpc reproduce --certify`) | |
+| `paper_match.csv`, [`paper_match.md`](paper_match.md) | the paper's open choices scanned jointly: the variants closest to all four Table II values, defensible or not | Table II |
 | `extensions/` ([README](extensions/README.md)) | the paper's perspectives as experiments: orientation regulation (`orientation.csv`), offset-free MPC (`integral_action.csv`), unicycle followers (`unicycle.csv`), the absolute formalism (`absolute.csv`), imperfect communication (`communication.csv`), a figure each | Section V's future work and Table III's third row, which the paper does not simulate |
 
 ## Table II
@@ -141,6 +144,9 @@ matters most: at 0.02 m instead of 0.05 m the strategies "converge" only after
 {min(tight):.2f}-{max(tight):.2f} s, because the formation error oscillates around 0.02 m along the curved
 path (final error {d5['final_error_m']:.4f} m, larger in the bends).
 
+## Solve modes
+
+{modes_markdown(summary['modes'], summary['certificates'])}
 ## Solve times
 
 Distance-to-centroid ratio of mean solve time per sample: {'; '.join(ratio_lines)}. The paper
@@ -181,9 +187,103 @@ converges in every case.
 """
 
 
+def modes_markdown(rows: list[dict], samples: list[dict]) -> str:
+    """The solve-mode table and what it shows (``samples``: the per-sample certificates)."""
+    get = {(r["mode"], r["strategy"], r["v_lim"]): r for r in rows}
+    lines = ["| mode | strategy | v_lim | conv. time [s] | energy | Σ_k J_k | max Δu [m/s] | flips (orient./hand.) "
+             "| samples certified |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["strategy"] == "centroid" and r["mode"] != "certified":
+            continue
+        cert = f"{r['samples_certified']}/{r['samples_total']} (transient {r['transient_certified']}/" \
+               f"{r['transient_samples']})" if r["mode"] == "certified" else ""
+        lines.append(f"| {r['mode'] if r['strategy'] == 'distance' else 'all (convex)'} | {r['strategy']} | "
+                     f"{r['v_lim']:g} | {_num(r['conv_time_s'], 2)} | {r['energy']:.1f} | {r['closed_loop_cost']:.1f} | "
+                     f"{r['max_input_change']:.3f} | {r['orientation_flips']}/{r['handedness_flips']} | {cert} |")
+    w5, m5 = get[("warm-start", "distance", 5.0)], get[("multi-start", "distance", 5.0)]
+    w2, m2 = get[("warm-start", "distance", 2.3)], get[("multi-start", "distance", 2.3)]
+    c5, c2 = get[("certified", "distance", 5.0)], get[("certified", "distance", 2.3)]
+    drop = [1 - m["closed_loop_cost"] / w["closed_loop_cost"] for w, m in ((w5, m5), (w2, m2))]
+    by_moment2 = [f"t = {s['t']:.2f} s at {s['v_lim']:g} m/s" for s in samples
+          if math.isfinite(s["moment2_bound"]) and s["certified"] and s["moment2_bound"] >= s["shor_rlt_bound"]]
+    min_margin = min(s["objective"] - s["lower_bound"] for s in samples if math.isfinite(s["lower_bound"]))
+    return "\n".join(lines) + f"""
+
+Solving every sample from the method's default starts instead of the warm start alone lowers the
+closed-loop cost Σ_k J_k by {100 * drop[0]:.0f} % at 5 m/s and {100 * drop[1]:.0f} % at 2.3 m/s, converges sooner
+({_num(m5['conv_time_s'], 2)} s against {_num(w5['conv_time_s'], 2)} s at 5 m/s) with less energy
+({m5['energy']:.1f} against {w5['energy']:.1f}), and is as smooth: the largest input change between samples
+is {m5['max_input_change']:.3f} m/s in both modes (the rate limit, reached in the first samples), and no run
+switches orientation or handedness after the formation has formed. The reason given before for one start
+(the plan "would jump between mirror-image basins") is not borne out, so the closed loop's default is now
+`solve_mode="multi-start"`; the Section IV runs above keep the warm-start mode so that Table II is
+unchanged. The multi-start runs reach the formation's mirror image of the warm-start runs (the handedness
+of the SPEC's P*), a basin the warm start never leaves.
+
+Certificates: at every sample a Shor-RLT bound, and on the transient a moment2 bound where Shor-RLT
+does not certify; a sample counts when (J - LB)/max(1, |J|) ≤ 1e-4. {c5['samples_certified']}/{c5['samples_total']}
+samples are certified at 5 m/s and {c2['samples_certified']}/{c2['samples_total']} at 2.3 m/s (transient:
+{c5['transient_certified']}/{c5['transient_samples']} and {c2['transient_certified']}/{c2['transient_samples']}).
+moment2 certifies {', '.join(by_moment2) if by_moment2 else 'no sample'} (at 5 m/s the t = 0 problem's J = 49.015, the
+global optimum the warm start misses); on the other transient problems Clarabel stops at
+"optimal_inaccurate" after ~30 iterations with the SOS multiplier far below J (SCS does worse), so
+their exact bound is loose and they stay uncertified. After convergence J is small (1e-4 to 0.1)
+and the Shor-RLT gap (1e-3 to 1e-2, absolute) is larger than the 1e-4 asked, except on the straight
+stretches. Uncertified is not suboptimal: no bound exceeds the multi-start SCP's J
+(smallest J - LB over all samples: {min_margin:.2e}).
+"""
+
+
+def paper_match_markdown(rows: list[dict], summary: dict) -> str:
+    """``paper_match.md``: the joint scan and what it shows."""
+    best, best_d, default = summary["best"], summary["best_defensible"], summary["default"]
+
+    def values(r):
+        return (f"distance {_num(r['distance_conv_time_s'], 2)} s / {r['distance_energy']:.1f}, centroid "
+                f"{_num(r['centroid_conv_time_s'], 2)} s / {r['centroid_energy']:.1f} "
+                f"(largest error {100 * r['max_relative_error']:.1f} %)")
+
+    effects = ["| choice | value | defensible | best score with the others defensible |", "|---|---|---|---|"]
+    for e in summary["factor_effects"]:
+        effects.append(f"| {e['factor']} | {e['value']} | {'yes' if e['defensible'] else 'no'} | "
+                       f"{100 * e['best_score']:.1f} % |")
+    return f"""# The closest reproduction of Table II
+
+The paper's choices it leaves open were scanned **jointly** ({summary['runs']} closed-loop runs,
+{summary['variants']} variants: initial inputs × leader gain × rate-limit reading × the distance MPC's solve
+mode × the centroid MPC's target positions P* × convergence threshold × convergence definition ×
+energy definition). A variant's score is its largest relative error over the four published values
+(distance 0.45 s / 42, centroid 1.05 s / 91 at v_lim = 5 m/s). Each value is marked a defensible reading
+of the text or not, with its reason (`paper_match.csv`, column `description`).
+
+- SPEC default: {values(default)}.
+- Best defensible variant: {values(best_d)}.
+  {best_d['description']}.
+- Best variant of all: {values(best)}.
+  {best['description']}.
+
+**Result.** {'A defensible variant is within 10 % of all four values.' if summary['within_goal'] else
+'No defensible variant comes within 10 % of all four values.'} The distance strategy is matched exactly by
+defensible readings (0.45 s and ~41 against 42: a leader gain of 4 1/s and a 0.1 m threshold), but
+under the same readings the centroid strategy converges in ~0.9 s with energy ~113 against 91: its
+energy is the value no defensible reading brings down. The variants that reach the centroid's energy
+place its targets *behind* the leader (which contradicts the paper's Fig. 3 discussion, where the
+robot starting on the left cannot reach its target without saturating: targets ahead), or read the
+rate limit as 15 m/s per step, or start the followers moving. The published pair is consistent with a
+different placement of P* than the one the text implies, or with an unreported detail of the
+centroid MPC (e.g. its frame's orientation during the transient).
+
+How much each value can bring when the other choices are picked jointly among the defensible ones:
+
+{chr(10).join(effects)}
+"""
+
+
 def write_reports(out: Path, summary: dict) -> None:
     out = Path(out)
     atomic_write_text(out / "table2.md", "# Table II (reproduced)\n\n" + table2_markdown(summary["table2"],
                                                                                        summary["claims"]))
     atomic_write_text(out / "table3.md", table3_markdown(summary["measures"], summary["measures_2.3"]))
     atomic_write_text(out / "README.md", readme_markdown(summary))
+    if "paper_match" in summary:
+        atomic_write_text(out / "paper_match.md", paper_match_markdown(*summary["paper_match"]))

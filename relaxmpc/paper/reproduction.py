@@ -20,6 +20,7 @@ from .runs import Run, run_all
 TABLE2_COLUMNS = ["strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
                   "mean_solve_ms"]
 TIMING_COLUMNS = {"mean_solve_ms", "median_solve_ms", "p95_solve_ms", "wall_s"}
+SECTION_IV_MODE = "warm-start"  # the first round's Table II, kept (issue: the new tables sit beside it)
 COMPUTE_BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 
 
@@ -31,10 +32,16 @@ def paper_problem(strategy: str = "distance", v_lim: float = 5.0):
     return problem
 
 
+def section_iv_scenario(v_lim: float = 5.0, **changes) -> Scenario:
+    """The paper scenario as the Section IV reproduction runs it: SPEC defaults, solved in the
+    ``warm-start`` mode (Table II as first reproduced; the other modes are in ``table2_modes``)."""
+    return paper_scenario(v_lim=v_lim, **{"solve_mode": SECTION_IV_MODE, **changes})
+
+
 def five_robot_scenario(v_lim: float = 5.0) -> Scenario:
     """N = 5 (Table I): a regular pentagon of side 1.5 m with the leader at its rear vertex,
     complete graph; robots start on the line 1 m above the path start, 1.5 m apart."""
-    return paper_scenario(
+    return section_iv_scenario(
         v_lim=v_lim, formation=Formation.regular_polygon(5, side=1.5),
         initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0], [-3.0, 1.0], [3.0, 1.0]]),
         name="five_robots")
@@ -70,7 +77,7 @@ def claims(rows: list[dict]) -> dict:
 # ---------------------------------------------------------------------------- sensitivity
 def sensitivity_configs() -> list[tuple[str, object, Scenario]]:
     """Each factor the paper leaves open, one value at a time around the SPEC defaults."""
-    base = paper_scenario()
+    base = section_iv_scenario()
     configs: list[tuple[str, object, Scenario]] = []
     rng = np.random.default_rng(2024)
     for seed in range(6):
@@ -130,7 +137,7 @@ SENSITIVITY_COLUMNS = ["factor", "value", "strategy", "v_lim", "conv_time_s", "e
 # ---------------------------------------------------------------------------- reproduction
 def main_runs(workers=None, progress=True, cache: Path | None = None):
     """The four Table II runs (logs kept) and their rows."""
-    runs = [Run(paper_scenario(v_lim=v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
+    runs = [Run(section_iv_scenario(v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
     outs = run_all(runs, workers, progress, desc="table II", cache=cache)
     logs = {(r.strategy, r.scenario.v_lim): log for r, (_, log) in zip(runs, outs)}
     return [table2_row(m) for m, _ in outs], logs
@@ -145,7 +152,7 @@ def five_robot_runs(workers=None, progress=True, cache: Path | None = None):
 
 def compute_rows(workers=None, progress=True, cache: Path | None = None) -> list[dict]:
     """Solve-time statistics per strategy and solver route on the v_lim = 5 paper run."""
-    runs = [Run(paper_scenario(), s, backend=b) for b in COMPUTE_BACKENDS for s in ("distance", "centroid")]
+    runs = [Run(section_iv_scenario(), s, backend=b) for b in COMPUTE_BACKENDS for s in ("distance", "centroid")]
     outs = run_all(runs, workers, progress, desc="solver routes", cache=cache)
     rows = []
     for run, (m, _) in zip(runs, outs):
@@ -163,8 +170,11 @@ COMPUTE_COLUMNS = ["strategy", "backend", "mean_solve_ms", "median_solve_ms", "p
 
 
 def reproduce(out: Path, workers: int | None = None, progress: bool = True, certify: bool = False) -> dict:
-    """Regenerate every table and figure of the paper's Section IV into ``out``, and the
-    perspectives' experiments into ``out/extensions`` (:mod:`relaxmpc.paper.extensions`).
+    """Regenerate every table and figure of the paper's Section IV into ``out``, Table II by solve
+    mode (:mod:`relaxmpc.paper.modes`; ``certify`` computes the moment2 bounds missing from
+    ``out/table2_certificates.json``, ~40 s each), the joint scan towards the paper's values
+    (:mod:`relaxmpc.paper.match`), and the perspectives' experiments into ``out/extensions``
+    (:mod:`relaxmpc.paper.extensions`).
 
     Finished runs are cached in ``out/.cache`` while the command runs, so a killed reproduction
     resumes; the cache is removed when everything is written.
@@ -197,6 +207,16 @@ def reproduce(out: Path, workers: int | None = None, progress: bool = True, cert
     summary = {"table2": rows, "claims": claims(rows), "five_robots": five_rows,
                "five_claims": claims(five_rows), "sensitivity": sens, "compute": compute,
                "measures": measures, "measures_2.3": measures_23}
+    from .match import PAPER_MATCH_COLUMNS, paper_match
+    from .modes import SAMPLE_COLUMNS, TABLE2_MODES_COLUMNS, table2_modes
+
+    modes, samples = table2_modes(out, workers, progress, cache, certify=certify)
+    write_csv(out / "table2_modes.csv", modes, TABLE2_MODES_COLUMNS)
+    write_csv(out / "table2_certificates.csv", samples, SAMPLE_COLUMNS)
+    summary["modes"], summary["certificates"] = modes, samples
+    match_rows, match_summary = paper_match(workers, progress, cache)
+    write_csv(out / "paper_match.csv", match_rows, PAPER_MATCH_COLUMNS)
+    summary["paper_match"] = (match_rows, match_summary)
     from .extensions import run_extensions
 
     summary["extensions"] = run_extensions(out / "extensions", workers, progress, cache)

@@ -22,7 +22,7 @@ from ..solvers import METHODS, default_method, solve
 from .estimators import PerfectMeasurement
 from .leader import LeaderTracker
 from .plant import SingleIntegratorPlant
-from .scenario import Scenario
+from .scenario import SOLVE_MODES, Scenario
 from .strategies import STRATEGIES, MPCContext
 
 FAILED = ("solver_error", "infeasible", "invalid_input")
@@ -86,16 +86,17 @@ class SimulationLog:
         return table_text(rows, ["k", "t"] + pos + inp + ["formation_error_m"] + keys, digits=10)
 
 
-def _single_start(method, options: dict, v_lim: float) -> None:
-    """The closed loop runs SCP from its warm start alone (``starts=1``), with the whole input
-    box as its first trust region (``initial_radius=v_lim``, as in the paper runs), unless asked
-    otherwise (see the README, "Choices")."""
+def _closed_loop_settings(method, options: dict, v_lim: float, mode: str) -> None:
+    """The closed loop's SCP settings: in ``"warm-start"`` mode one start from the warm start
+    (``starts=1``), in ``"multi-start"`` mode the method's default starts; the whole input box as
+    the first trust region (``initial_radius=v_lim``, as in the paper runs); options the user gave
+    win."""
     entry = METHODS[method] if isinstance(method, str) and method in METHODS else None
     if entry is None or entry.settings is None:
         return
     fields = getattr(entry.settings, "__dataclass_fields__", {})
     counted = "starts" in fields and isinstance(fields["starts"].default, int)  # (IPOPT's is "given" | "best")
-    if counted and "starts" not in entry.preset:
+    if mode == "warm-start" and counted and "starts" not in entry.preset:
         options.setdefault("starts", 1)
     if "initial_radius" in fields and "initial_radius" not in entry.preset:
         options.setdefault("initial_radius", v_lim)
@@ -154,7 +155,7 @@ def _context(sc, t, k, estimate, previous, plan_world, drift, predictor):
 
 def simulate(scenario: Scenario, strategy: str | None = None, method=None, backend: str | None = None,
              solver_options: dict | None = None, progress: bool = False, solve_fn=None, plant=None,
-             estimator=None, leader_predictor=None, builder=None) -> SimulationLog:
+             estimator=None, leader_predictor=None, builder=None, solve_mode: str | None = None) -> SimulationLog:
     """Run the closed loop with one MPC solve per sample.
 
     Parameters
@@ -163,8 +164,11 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     strategy : str, optional
         A registered strategy (default: the scenario's).
     method, backend, solver_options :
-        Passed to :func:`relaxmpc.solve` (default: the scenario's). SCP runs from the warm start
-        alone (``starts=1``) unless ``solver_options`` says otherwise.
+        Passed to :func:`relaxmpc.solve` (default: the scenario's).
+    solve_mode : {"multi-start", "warm-start"}, optional
+        Default the scenario's (``"multi-start"``): the method's default starts at every sample
+        (the shifted previous plan among them), or the warm start alone (``starts=1``); a
+        ``starts`` in ``solver_options`` wins.
     progress : bool
         Show a progress bar.
     solve_fn : callable, optional
@@ -193,6 +197,9 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
                                     f"unknown strategy {name!r}; available: {', '.join(STRATEGIES.names())}")
         builder = STRATEGIES[name]
     method = method if method is not None else sc.method
+    mode = solve_mode if solve_mode is not None else sc.solve_mode
+    if mode not in SOLVE_MODES:
+        raise InvalidInputError("solve_mode", f"must be one of {', '.join(SOLVE_MODES)}, got {mode!r}")
     backend = backend if backend is not None else sc.backend
     options = dict(sc.solver_options)
     options.update(solver_options or {})
@@ -217,7 +224,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     plans = np.zeros((K, Nc, N - 1, 2))
     records: list[dict] = []
     estimates: list = []
-    previous = np.zeros((N, 2))
+    previous = np.zeros((N, 2)) if sc.initial_inputs is None else np.array(sc.initial_inputs, dtype=float)
     plan_world: np.ndarray | None = None
     predicted_positions = None
     failures, first_failure = 0, ""
@@ -250,7 +257,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
             problem = builder(context)
             if first_method is None:
                 first_method = method or default_method(problem)
-                _single_start(first_method, options, sc.v_lim)
+                _closed_loop_settings(first_method, options, sc.v_lim, mode)
             result = solve_fn(problem, method=method, backend=backend, **options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
             # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent

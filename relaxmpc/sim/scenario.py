@@ -53,6 +53,9 @@ def _check_positive(name: str, value, integer: bool = False):
         raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
 
 
+SOLVE_MODES = ("multi-start", "warm-start")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Everything a closed-loop run needs (defaults: SPEC §4, Table I).
@@ -88,10 +91,17 @@ class Scenario:
         optionally ``actual(...)``); default the tracking law rolled forward.
     initial_headings : sequence of float, optional
         Headings at t = 0 (rad, world frame) for plants with headings.
+    initial_inputs : array (N, 2), optional
+        The inputs applied just before t = 0 (m/s, world frame; default all zero, robots at rest):
+        the first sample's rate limits and Δu are counted from them.
     extra_costs, extra_constraints : sequences
         Added to every problem the strategy builds.
     method, backend : str, optional; solver_options : dict
         The solver the loop uses (arguments of :func:`~relaxmpc.sim.simulate` override them).
+    solve_mode : str
+        ``"multi-start"`` (default: the method's default starts at every sample, the best kept) or
+        ``"warm-start"`` (the shifted previous plan alone, ``starts=1``). See
+        ``paper_figs/table2_modes.csv`` for the measurements behind the default.
     """
 
     formation: Formation
@@ -116,11 +126,13 @@ class Scenario:
     estimator: object | None = None
     leader_predictor: object | None = None
     initial_headings: tuple | None = None
+    initial_inputs: np.ndarray | None = None
     extra_costs: tuple = ()
     extra_constraints: tuple = ()
     method: str | None = None
     backend: str | None = None
     solver_options: dict = field(default_factory=dict)
+    solve_mode: str = "multi-start"
 
     def __post_init__(self) -> None:
         if not isinstance(self.formation, Formation):
@@ -144,6 +156,8 @@ class Scenario:
             raise InvalidInputError("leader.gain", f"must be a non-negative number, got {self.leader_gain!r}")
         if not isinstance(self.path, Path):
             raise InvalidInputError("path", f"must be a relaxmpc Path, got {type(self.path).__name__}")
+        if self.solve_mode not in SOLVE_MODES:
+            raise InvalidInputError("solver.mode", f"must be one of {', '.join(SOLVE_MODES)}, got {self.solve_mode!r}")
         if self.input_set not in ("box", "norm"):
             raise InvalidInputError("limits.input_set", f"must be 'box' or 'norm', got {self.input_set!r}")
         from ..limits import check_problem_size, check_steps
@@ -160,6 +174,14 @@ class Scenario:
             if h.size != len(p) or not np.all(np.isfinite(h)):
                 raise InvalidInputError("initial.headings_deg", f"needs {len(p)} finite headings")
             object.__setattr__(self, "initial_headings", tuple(h.tolist()))
+        if self.initial_inputs is not None:
+            try:
+                u0 = np.asarray(self.initial_inputs, dtype=float)
+            except (TypeError, ValueError):
+                raise InvalidInputError("initial.inputs", "must be an N x 2 array of numbers") from None
+            if u0.shape != p.shape or not np.all(np.isfinite(u0)):
+                raise InvalidInputError("initial.inputs", f"must be {len(p)} x 2 finite numbers, got shape {u0.shape}")
+            object.__setattr__(self, "initial_inputs", u0)
         object.__setattr__(self, "extra_costs", tuple(self.extra_costs))
         object.__setattr__(self, "extra_constraints", tuple(self.extra_constraints))
 
@@ -293,7 +315,7 @@ def scenario_from_dict(data: dict, where: str = "") -> Scenario:
     weights = _table(data, "weights", {"q", "r"}, where)
     limits = _table(data, "limits", {"v_lim", "a_lim", "input_set"}, where)
     leader = _table(data, "leader", {"gain"}, where)
-    solver = _table(data, "solver", {"method", "backend", "options"}, where)
+    solver = _table(data, "solver", {"method", "backend", "options", "mode"}, where)
     formation = formation_from_dict(_table(data, "formation", {"kind", "leg", "apex_deg", "ahead", "n", "side",
                                                                "positions", "graph", "edges", "distances"}, where),
                                     f"{where}formation.")
@@ -323,6 +345,8 @@ def scenario_from_dict(data: dict, where: str = "") -> Scenario:
         fields["extra_costs"] = _parts(data["costs"], COSTS, f"{where}costs")
     if "constraints" in data:
         fields["extra_constraints"] = _parts(data["constraints"], CONSTRAINTS, f"{where}constraints")
+    if "mode" in solver:
+        fields["solve_mode"] = solver["mode"]
     for key in ("method", "backend"):
         if key in solver:
             if not isinstance(solver[key], str):

@@ -1,0 +1,240 @@
+"""Table II by solve mode: the closed loop from its warm start alone (``warm-start``), from the
+method's default starts at every sample (``multi-start``), and the multi-start run certified
+sample by sample (``certified``): a lower bound at every sample (Shor-RLT), moment2 on the
+transient where Shor-RLT does not certify, and the samples whose J is within ``GAP`` (relative,
+``(J - LB) / max(1, |J|)``) of that bound counted.
+
+The bounds are stored in ``table2_certificates.json`` (committed beside the tables): one entry per
+(v_lim, sample) with the problem it bounds, so that an entry is used only for the very problem the
+run solved. ``relaxmpc reproduce`` uses the stored entries and computes missing Shor-RLT bounds
+(~0.1 s each); ``relaxmpc reproduce --certify`` also computes the missing moment2 bounds (~40 s
+each with Clarabel).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..certify import logged_problem, sample_data
+from ..errors import InvalidInputError
+from ..instances import problem_to_dict
+from ..io import atomic_write_text, dumps, parse_json, read_text
+from ..metrics import handedness_flips, max_input_change, orientation_flips
+from ..relaxations import bound
+from .runs import Run, run_all
+
+MODES = ("warm-start", "multi-start", "certified")
+V_LIMS = (5.0, 2.3)
+GAP = 1e-4  # relative gap under which a sample's J counts as certified globally optimal
+CERTIFICATE_FORMAT = "relaxmpc-certificates/1"
+CERTIFICATES = "table2_certificates.json"
+MATCH_ATOL = 1e-9  # a stored bound is used for a problem whose data agree to this
+
+TABLE2_MODES_COLUMNS = ["mode", "strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_input_change",
+                        "orientation_flips", "handedness_flips", "closed_loop_cost", "samples_certified",
+                        "samples_total", "transient_samples", "transient_certified", "mean_solve_ms"]
+SAMPLE_COLUMNS = ["v_lim", "k", "t", "transient", "objective", "shor_rlt_bound", "moment2_bound", "lower_bound",
+                  "certified_gap", "certified"]
+
+
+def mode_runs() -> list[Run]:
+    """The closed-loop runs behind the table: the distance MPC in both solve modes, the centroid
+    QP once per v_lim (convex: the modes coincide)."""
+    from .reproduction import section_iv_scenario
+
+    runs = []
+    for v in V_LIMS:
+        for mode in ("warm-start", "multi-start"):
+            runs.append(Run(section_iv_scenario(v, solve_mode=mode), "distance", keep_log=True,
+                            tags={"mode": mode}))
+        runs.append(Run(section_iv_scenario(v), "centroid", keep_log=True, tags={"mode": "all"}))
+    return runs
+
+
+# ---------------------------------------------------------------------------- certificates
+def _same(a, b) -> bool:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return abs(float(a) - float(b)) <= MATCH_ATOL
+    return a == b
+
+
+def load_certificates(path: Path) -> dict:
+    """The stored bounds ``{key: entry}`` (empty when the file is absent; an invalid file is an
+    error naming it)."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    data = parse_json(read_text(path, str(path)), str(path))
+    if not isinstance(data, dict) or data.get("format") != CERTIFICATE_FORMAT or \
+            not isinstance(data.get("entries"), dict):
+        raise InvalidInputError(str(path), f"not a {CERTIFICATE_FORMAT} file")
+    return data["entries"]
+
+
+def save_certificates(path: Path, entries: dict) -> None:
+    atomic_write_text(path, dumps({"format": CERTIFICATE_FORMAT, "gap": GAP,
+                                   "entries": dict(sorted(entries.items()))}, indent=1) + "\n")
+
+
+def _bound_entry(problem, relaxation: str) -> dict:
+    b = bound(problem, relaxation)
+    return {"lower_bound": b.lower_bound if b.certified else None, "status": b.status,
+            "certified": bool(b.certified), "time_s": b.solve_time,
+            "solver_status": str(b.accuracy.get("solver_status", ""))}
+
+
+def bound_sample(item: tuple) -> dict:
+    """Worker: the requested relaxations' bounds on one logged sample's problem."""
+    data, relaxations = item
+    problem = logged_problem(data)
+    return {name: _bound_entry(problem, name) for name in relaxations}
+
+
+def _identity(problem) -> dict:
+    """The data that tell a sample's problem from another of the same scenario (frame R): the
+    positions, the previous inputs and the leader's first predicted input."""
+    data = problem_to_dict(problem)
+    return {"positions": data["positions"], "previous_inputs": data["previous_inputs"],
+            "leader_inputs": data["leader_inputs"][:1]}
+
+
+def _key(v_lim: float, k: int) -> str:
+    return f"{v_lim:g}/{k:03d}"
+
+
+def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=None, progress=True) -> list[dict]:
+    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim: log}``): stored bounds
+    where they are for the same problem, missing Shor-RLT bounds computed, missing moment2 bounds
+    on the transient computed when ``compute_moment2``; the store is updated."""
+    from ..metrics import convergence_index
+    from ..pool import run_parallel
+
+    entries = load_certificates(path)
+    samples = []
+    for v, log in logs.items():
+        k_conv = convergence_index(log.error, log.scenario.epsilon)
+        for k in range(len(log.inputs)):
+            data = sample_data(log, k)
+            instance = _identity(logged_problem(data))
+            entry = entries.get(_key(v, k))
+            if entry is None or not _same(entry.get("instance"), instance):
+                entry = {"instance": instance, "bounds": {}}
+                entries[_key(v, k)] = entry
+            transient = k_conv is None or k < k_conv
+            samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"])))
+
+    def jobs(wanted):
+        return [(i, s) for i, s in enumerate(samples) if wanted(s)]
+
+    def run_jobs(todo, relaxation, desc):
+        if not todo:
+            return
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), desc=desc, unit="bound")
+
+        def keep(j, out):
+            samples[todo[j][0]][3]["bounds"].update(out)
+            if bar:
+                bar.update()
+        try:
+            run_parallel(bound_sample, [(s[2], (relaxation,)) for _, s in todo], workers or 1, keep)
+        finally:
+            if bar:
+                bar.close()
+            save_certificates(path, entries)
+
+    import os
+
+    workers = workers or (os.cpu_count() or 1)
+    run_jobs(jobs(lambda s: "shor-rlt" not in s[3]["bounds"]), "shor-rlt", "Shor-RLT bounds")
+    if compute_moment2:
+        def wanted(s):  # a transient sample that Shor-RLT does not certify
+            return s[4] and "moment2" not in s[3]["bounds"] and _gap(s[5], _lb(s[3], ("shor-rlt",))) > GAP
+
+        run_jobs(jobs(wanted), "moment2", "moment2 bounds")
+    rows = []
+    for v, k, data, entry, transient, J in samples:
+        lb = _lb(entry, ("shor-rlt", "moment2"))
+        gap = _gap(J, lb)
+        rows.append({"v_lim": v, "k": k, "t": data[1], "transient": transient, "objective": J,
+                     "shor_rlt_bound": _lb(entry, ("shor-rlt",)), "moment2_bound": _lb(entry, ("moment2",)),
+                     "lower_bound": lb, "certified_gap": gap, "certified": bool(gap <= GAP)})
+    return rows
+
+
+def _lb(entry: dict, names) -> float:
+    """The best valid (certified) lower bound among ``names`` in a stored entry; -inf if none."""
+    values = [entry["bounds"][n]["lower_bound"] for n in names
+              if n in entry["bounds"] and entry["bounds"][n].get("certified") and
+              entry["bounds"][n].get("lower_bound") is not None]
+    return max(values) if values else -math.inf
+
+
+def _gap(J: float, lb: float) -> float:
+    if not (math.isfinite(J) and math.isfinite(lb)):
+        return math.inf
+    return max(0.0, (J - lb) / max(1.0, abs(J)))
+
+
+# ---------------------------------------------------------------------------- the table
+def _row(mode: str, log, metrics: dict) -> dict:
+    return {"mode": mode, "strategy": log.strategy, "v_lim": log.scenario.v_lim,
+            "conv_time_s": metrics["conv_time_s"], "energy": metrics["energy"],
+            "final_error_m": metrics["final_error_m"], "max_input_change": max_input_change(log.inputs),
+            "orientation_flips": orientation_flips(log), "handedness_flips": handedness_flips(log.positions),
+            "closed_loop_cost": float(np.nansum([r["objective"] for r in log.solver])),
+            "mean_solve_ms": 1e3 * metrics["mean_solve_time_s"]}
+
+
+def table2_modes(out: Path, workers=None, progress=True, cache: Path | None = None, certify: bool = False,
+                 certificates: Path | None = None) -> tuple[list[dict], list[dict]]:
+    """Rows of ``table2_modes.csv`` and of ``table2_certificates.csv``; ``certificates`` is the
+    bound store (default ``out/table2_certificates.json``; ``certify`` computes missing moment2
+    bounds)."""
+    runs = mode_runs()
+    outs = run_all(runs, workers, progress, desc="table II modes", cache=cache)
+    rows, multi = [], {}
+    for run, (metrics, log) in zip(runs, outs):
+        if run.strategy == "centroid":
+            optimal = sum(r["status"] == "optimal" for r in log.solver)
+            for mode in MODES:  # a convex QP solved to optimality is globally optimal at every sample
+                row = _row(mode, log, metrics)
+                if mode == "certified":
+                    k_conv = _k_conv(log)
+                    row.update(samples_certified=optimal, samples_total=len(log.solver),
+                               transient_samples=k_conv,
+                               transient_certified=sum(r["status"] == "optimal" for r in log.solver[:k_conv]))
+                rows.append(row)
+            continue
+        rows.append(_row(run.tags["mode"], log, metrics))
+        if run.tags["mode"] == "multi-start":
+            multi[run.scenario.v_lim] = (log, metrics)
+    store = Path(certificates) if certificates is not None else Path(out) / CERTIFICATES
+    samples = certify_runs({v: log for v, (log, _) in multi.items()}, store, certify, workers, progress)
+    for v, (log, metrics) in multi.items():
+        mine = [s for s in samples if s["v_lim"] == v]
+        transient = [s for s in mine if s["transient"]]
+        rows.append({**_row("certified", log, metrics), "samples_certified": sum(s["certified"] for s in mine),
+                     "samples_total": len(mine), "transient_samples": len(transient),
+                     "transient_certified": sum(s["certified"] for s in transient)})
+    order = {(m, s, v): i for i, (m, s, v) in enumerate(
+        (m, s, v) for s in ("distance", "centroid") for v in V_LIMS for m in MODES)}
+    rows.sort(key=lambda r: order[(r["mode"], r["strategy"], r["v_lim"])])
+    return rows, samples
+
+
+def _k_conv(log) -> int:
+    from ..metrics import convergence_index
+
+    k = convergence_index(log.error, log.scenario.epsilon)
+    return len(log.solver) if k is None else k

@@ -1,0 +1,143 @@
+"""Table II by solve mode and the joint scan towards the paper's values: the committed tables are
+what the code produces, and their pieces agree with independent computations."""
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import relaxmpc as rm
+from relaxmpc.certify import logged_problem, sample_data
+from relaxmpc.paper import match, modes
+from relaxmpc.paper.reproduction import TIMING_COLUMNS
+from relaxmpc.results import format_value
+
+FIGS = Path(__file__).resolve().parent.parent / "paper_figs"
+
+
+def read(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def same(value: str, expected: str) -> bool:
+    try:
+        a, b = float(value), float(expected)
+    except ValueError:
+        return value == expected
+    return (math.isinf(a) and math.isinf(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    store = tmp_path_factory.mktemp("certificates") / modes.CERTIFICATES
+    store.write_bytes((FIGS / modes.CERTIFICATES).read_bytes())
+    return modes.table2_modes(store.parent, progress=False, certificates=store)
+
+
+def test_table2_modes_matches_committed(table):
+    rows, samples = table
+    committed = read(FIGS / "table2_modes.csv")
+    assert len(rows) == len(committed) == 12
+    for new, old in zip(rows, committed):
+        for column in modes.TABLE2_MODES_COLUMNS:
+            if column not in TIMING_COLUMNS:
+                assert same(format_value(new.get(column, ""), 6), old[column]), (column, new, old)
+    assert len(samples) == len(read(FIGS / "table2_certificates.csv")) == 400
+
+
+def test_warm_start_rows_are_table2(table):
+    """The warm-start mode is the Section IV closed loop: its rows are Table II's."""
+    rows, _ = table
+    t2 = {(r["strategy"], float(r["v_lim"])): r for r in read(FIGS / "table2.csv")}
+    for r in rows:
+        if r["mode"] == "warm-start":
+            old = t2[(r["strategy"], r["v_lim"])]
+            assert same(format_value(r["conv_time_s"], 6), old["conv_time_s"])
+            assert same(format_value(r["energy"], 6), old["energy"])
+
+
+def test_multi_start_lowers_the_closed_loop_cost(table):
+    rows, _ = table
+    get = {(r["mode"], r["strategy"], r["v_lim"]): r for r in rows}
+    for v in modes.V_LIMS:
+        warm, multi = get[("warm-start", "distance", v)], get[("multi-start", "distance", v)]
+        assert multi["closed_loop_cost"] < warm["closed_loop_cost"]
+        # continuity: the plant's rate limit bounds the input change in both modes
+        assert multi["max_input_change"] <= 15.0 * 0.05 + 1e-9
+
+
+def test_stored_bounds_are_below_J_of_another_solver(table):
+    """A certified lower bound never exceeds the J that IPOPT reaches on the same problem, and the
+    stored Shor-RLT bound is what a fresh bound computes."""
+    _, samples = table
+    log = rm.simulate(rm.paper_scenario(v_lim=5.0), "distance", solve_mode="multi-start")
+    for k in (0, 5, 60):
+        row = next(s for s in samples if s["v_lim"] == 5.0 and s["k"] == k)
+        problem = logged_problem(sample_data(log, k))
+        ipopt = rm.solve(problem, method="ipopt")
+        assert row["lower_bound"] <= ipopt.objective + 1e-7 * max(1.0, ipopt.objective)
+        assert row["lower_bound"] <= row["objective"] + 1e-7 * max(1.0, row["objective"])
+        fresh = rm.bound(problem, "shor-rlt")
+        if fresh.certified:
+            assert math.isclose(fresh.lower_bound, row["shor_rlt_bound"], rel_tol=1e-5, abs_tol=1e-7)
+        else:  # an uncertified bound is never used
+            assert row["shor_rlt_bound"] == -math.inf
+
+
+def test_moment2_certifies_the_first_sample(table):
+    """At t = 0 the certified global optimum is J = 49.015 (the multi-start SCP's J)."""
+    _, samples = table
+    first = next(s for s in samples if s["v_lim"] == 5.0 and s["k"] == 0)
+    assert first["certified"]
+    assert math.isclose(first["objective"], 49.015, abs_tol=1e-3)
+    assert first["moment2_bound"] == pytest.approx(first["objective"], rel=1e-4)
+
+
+def test_certificates_of_other_problems_are_not_used(tmp_path):
+    """A stored bound is used only for the very problem it bounds."""
+    log = rm.simulate(rm.paper_scenario(v_lim=5.0, duration=0.1), "distance")
+    store = tmp_path / "c.json"
+    rows = modes.certify_runs({5.0: log}, store, progress=False)
+    entries = modes.load_certificates(store)
+    entry = entries["5/000"]
+    entry["bounds"]["shor-rlt"]["lower_bound"] = 1e6  # a planted, wrong bound
+    entry["instance"]["positions"][1][0] += 1e-3  # ...for another problem
+    modes.save_certificates(store, entries)
+    again = modes.certify_runs({5.0: log}, store, progress=False)
+    assert again[0]["shor_rlt_bound"] == pytest.approx(rows[0]["shor_rlt_bound"])
+
+
+def test_metric_readings_on_a_hand_worked_log():
+    class Log:
+        times = np.arange(6) * 0.05
+        error = np.array([1.0, 0.04, 0.2, 0.03, 0.01, 0.01])
+        inputs = np.zeros((6, 3, 2))
+        scenario = rm.paper_scenario()
+
+    Log.inputs[:, 1] = [3.0, 4.0]  # |u| = 5, |ux| + |uy| = 7
+    assert match.measure(Log, 0.05, "stay", "norm") == (pytest.approx(0.15), pytest.approx(15.0))
+    assert match.measure(Log, 0.05, "first", "abs") == (pytest.approx(0.05), pytest.approx(7.0))
+    assert match.measure(Log, 0.05, "stay", "norm_te") == (pytest.approx(0.15), pytest.approx(0.75))
+    assert match.measure(Log, 0.05, "stay", "run") == (pytest.approx(0.15), pytest.approx(30.0))
+    assert match.measure(Log, 0.005, "stay", "norm")[0] == math.inf
+    assert match.score(dict(match.PAPER)) == 0.0
+
+
+def test_paper_match_rows_are_reproduced():
+    """The committed SPEC-default row is Table II; the best defensible row is reproduced by its
+    two runs alone."""
+    rows = {r["variant"]: r for r in read(FIGS / "paper_match.csv")}
+    t2 = {(r["strategy"], float(r["v_lim"])): r for r in read(FIGS / "table2.csv")}
+    default = rows["SPEC default"]
+    assert same(default["distance_conv_time_s"], t2[("distance", 5.0)]["conv_time_s"])
+    assert same(default["centroid_energy"], t2[("centroid", 5.0)]["energy"])
+    best = rows["defensible 1"]
+    assert best["defensible"] == "yes"
+    values = match.evaluate(best["choices"])
+    for key, value in values.items():
+        assert same(format_value(value, 6), best[key]), key
+    assert same(format_value(match.score(values), 6), best["max_relative_error"])
+    assert float(rows["any 1"]["max_relative_error"]) <= float(best["max_relative_error"])
