@@ -38,6 +38,13 @@ code = relaxmpc("compare", "--plugin", str(plugin), "--instances", str(work / "i
                 "--methods", "trust-constr,scp-local,ipopt", "--limit", "3" if QUICK else "12")
 print((work / "cmp" / "summary.md").read_text().split("## Reached")[0])
 
+# the comparison's performance profile (written by `relaxmpc compare`)
+import matplotlib.pyplot as plt  # noqa: E402
+
+fig, ax = plt.subplots(figsize=(6.4, 4.0))
+ax.imshow(plt.imread(work / "cmp" / "profile.png"))
+ax.set_axis_off()
+
 # the same method from Python, and its capabilities at work
 import importlib.util  # noqa: E402
 

@@ -31,10 +31,20 @@ rm.register_relaxation("shor-truncated", truncated_shor, rm.RELAXATIONS["shor-rl
 
 problem = rm.sim.initial_problem(rm.paper_scenario())
 best = rm.solve(problem)  # three starts: the best known value 49.0153
+bounds = {}
 for name in ("shor", "shor-rlt", "shor-truncated"):
-    b = rm.bound(problem, name)
+    b = bounds[name] = rm.bound(problem, name)
     print(f"{name:>15}: lower bound {b.lower_bound:8.4f} (certified {b.certified}, {b.solve_time:.2f} s), "
           f"gap to J* {b.certified_gap(best.objective):.2%}")
+
+import matplotlib.pyplot as plt  # noqa: E402
+
+fig, ax = plt.subplots(figsize=(6.0, 3.2), constrained_layout=True)
+ax.barh(list(bounds), [b.lower_bound for b in bounds.values()],
+        color=["tab:green" if b.certified else "tab:gray" for b in bounds.values()])
+ax.axvline(best.objective, color="tab:blue", ls="--", label=f"best J = {best.objective:.4f}")
+ax.set_xlabel("lower bound on J (green: certified)")
+ax.legend(loc="lower right")
 assert rm.bound(problem, "shor-truncated").lower_bound <= best.objective + 1e-9
 print("scp-relaxed from it:", round(rm.solve(problem, method="scp-relaxed", relaxation="shor-truncated").objective, 4))
 print("registered:", rm.RELAXATIONS.names())

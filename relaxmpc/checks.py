@@ -35,6 +35,9 @@ def array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
 
 
 def number(name: str, value) -> float:
+    """``value`` as a float, or an :class:`~relaxmpc.InvalidInputError` naming ``name`` (booleans, non-
+    numbers and overflowing numbers are refused).
+    """
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise InvalidInputError(name, f"must be a number, got {value!r}"[:120])
     try:
@@ -44,6 +47,9 @@ def number(name: str, value) -> float:
 
 
 def positive(name: str, value, integer: bool = False) -> float:
+    """``value`` as a positive float (or int with ``integer``), or an error naming ``name``; NaN and
+    infinity are refused.
+    """
     if integer:
         if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise InvalidInputError(name, f"must be an integer, got {value!r}"[:120])

@@ -41,6 +41,7 @@ class Entry:
 
     @property
     def label(self) -> str:
+        """``method`` or ``method:backend``, as in ``--methods`` and the ``entry`` column."""
         return self.method if self.backend is None else f"{self.method}:{self.backend}"
 
 
@@ -83,6 +84,10 @@ def best_known(problem, seed: int = 0) -> float:
 
 
 def run_entry(problem, entry: Entry) -> tuple[dict, list[float]]:
+    """Solve ``problem`` with one entry: ``(row, objective history)``, the row holding status, J, the
+    constraint violation and the projected-gradient residual of the answer (both computed
+    independently of the method), iterations and wall time (s).
+    """
     result = solve(problem, method=entry.method, backend=entry.backend)
     row = {"entry": entry.label, "method": entry.method, "backend": entry.backend or result.solver,
            "status": result.status, "objective": result.objective,
@@ -285,11 +290,17 @@ def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
 
 
 def shifted_geomean(times, shift: float = SHIFT) -> float:
+    """Shifted geometric mean ``exp(mean(log(t + shift))) - shift`` of times in seconds (the usual
+    solver-benchmark average; ``shift`` in seconds).
+    """
     times = np.asarray(times, dtype=float)
     return float(np.exp(np.mean(np.log(times + shift))) - shift)
 
 
 def summary_table(rows: list[dict]) -> list[dict]:
+    """One row per entry: instances, share reaching the best known value, certified share, median and
+    worst gap, shifted geometric mean time (s), median iterations.
+    """
     groups: dict[str, list[dict]] = {}
     for r in rows:
         groups.setdefault(r["entry"], []).append(r)
@@ -311,6 +322,9 @@ def summary_table(rows: list[dict]) -> list[dict]:
 
 
 def summary_markdown(rows: list[dict], entries=None, skipped_rows=None) -> str:
+    """``summary.md`` of a comparison: the summary table, reach by instance source, the skipped rows
+    and the notes on how gaps and times are defined.
+    """
     n_inst = len({r["instance"] for r in rows})
     lines = [f"# Solver comparison ({n_inst} instances)", "",
              "Gap to the best known value J* (the best of IPOPT from the given start, zero and 8 random "

@@ -44,18 +44,29 @@ class Constraint:
         """Raise :class:`~relaxmpc.errors.InvalidInputError` if the constraint does not fit."""
 
     def structure_key(self) -> tuple:
+        """A hashable key: two constraints with the same key have the same sparsity and may share
+        compiled solver structures (default: this object).
+        """
         return (self.kind, id(self))
 
     def describe(self) -> str:
+        """A short human-readable name, used in error messages and refusals."""
         return f"constraint {self.kind!r}"
 
     def values(self, trajectory) -> np.ndarray:
+        """The constraint values ``g`` (1-D) at a trajectory; feasible where ``g <= 0``."""
         raise NotImplementedError
 
     def jacobian(self, trajectory) -> TermJacobian:
+        """The derivatives of :meth:`values` as a :class:`~relaxmpc.TermJacobian` (parts: positions,
+        states, inputs).
+        """
         raise NotImplementedError
 
     def parameters(self) -> np.ndarray:
+        """Numeric data the CasADi expression reads (for IPOPT's NLP built once per structure); empty
+        by default.
+        """
         return np.zeros(0)
 
     def casadi_values(self, sym, params):
@@ -142,6 +153,7 @@ class InputLimits(Constraint):
 
     @property
     def symmetric(self) -> bool:
+        """Whether every lower limit is the negative of its upper limit (the paper's box)."""
         return self._symmetric
 
     @property
@@ -196,6 +208,9 @@ class InputLimits(Constraint):
         return float(max(0.0, size_u.max() - self.upper[0], size_du.max() - self.rate[0]))
 
     def values(self, trajectory) -> np.ndarray:
+        """Box rows ``lower - u``, ``u - upper`` and rate rows of the increments (or, for the norm set,
+        ``||u_i|| - v_lim`` and ``||Δu_i|| - rate``), all ``<= 0`` when feasible.
+        """
         problem = trajectory.problem
         z, inc = trajectory.inputs.reshape(-1), trajectory.increments.reshape(-1)
         if self.set == "box":
@@ -205,6 +220,7 @@ class InputLimits(Constraint):
                                np.hypot(inc[0::2], inc[1::2]) - self.rate[0]])
 
     def jacobian(self, trajectory) -> TermJacobian:
+        """Derivative of :meth:`values` with respect to the inputs."""
         problem = trajectory.problem
         n = problem.n_vars
         D = problem.increment_matrix

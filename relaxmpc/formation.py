@@ -69,6 +69,7 @@ class Graph:
 
     @property
     def n_edges(self) -> int:
+        """The number of edges m."""
         return len(self.edges)
 
     @classmethod

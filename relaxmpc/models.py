@@ -109,6 +109,7 @@ class Model:
         return (self.name, self.state_dim, self.input_dim, id(self) if type(self).__module__ != __name__ else 0)
 
     def describe(self) -> str:
+        """The model's name, used in messages and refusals."""
         return self.name
 
     # ------------------------------------------------------------------ prediction

@@ -17,6 +17,7 @@ plt.rcParams.update({"font.size": 9, "axes.grid": True, "grid.alpha": 0.3, "save
 
 
 def robot_color(i: int) -> str:
+    """The colour of robot ``i`` in every figure (leader black, followers in the tab10 cycle)."""
     return ROBOT_COLORS[i % len(ROBOT_COLORS)]
 
 

@@ -275,6 +275,7 @@ class MPCProblem:
 
     @property
     def input_set(self) -> str:
+        """``"box"`` or ``"norm"``: the input limits' form (SPEC §3)."""
         return "box" if self._limits is None else self._limits.set
 
     @property
@@ -284,6 +285,7 @@ class MPCProblem:
 
     @property
     def extra_constraints_present(self) -> bool:
+        """Whether the problem has constraints beyond its input limits."""
         return bool(self._other_constraints)
 
     @cached_property
@@ -577,6 +579,7 @@ class MPCProblem:
         return list(_overridden(type(self)))
 
     def describe(self) -> str:
+        """A short description (kind, robots, horizons, terms, constraints) for messages."""
         parts = [t.describe() for t in self.costs] + [c.describe() for c in self.constraints]
         return f"{type(self).__name__} ({self.model.describe()} model): " + ", ".join(parts)
 
@@ -641,6 +644,7 @@ class FormationMPC(MPCProblem):
     constraints: tuple = field(default=(), init=False)
 
     def tracking_terms(self) -> tuple:
+        """The strategy's own cost terms (tracking and input rate), before any user terms."""
         raise NotImplementedError
 
     def _build_parts(self) -> None:
@@ -732,14 +736,17 @@ class DistanceMPC(FormationMPC):
 
     @property
     def tracking(self) -> DistanceTracking:
+        """The squared-distance tracking term (the first cost term)."""
         return self.costs[0]
 
     @property
     def squared_targets(self) -> np.ndarray:
+        """The targets ``(d*_e)^2`` (m^2), one per edge."""
         return self.tracking.squared_targets
 
     @property
     def n_residuals(self) -> int:
+        """The number of tracking residuals, ``Np * m``."""
         return self.prediction_horizon * len(self.edges)
 
     # the edge-vector ("feature") form used by the compiled kernels and the relaxations
@@ -789,6 +796,9 @@ class CentroidMPC(FormationMPC):
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> CentroidMPC:
+        """The centroid MPC of a formation: its positions (frame R) are P*; the other arguments as for
+        :meth:`DistanceMPC.from_formation`.
+        """
         if not isinstance(formation, Formation):
             raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
         if formation.positions is None:
@@ -802,6 +812,7 @@ class CentroidMPC(FormationMPC):
 
     @property
     def n_residuals(self) -> int:
+        """The number of tracking residuals, ``Np * 2N``."""
         return self.prediction_horizon * self.n_robots * 2
 
 
@@ -829,6 +840,9 @@ class AbsoluteMPC(FormationMPC):
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> AbsoluteMPC:
+        """The absolute-position MPC of a formation: its positions (frame R, leader at the origin) are
+        the followers' targets.
+        """
         if not isinstance(formation, Formation):
             raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
         if formation.positions is None:

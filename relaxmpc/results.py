@@ -122,6 +122,7 @@ class ResultsTable:
         self.dropped = 0
 
     def key_of(self, row: dict) -> tuple:
+        """The key of a row (its key columns as text)."""
         return tuple(str(row.get(k, "")) for k in self.key)
 
     def load(self) -> ResultsTable:
@@ -136,6 +137,7 @@ class ResultsTable:
         return self
 
     def has(self, *key) -> bool:
+        """Whether a row with this key is already in the table (a resumed run skips it)."""
         return tuple(str(k) for k in key) in self._rows
 
     def add(self, row: dict, write: bool = True) -> None:
@@ -148,6 +150,7 @@ class ResultsTable:
             self.write()
 
     def rows(self) -> list[dict]:
+        """The rows, in insertion order."""
         return list(self._rows.values())
 
     def keep_only(self, keys: set) -> None:
@@ -158,6 +161,7 @@ class ResultsTable:
         return len(self._rows)
 
     def write(self, order: Callable[[dict], object] | None = None) -> None:
+        """Rewrite the file atomically, optionally sorted by ``order``."""
         rows = self.rows() if order is None else sorted(self.rows(), key=order)
         write_table(self.path, rows, self.columns, self.digits)
 

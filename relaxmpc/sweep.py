@@ -56,6 +56,7 @@ class SweepConfig:
 
     @property
     def n_cases(self) -> int:
+        """The number of cases: repetitions times the product of the grid's sizes."""
         return self.repetitions * math.prod(len(v) for v in self.grid.values())
 
     def cases(self) -> list[dict]:
@@ -79,12 +80,14 @@ class SweepConfig:
         return out
 
     def describe(self) -> dict:
+        """The configuration as data (stored with the results; a resumed sweep must match it)."""
         return {"name": self.name, "grid": self.grid, "repetitions": self.repetitions, "seed": self.seed,
                 "duration": self.duration, "initial_offset": self.initial_offset, "scenario": self.scenario,
                 "plugins": list(self.plugins)}
 
 
 def case_id(case: dict) -> str:
+    """A stable identifier of a case: a hash of its factors and seed."""
     key = json.dumps({k: case[k] for k in sorted(case) if k != "case"}, sort_keys=True)
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
@@ -255,6 +258,7 @@ def run_case(case: dict) -> dict:
 
 
 def read_results(out: Path) -> list[dict]:
+    """The rows of ``out/results.csv``."""
     return read_table(Path(out) / "results.csv")
 
 

@@ -18,6 +18,9 @@ def _f(row, key) -> float:
 
 
 def summary(rows: list[dict]) -> list[dict]:
+    """One row per (N, v_lim, strategy): cases, convergence rate, median and p90 convergence time (s),
+    median energy, median final error (m), failures.
+    """
     groups: dict = {}
     for r in rows:
         groups.setdefault((int(r["n_robots"]), float(r["v_lim"]), r["strategy"]), []).append(r)

@@ -94,9 +94,11 @@ class CostTerm:
         return np.zeros(0)
 
     def describe(self) -> str:
+        """A short human-readable name, used in messages and refusals."""
         return f"cost term {self.kind!r}"
 
     def value(self, trajectory) -> float:
+        """The term's contribution to J at a trajectory."""
         raise NotImplementedError
 
 
@@ -108,9 +110,11 @@ class LeastSquaresCost(CostTerm):
     form = "least-squares"
 
     def residuals(self, trajectory) -> np.ndarray:
+        """The residuals r (1-D) at a trajectory; the term adds ``weight * ||r||^2`` to J."""
         raise NotImplementedError
 
     def jacobian(self, trajectory) -> TermJacobian:
+        """The derivatives of :meth:`residuals` as a :class:`~relaxmpc.TermJacobian`."""
         raise NotImplementedError
 
     def curvature(self, trajectory, residuals: np.ndarray, convex_only: bool):
@@ -124,6 +128,7 @@ class LeastSquaresCost(CostTerm):
         return None
 
     def value(self, trajectory) -> float:
+        """``weight * ||r||^2``."""
         r = self.residuals(trajectory)
         return float(self.weight * (r @ r))
 
@@ -135,6 +140,9 @@ class SmoothCost(CostTerm):
     form = "smooth"
 
     def gradient(self, trajectory) -> TermGradient:
+        """The gradient of :meth:`value` as a :class:`~relaxmpc.TermGradient` (parts: positions,
+        states, inputs).
+        """
         raise NotImplementedError
 
     def hessian(self, trajectory):
@@ -143,6 +151,9 @@ class SmoothCost(CostTerm):
         return None
 
     def casadi_value(self, sym, params):
+        """A CasADi expression of the value for IPOPT, or None (then IPOPT evaluates the term through a
+        callback).
+        """
         return None
 
 
@@ -260,6 +271,7 @@ class DistanceTracking(LeastSquaresCost):
         return ca.repmat(params[:m], sym.prediction_horizon, 1) - squared
 
     def casadi_weight(self, params):
+        """The weight q as read from the CasADi parameter vector."""
         return params[len(self.edges)]
 
 
@@ -331,6 +343,7 @@ class CentroidTracking(LeastSquaresCost):
         return ca.repmat(params[: 2 * N], Np, 1) + ca.mtimes(ca.DM(sp.csc_matrix(J)), sym.positions)
 
     def casadi_weight(self, params):
+        """The weight q as read from the CasADi parameter vector."""
         return params[2 * len(self.desired_positions)]
 
 
@@ -392,6 +405,7 @@ class AbsoluteTracking(LeastSquaresCost):
         return ca.repmat(params[: 2 * (N - 1)], Np, 1) + ca.mtimes(ca.DM(sp.csc_matrix(J)), sym.positions)
 
     def casadi_weight(self, params):
+        """The weight q as read from the CasADi parameter vector."""
         return params[2 * (len(self.desired_positions) - 1)]
 
 
@@ -506,6 +520,7 @@ class BearingTracking(LeastSquaresCost):
         return _interleave(ca, X[0::2] - length * b[0::2], X[1::2] - length * b[1::2])
 
     def casadi_weight(self, params):
+        """The term's weight as read from the CasADi parameter vector."""
         return params[2 * len(self.edges)]
 
 
@@ -546,6 +561,7 @@ class InputRate(LeastSquaresCost):
         return sym.increments
 
     def casadi_weight(self, params):
+        """The weight r as read from the CasADi parameter vector."""
         return params[0]
 
 
@@ -581,6 +597,7 @@ class InputMagnitude(LeastSquaresCost):
         return sym.inputs
 
     def casadi_weight(self, params):
+        """The term's weight as read from the CasADi parameter vector."""
         return params[0]
 
 
@@ -642,6 +659,7 @@ class LeastSquaresTerm(LeastSquaresCost):
         return None if self.casadi_function is None else self.casadi_function(sym)
 
     def casadi_weight(self, params):
+        """The term's weight as read from the CasADi parameter vector."""
         return params[0]
 
 

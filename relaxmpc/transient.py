@@ -262,6 +262,7 @@ def exponents(rows: list[dict]) -> dict:
 
 
 def machine() -> str:
+    """A one-line description of this machine (architecture, cores, Python, OS) for benchmark headers."""
     import os
 
     return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"

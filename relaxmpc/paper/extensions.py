@@ -224,6 +224,7 @@ def experiment_rows(runs: list[Run], outs: list) -> dict:
 
 
 def all_runs() -> list[Run]:
+    """Every closed-loop run of the extension experiments, in table order."""
     return orientation_runs() + integral_runs() + unicycle_runs() + absolute_runs() + communication_runs()
 
 
@@ -262,6 +263,9 @@ def _csv(path: Path, rows: list[dict], columns: list[str]) -> None:
 
 
 def figures(out: Path, runs: list[Run], outs: list) -> None:
+    """Write the extension figures (orientation, offset-free, unicycle, absolute, communication) into
+    ``out``, as PNG and PDF.
+    """
     logs = {tuple(sorted(r.tags.items())): log for r, (_, log) in zip(runs, outs)}
 
     def get(**tags):

@@ -79,6 +79,7 @@ def load_certificates(path: Path) -> dict:
 
 
 def save_certificates(path: Path, entries: dict) -> None:
+    """Write the bound store atomically (entries sorted by key)."""
     atomic_write_text(path, dumps({"format": CERTIFICATE_FORMAT, "gap": GAP,
                                    "entries": dict(sorted(entries.items()))}, indent=1) + "\n")
 

@@ -21,6 +21,7 @@ def _row(rows, strategy, v_lim):
 
 
 def table2_markdown(rows: list[dict], claims: dict, paper=None) -> str:
+    """Table II as Markdown (measured beside the paper's values) and the paper's two claims evaluated."""
     paper = PAPER_TABLE2 if paper is None else paper
     lines = [
         "| strategy | v_lim [m/s] | conv. time [s] (paper) | energy (paper) | final error [m] "
@@ -41,6 +42,9 @@ def table2_markdown(rows: list[dict], claims: dict, paper=None) -> str:
 
 
 def table3_markdown(measures: dict, measures_23: dict) -> str:
+    """Table III as Markdown, with the measured shape, scale, position and orientation regulation of
+    each formalism.
+    """
     d, c = measures["distance"], measures["centroid"]
     d2, c2 = measures_23["distance"], measures_23["centroid"]
     return f"""# Table III, with measurements
@@ -72,6 +76,7 @@ prescribed orientation and loses the shape too, which is the paper's Section IV-
 
 
 def readme_markdown(summary: dict) -> str:
+    """``paper_figs/README.md``: the index of the files and what each result shows against the paper."""
     rows, five = summary["table2"], summary["five_robots"]
     d5, c5 = _row(rows, "distance", 5.0), _row(rows, "centroid", 5.0)
     f_d5, f_c5 = _row(five, "distance", 5.0), _row(five, "centroid", 5.0)
@@ -280,6 +285,7 @@ How much each value can bring when the other choices are picked jointly among th
 
 
 def write_reports(out: Path, summary: dict) -> None:
+    """Write ``table2.md``, ``table3.md``, ``README.md`` and ``paper_match.md`` into ``out``."""
     out = Path(out)
     atomic_write_text(out / "table2.md", "# Table II (reproduced)\n\n" + table2_markdown(summary["table2"],
                                                                                        summary["claims"]))

@@ -55,6 +55,9 @@ def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
 
 
 def table2_row(metrics: dict) -> dict:
+    """A Table II row (strategy, v_lim, convergence time s, energy, final error m, max leader distance
+    m, mean solve ms) from a run's metrics.
+    """
     return {
         "strategy": metrics["strategy"], "v_lim": metrics["v_lim"], "conv_time_s": metrics["conv_time_s"],
         "energy": metrics["energy"], "final_error_m": metrics["final_error_m"],
@@ -144,6 +147,7 @@ def main_runs(workers=None, progress=True, cache: Path | None = None):
 
 
 def five_robot_runs(workers=None, progress=True, cache: Path | None = None):
+    """The four runs of the five-robot variant (logs kept) and their Table II rows."""
     runs = [Run(five_robot_scenario(v), s, keep_log=True) for v in (5.0, 2.3) for s in ("distance", "centroid")]
     outs = run_all(runs, workers, progress, desc="five robots", cache=cache)
     logs = {(r.strategy, r.scenario.v_lim): log for r, (_, log) in zip(runs, outs)}

@@ -35,6 +35,7 @@ class QPResult:
 
     @property
     def success(self) -> bool:
+        """Whether the solver returned a solution it calls optimal (possibly inaccurate)."""
         return self.z is not None and self.status in ("optimal", "optimal_inaccurate")
 
 
@@ -60,14 +61,17 @@ class QP:
 
     @property
     def n(self) -> int:
+        """The number of variables."""
         return len(self.q)
 
     @property
     def m(self) -> int:
+        """The number of linear constraint rows."""
         return 0 if self.A is None else self.A.shape[0]
 
     @property
     def n_cones(self) -> int:
+        """The number of second-order cones."""
         return 0 if self.cones is None else len(self.cones[2])
 
     def signature(self) -> tuple:
@@ -101,6 +105,7 @@ class Route:
     reference: bool = False
 
     def unsupported(self, needs_cones: bool) -> list[str]:
+        """What this route cannot solve among the QP's features (empty when it can)."""
         return ["second-order cones (input_set 'norm')"] if needs_cones and not self.cones else []
 
 
@@ -155,6 +160,7 @@ def default_backend(input_set: str, n_vars: int = 0) -> str:
 
 
 def available_backends() -> list[str]:
+    """The registered QP route names."""
     return ROUTES.names()
 
 
@@ -185,4 +191,5 @@ def get_route(name: str, key: tuple, workspace: dict | None = None):
 
 
 def dense(matrix) -> np.ndarray:
+    """A sparse or dense matrix as a dense float array."""
     return matrix.toarray() if sp.issparse(matrix) else np.asarray(matrix, dtype=float)

@@ -15,6 +15,9 @@ STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "MaxIterati
 
 
 def settings(clarabel):
+    """Clarabel settings for the project's QPs: tolerances 1e-10, no presolve (the structure stays
+    fixed for updates in place), quiet.
+    """
     s = clarabel.DefaultSettings()
     s.verbose = False
     s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = 1e-10
@@ -74,6 +77,9 @@ class ClarabelRoute:
         return Ac, b, cones
 
     def solve(self, qp: QP) -> QPResult:
+        """Solve a :class:`~relaxmpc.qp.QP` with Clarabel (cones allowed), reusing the solver set up
+        for this structure in ``workspace``: a :class:`~relaxmpc.qp.QPResult`.
+        """
         start = time.perf_counter()
         P = sp.triu(sp.csc_matrix(qp.P), format="csc")
         P.sort_indices()

@@ -129,6 +129,9 @@ class CvxpyRoute:
         self.compiled: dict = {}
 
     def solve(self, qp: QP) -> QPResult:
+        """Solve a :class:`~relaxmpc.qp.QP` through its CVXPY formulation (DPP parameters updated in
+        place, the problem built once per structure): a :class:`~relaxmpc.qp.QPResult`.
+        """
         if qp.cones is not None and self.solver not in SOC_CAPABLE:
             raise UnsupportedProblemError(f"cvxpy-{self.solver}", ["second-order cones (input_set 'norm')"])
         key = qp.signature()

@@ -26,6 +26,9 @@ class DaqpRoute:
         self.sense = None
 
     def solve(self, qp: QP) -> QPResult:
+        """Solve a box/linear :class:`~relaxmpc.qp.QP` with DAQP (dense active set, warm-started from
+        the previous active set): a :class:`~relaxmpc.qp.QPResult`.
+        """
         if qp.cones is not None:
             raise UnsupportedProblemError("native-daqp", ["second-order cones (input_set 'norm')"])
         start = time.perf_counter()
@@ -67,6 +70,8 @@ class DaqpLeastDistanceQP:
         self.model.settings = dict(TOLERANCES)
 
     def solve(self, A, f, upper, lower) -> QPResult:
+        """Solve the least-distance step QP with the given data, from the previous active set: a
+        :class:`~relaxmpc.qp.QPResult` whose ``z`` is w."""
         if self.model is None:
             self._setup(A, f, upper, lower)
         else:

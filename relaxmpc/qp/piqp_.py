@@ -17,6 +17,9 @@ STATUS = {"PIQP_SOLVED": "optimal", "PIQP_MAX_ITER_REACHED": "max_iterations",
 
 
 def configure(solver) -> None:
+    """Set the project's PIQP tolerances (1e-10 absolute, 1e-11 relative), iteration cap and quiet
+    output on a solver.
+    """
     s = solver.settings
     s.eps_abs, s.eps_rel = 1e-10, 1e-11
     s.eps_duality_gap_abs, s.eps_duality_gap_rel = 1e-10, 1e-11
@@ -63,6 +66,9 @@ class PiqpRoute:
         self.key = None
 
     def solve(self, qp: QP) -> QPResult:
+        """Solve a box/linear :class:`~relaxmpc.qp.QP` with PIQP (dense or sparse, set up once per
+        structure and updated in place): a :class:`~relaxmpc.qp.QPResult`.
+        """
         if qp.cones is not None:
             raise UnsupportedProblemError("native-piqp", ["second-order cones (input_set 'norm')"])
         start = time.perf_counter()
@@ -99,6 +105,8 @@ class PiqpStepQP:
         self.solver = None
 
     def solve(self, H, g, lo, hi, dlo, dhi) -> QPResult:
+        """Solve the step QP in P-form with the given Hessian values, gradient and bounds: a
+        :class:`~relaxmpc.qp.QPResult` whose ``z`` is the step."""
         start = time.perf_counter()
         n = self.n
         P = (sp.csc_matrix((H, *self.pattern), shape=(n, n)) if self.pattern is not None

@@ -67,6 +67,7 @@ class PolynomialForm:
 
     @classmethod
     def of(cls, problem: DistanceMPC) -> PolynomialForm:
+        """The polynomial form of a distance MPC in the scaled displacement coordinates w."""
         n, nf, Nc = problem.n_vars, 2 * problem.n_followers, problem.control_horizon
         T = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(nf))
         W = displacement_bounds(problem)
@@ -90,6 +91,7 @@ class PolynomialForm:
 
     @property
     def n(self) -> int:
+        """The number of variables."""
         return self.Z_of_w.shape[1]
 
 
@@ -151,6 +153,7 @@ class MomentIndex:
         return self.index[key]
 
     def grid(self, left: list[tuple], right: list[tuple], shift: tuple = ()) -> np.ndarray:
+        """The moment indices of the products ``left[a] * right[b] * shift`` as an integer matrix."""
         return np.array([[self(a + b + shift) for b in right] for a in left], dtype=np.int64)
 
     def __len__(self) -> int:
@@ -178,9 +181,11 @@ class MomentRelaxation:
 
     @property
     def n_moments(self) -> int:
+        """The number of moments in the relaxation."""
         return len(self.monomials)
 
     def first_moments(self, y: np.ndarray) -> np.ndarray:
+        """The first-order moments (the relaxation's estimate of w) from a moment vector."""
         return np.array([y[self.monomials.index[(i,)]] for i in range(self.form.n)])
 
     def matrix_map(self, grid_terms: list[tuple[float, np.ndarray]]) -> sp.csr_matrix:

@@ -45,6 +45,9 @@ class Estimator:
         """Called once before a run."""
 
     def update(self, t: float, k: int, measured: np.ndarray, context: dict) -> Estimate:
+        """The :class:`Estimate` at sample ``k`` from the measured positions (N x 2, world frame) and
+        the loop's ``context`` (previous inputs, predicted positions, sample time).
+        """
         raise NotImplementedError
 
 

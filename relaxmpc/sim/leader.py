@@ -19,6 +19,9 @@ class LeaderTracker:
     gain: float = 2.0
 
     def command(self, t: float, leader_position: np.ndarray) -> np.ndarray:
+        """The leader's commanded input ``v_ref(t) + k_p (r(t) - p_0)`` (m/s, world frame), before
+        saturation.
+        """
         r, v = self.path.reference(t)
         return v + self.gain * (r - leader_position)
 
@@ -48,6 +51,9 @@ class BiasedLeaderPredictor:
     offset: tuple = (0.0, 0.0)
 
     def predict(self, t, leader_position, previous_input, steps, sample_time, v_lim, rate_limit):
+        """The true prediction scaled by ``scale`` plus ``offset`` (m/s): a leader prediction with a
+        known error.
+        """
         true = self.tracker.predict(t, leader_position, previous_input, steps, sample_time, v_lim, rate_limit)
         return self.scale * true + np.asarray(self.offset, dtype=float)
 

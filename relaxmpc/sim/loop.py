@@ -29,6 +29,7 @@ FAILED = ("solver_error", "infeasible", "invalid_input")
 
 
 def rotation(angle: float) -> np.ndarray:
+    """The 2 x 2 rotation matrix of ``angle`` (rad)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s], [s, c]])
 
@@ -60,6 +61,9 @@ class SimulationLog:
     first_failure: str = ""
 
     def metrics(self) -> dict:
+        """The run's metrics (SPEC §5): convergence time (s, inf if never), energy, final error (m),
+        max leader distance (m), solve-time statistics (s), iterations, failures.
+        """
         from ..metrics import summarize
 
         return summarize(self)

@@ -68,6 +68,7 @@ class ConstantDrift:
         object.__setattr__(self, "velocities", tuple(map(tuple, V.tolist())))
 
     def velocity(self, t: float, positions: np.ndarray) -> np.ndarray:
+        """The drift velocities (N x 2, m/s, world frame) at time ``t`` and ``positions``."""
         V = np.asarray(self.velocities)
         if len(V) != len(positions):
             raise InvalidInputError("plant.drift", f"needs {len(positions)} rows, got {len(V)}")
@@ -80,15 +81,21 @@ class Plant:
     state_dim = 2
 
     def initial_state(self, scenario) -> np.ndarray:
+        """The plant state at t = 0 (N x nx, world frame) from the scenario."""
         return np.array(scenario.initial_positions, dtype=float)
 
     def positions(self, state: np.ndarray) -> np.ndarray:
+        """The positions the leader measures (N x 2, m): the controlled points."""
         return state[:, :2]
 
     def body_positions(self, state: np.ndarray) -> np.ndarray:
+        """The robots' own positions (N x 2, m), for the metrics and the figures."""
         return state[:, :2]
 
     def apply(self, t: float, k: int, state: np.ndarray, command: np.ndarray, previous: np.ndarray, scenario):
+        """Apply the commanded inputs at sample ``k``: ``(next state, inputs actually applied)`` after
+        saturation and disturbances (world frame).
+        """
         raise NotImplementedError
 
     def effort(self, applied: np.ndarray, state: np.ndarray) -> np.ndarray:

@@ -187,14 +187,17 @@ class Scenario:
 
     @property
     def steps(self) -> int:
+        """The number of samples, ``duration / sample_time``."""
         return int(round(self.duration / self.sample_time))
 
     @property
     def rate_limit(self) -> float:
+        """The input change allowed per sample, ``a_lim * sample_time`` (m/s)."""
         return self.a_lim * self.sample_time
 
     @property
     def n_robots(self) -> int:
+        """N, the leader included."""
         return self.formation.graph.n_robots
 
     def with_(self, **changes) -> Scenario:

@@ -57,6 +57,9 @@ class Method:
     uses_backend: bool = False
 
     def make_settings(self, options: dict):
+        """The method's settings from keyword options (cached per option set); an unknown option is an
+        error naming it.
+        """
         try:
             key = (self.name, id(self.settings), tuple(sorted(options.items())))
             hash(key)

@@ -22,6 +22,7 @@ from ..terms import LeastSquaresCost, SmoothCost
 
 
 def casadi():
+    """The ``casadi`` module, or :class:`~relaxmpc.SolverNotFoundError` with the install hint."""
     try:
         import casadi as ca
     except ImportError:  # pragma: no cover - exercised only without the extra
@@ -217,6 +218,7 @@ class NLP:
     uses_callbacks: bool
 
     def bind(self, problem) -> None:
+        """Point the NLP's callbacks (user terms without a CasADi expression) at ``problem``."""
         for cb in self.callbacks:
             cb.problem = problem
 

@@ -56,6 +56,7 @@ class SolveResult:
 
     @property
     def success(self) -> bool:
+        """Whether the status is ``optimal``."""
         return self.status == "optimal"
 
     @classmethod

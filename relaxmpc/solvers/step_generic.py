@@ -54,11 +54,13 @@ def smooth_hessian(problem, trajectory, term) -> np.ndarray | None:
 
 
 def psd_part(H: np.ndarray) -> np.ndarray:
+    """The positive semidefinite part of a symmetric matrix (negative eigenvalues set to zero)."""
     w, V = np.linalg.eigh(0.5 * (H + H.T))
     return (V * np.maximum(w, 0.0)) @ V.T
 
 
 def positive_definite(H: np.ndarray) -> bool:
+    """Whether a Cholesky factorization of ``H`` succeeds."""
     try:
         la.cholesky(H, lower=True, check_finite=False)
         return True
@@ -85,6 +87,7 @@ class Point:
         self.inc = t.increments.reshape(-1)
 
     def jacobians(self) -> list:
+        """The terms' and constraints' Jacobians at this point, with respect to the inputs z."""
         p, t = self.problem, self.trajectory
         return [_dense(p.chain(t, term.jacobian(t))) for term, _ in self.blocks]
 
@@ -118,6 +121,7 @@ class GenericStep:
         return self.limits.violation(p, z, p.increment_matrix @ z - p.increment_offset)
 
     def start(self, z0):
+        """Start the loop at ``z0``; returns whether the start is feasible."""
         z = np.array(z0, dtype=float).reshape(-1)
         probe = Point(self.problem, z, self.soft, 0.0)
         self.penalty = self.relative_penalty * max(1.0, abs(probe.J))
@@ -125,11 +129,13 @@ class GenericStep:
         return self.current.merit, self._limits_violation(z) <= 1e-9
 
     def restart(self):
+        """Restart from a strictly feasible point (used when the start cannot be made feasible)."""
         z = self.problem.interior_point()
         self.current = Point(self.problem, z, self.soft, self.penalty)
         return self.current.merit, z
 
     def evaluate(self) -> float:
+        """The merit (J, plus the infeasibility while restoring) at the trial point."""
         return self.trial.merit
 
     def extend(self, tau: float):
@@ -147,9 +153,11 @@ class GenericStep:
         return point.merit
 
     def accept(self) -> None:
+        """Make the trial point the current one."""
         self.current = self.trial
 
     def stats(self) -> dict:
+        """Counts of the model kinds used (Newton, damped, convexified) and QP calls."""
         return {"newton_steps": self.newton_steps, "damped_steps": self.damped,
                 "convexified_steps": self.convexified, "penalty": self.penalty}
 
@@ -236,6 +244,9 @@ class GenericStep:
 
     # ------------------------------------------------------------------ one step
     def step(self, radius: float, feasible: bool) -> Step:
+        """The step QP's solution within ``radius`` (infinity norm) at the current point: the trial
+        point, the model's predicted decrease and the QP's status.
+        """
         p, point = self.problem, self.current
         z, inc = point.z, point.inc
         n = p.n_vars

@@ -204,6 +204,7 @@ class NativeWorkspace:
 
 
 def workspace_key(problem, backend: str) -> tuple:
+    """The key of a problem's native workspace: its shape and the QP route."""
     return ("scp-native", problem.shape_key(), backend)
 
 
@@ -218,6 +219,9 @@ blockstep.warm_up()
 
 
 def get_workspace(problem, parts, backend: str, workspace: dict | None) -> NativeWorkspace:
+    """The native workspace for ``problem`` (block layout, compiled buffers, QP solvers), from
+    ``workspace`` (the caller's own) or a shared bounded store.
+    """
     key = workspace_key(problem, backend)
     store = workspace if workspace is not None else _SHARED
     if key not in store:
@@ -274,16 +278,21 @@ class NativeDistanceStep:
                                  self.problem.sample_time, X, res, inc)
 
     def start(self, z0):
+        """Start the loop at ``z0``; returns whether the start is feasible."""
         self.z = np.ascontiguousarray(z0, dtype=float).copy()
         p = self.parts
         feasible = kernels.box_violation(self.z, self.previous, p.v_lim, p.rate_limit, self.ws.width) <= 1e-9
         return self._evaluate(self.z, self.X, self.res, self.inc), feasible
 
     def restart(self):
+        """Restart from a strictly feasible point."""
         self.z = self.problem.interior_point()
         return self._evaluate(self.z, self.X, self.res, self.inc), self.z
 
     def step(self, radius: float, feasible: bool) -> Step:
+        """The step QP's solution within ``radius`` at the current point (compiled model, block-sparse
+        or dense route).
+        """
         ws, p, lay = self.ws, self.parts, self.ws.layout
         z = self.z
         H, g, upper, lower = ws.H, ws.g, self.upper, self.lower
@@ -328,6 +337,7 @@ class NativeDistanceStep:
         return Step(z_new, size, predicted, J_new, qp_iterations, qp_time)
 
     def evaluate(self) -> float:
+        """J at the trial point (compiled)."""
         self.J_new = self._evaluate(self.z_new, self.X_new, self.res_new, self.inc_new)
         return self.J_new
 
@@ -350,6 +360,7 @@ class NativeDistanceStep:
         return J
 
     def accept(self) -> None:
+        """Make the trial point the current one."""
         self.z = self.z_new
         self.X, self.X_new, self.res, self.res_new, self.inc, self.inc_new = (
             self.X_new, self.X, self.res_new, self.res, self.inc_new, self.inc)
@@ -397,6 +408,7 @@ class NativeDistanceStep:
         return trust_region.LoopOutcome(z, float(J), status, message, records, 0, 0.0, True)
 
     def stats(self) -> dict:
+        """Counts of the step paths taken (closed form, active set, interior point, dual, QP fallback)."""
         ws = self.ws
         return {"closed_form_steps": self.closed_form, "compiled_iterations": self.compiled_iterations,
                 "active_set_steps": ws.active_set.verified - self.verified_before if ws.active_set else 0,

@@ -1,0 +1,95 @@
+"""Sphinx configuration of the relaxmpc documentation (built by ``.ci/docs OUTDIR``)."""
+
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("RELAXMPC_EXAMPLES_QUICK", "1")  # the gallery runs the examples' short versions
+
+# figures shown in the guide are the committed reproduction's (copied, not duplicated in git)
+import shutil  # noqa: E402
+
+STATIC = Path(__file__).resolve().parent / "_static"
+STATIC.mkdir(exist_ok=True)
+for name in ("fig2_trajectories.png", "fig3_trajectories.png", "sensitivity.png"):
+    shutil.copyfile(ROOT / "paper_figs" / name, STATIC / name)
+for name in ("scaling.png",):
+    shutil.copyfile(ROOT / "benchmarks" / "transient" / name, STATIC / f"transient_{name}")
+    shutil.copyfile(ROOT / "benchmarks" / name, STATIC / f"steady_{name}")
+
+project = "relaxmpc"
+author = "the relaxmpc developers"
+copyright = "2026, the relaxmpc developers"
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",  # MathJax served with the site: math renders without a network
+    "sphinx.ext.viewcode",
+    "sphinx_gallery.gen_gallery",
+    "sphinxarg.ext",
+    "myst_parser",
+]
+source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
+myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
+myst_heading_anchors = 3
+exclude_patterns = ["_build", "guide/_generated/*", "gallery/*.ipynb", "gallery/*.py.md5", "gallery/*.zip"]
+
+autosummary_generate = True
+autodoc_default_options = {"members": True, "undoc-members": False, "show-inheritance": True,
+                           "ignore-module-all": True}  # each name documented where it is defined
+autodoc_member_order = "bysource"
+autodoc_typehints = "description"
+autodoc_mock_imports = []
+napoleon_numpy_docstring = True
+napoleon_google_docstring = False
+napoleon_use_rtype = False
+napoleon_use_ivar = True  # "Attributes" sections as fields: no second description of dataclass fields
+suppress_warnings = ["autosummary.import_cycle", "ref.python", "docutils", "autodoc.duplicate_object"]
+
+sphinx_gallery_conf = {
+    "examples_dirs": str(ROOT / "examples"),
+    "gallery_dirs": "gallery",
+    "filename_pattern": r"/\d\d_",
+    "ignore_pattern": r"plugins",
+    "plot_gallery": True,
+    "download_all_examples": False,
+    "remove_config_comments": True,
+    "within_subsection_order": "FileNameSortKey",
+    "matplotlib_animations": False,
+    "image_scrapers": ("matplotlib",),
+    "abort_on_example_error": True,
+}
+
+html_theme = "furo"
+html_title = "relaxmpc"
+html_static_path = ["_static"]
+
+
+# ---------------------------------------------------------------------------- generated tables
+def _methods_table() -> str:
+    """The method registry as a Markdown table: name, what it is, its settings with defaults."""
+    import dataclasses
+
+    import relaxmpc as rm
+
+    lines = ["| method | what it is | settings (defaults; the method's presets applied) |", "|---|---|---|"]
+    for name in rm.METHODS.names():
+        entry = rm.METHODS[name]
+        fields = []
+        if entry.settings is not None:
+            for f in dataclasses.fields(entry.settings):
+                default = entry.preset.get(f.name, f.default if f.default is not dataclasses.MISSING else "…")
+                fields.append(f"`{f.name}={default!r}`")
+        lines.append(f"| `{name}` | {entry.description} | {', '.join(fields)} |")
+    return "\n".join(lines) + "\n"
+
+
+GENERATED = Path(__file__).resolve().parent / "guide" / "_generated"
+GENERATED.mkdir(exist_ok=True)
+(GENERATED / "methods.md").write_text(_methods_table())
