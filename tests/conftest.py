@@ -1,6 +1,9 @@
-"""Shared builders of random MPC problems for the tests."""
+"""Shared builders of random MPC problems for the tests, and the comparison of regenerated tables
+with the committed ones."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -36,3 +39,15 @@ def paper_first_problem():
     from relaxmpc.paper import paper_problem
 
     return paper_problem()
+
+
+def same_cell(value: str, expected: str) -> bool:
+    """Whether a regenerated CSV cell equals the committed one: numbers to 1e-6 relative (1e-9
+    absolute), infinities and NaNs by kind, anything else as text."""
+    try:
+        a, b = float(value), float(expected)
+    except ValueError:
+        return value == expected
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    return (math.isinf(a) and math.isinf(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)

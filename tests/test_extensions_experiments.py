@@ -1,17 +1,16 @@
 """The paper's perspectives as experiments (relaxmpc/paper/extensions.py): public names only, the
 committed paper_figs/extensions CSVs are what the code produces, and the acceptance claims."""
 
-import csv
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import same_cell
 from test_examples import private_uses
 
 import relaxmpc as rm
 from relaxmpc.paper import extensions
-from relaxmpc.results import format_value
+from relaxmpc.results import format_value, read_table
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGS = ROOT / "paper_figs" / "extensions"
@@ -32,25 +31,14 @@ def fresh():
     return tables, extensions.claims(tables)
 
 
-def _same(value: str, expected: str) -> bool:
-    try:
-        a, b = float(value), float(expected)
-    except ValueError:
-        return value == expected
-    if math.isnan(a) or math.isnan(b):
-        return math.isnan(a) and math.isnan(b)
-    return (math.isinf(a) and math.isinf(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
-
-
 @pytest.mark.parametrize("name", sorted(TABLES))
 def test_committed_csvs_are_what_the_code_produces(fresh, name):
-    with open(FIGS / f"{name}.csv", newline="") as fh:
-        committed = list(csv.DictReader(fh))
+    committed = read_table(FIGS / f"{name}.csv")
     rows = fresh[0][name]
     assert len(rows) == len(committed)
     for row, old in zip(rows, committed):
         for column in TABLES[name]:
-            assert _same(format_value(row[column], 6), old[column]), (name, column, row, old)
+            assert same_cell(format_value(row[column], 6), old[column]), (name, column, row, old)
 
 
 def test_acceptance_claims(fresh):

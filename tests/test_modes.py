@@ -1,33 +1,21 @@
 """Table II by solve mode and the joint scan towards the paper's values: the committed tables are
 what the code produces, and their pieces agree with independent computations."""
 
-import csv
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import same_cell
 
 import relaxmpc as rm
 from relaxmpc.certify import logged_problem, sample_data
 from relaxmpc.paper import match, modes
 from relaxmpc.paper.reproduction import TIMING_COLUMNS
 from relaxmpc.results import format_value
+from relaxmpc.results import read_table as read
 
 FIGS = Path(__file__).resolve().parent.parent / "paper_figs"
-
-
-def read(path):
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def same(value: str, expected: str) -> bool:
-    try:
-        a, b = float(value), float(expected)
-    except ValueError:
-        return value == expected
-    return (math.isinf(a) and math.isinf(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +32,7 @@ def test_table2_modes_matches_committed(table):
     for new, old in zip(rows, committed):
         for column in modes.TABLE2_MODES_COLUMNS:
             if column not in TIMING_COLUMNS:
-                assert same(format_value(new.get(column, ""), 6), old[column]), (column, new, old)
+                assert same_cell(format_value(new.get(column, ""), 6), old[column]), (column, new, old)
     assert len(samples) == len(read(FIGS / "table2_certificates.csv")) == 400
 
 
@@ -55,8 +43,8 @@ def test_warm_start_rows_are_table2(table):
     for r in rows:
         if r["mode"] == "warm-start":
             old = t2[(r["strategy"], r["v_lim"])]
-            assert same(format_value(r["conv_time_s"], 6), old["conv_time_s"])
-            assert same(format_value(r["energy"], 6), old["energy"])
+            assert same_cell(format_value(r["conv_time_s"], 6), old["conv_time_s"])
+            assert same_cell(format_value(r["energy"], 6), old["energy"])
 
 
 def test_multi_start_lowers_the_closed_loop_cost(table):
@@ -132,12 +120,12 @@ def test_paper_match_rows_are_reproduced():
     rows = {r["variant"]: r for r in read(FIGS / "paper_match.csv")}
     t2 = {(r["strategy"], float(r["v_lim"])): r for r in read(FIGS / "table2.csv")}
     default = rows["SPEC default"]
-    assert same(default["distance_conv_time_s"], t2[("distance", 5.0)]["conv_time_s"])
-    assert same(default["centroid_energy"], t2[("centroid", 5.0)]["energy"])
+    assert same_cell(default["distance_conv_time_s"], t2[("distance", 5.0)]["conv_time_s"])
+    assert same_cell(default["centroid_energy"], t2[("centroid", 5.0)]["energy"])
     best = rows["defensible 1"]
     assert best["defensible"] == "yes"
     values = match.evaluate(best["choices"])
     for key, value in values.items():
-        assert same(format_value(value, 6), best[key]), key
-    assert same(format_value(match.score(values), 6), best["max_relative_error"])
+        assert same_cell(format_value(value, 6), best[key]), key
+    assert same_cell(format_value(match.score(values), 6), best["max_relative_error"])
     assert float(rows["any 1"]["max_relative_error"]) <= float(best["max_relative_error"])

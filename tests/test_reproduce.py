@@ -1,29 +1,16 @@
 """The committed paper_figs/ CSVs are what the code produces (timing columns aside)."""
 
-import csv
-import math
 from pathlib import Path
 
 import pytest
+from conftest import same_cell
 
 from relaxmpc.paper import reproduction as experiments
 from relaxmpc.paper.reproduction import SENSITIVITY_COLUMNS, TABLE2_COLUMNS, TIMING_COLUMNS
 from relaxmpc.results import format_value
+from relaxmpc.results import read_table as read
 
 FIGS = Path(__file__).resolve().parent.parent / "paper_figs"
-
-
-def read(path):
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def same(value: str, expected: str) -> bool:
-    try:
-        a, b = float(value), float(expected)
-    except ValueError:
-        return value == expected
-    return (math.isinf(a) and math.isinf(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
 
 
 def compare(rows, columns, committed):
@@ -31,7 +18,7 @@ def compare(rows, columns, committed):
     assert len(fresh) == len(committed)
     for new, old in zip(fresh, committed):
         for column, value in new.items():
-            assert same(value, old[column]), (column, value, old[column], new)
+            assert same_cell(value, old[column]), (column, value, old[column], new)
 
 
 @pytest.fixture(scope="module")

@@ -134,10 +134,13 @@ def evaluate(labels, workers=None, progress=False, cache=None) -> dict:
     runs = [Run(_scenario(*sim, mode=mode.value), "distance", keep_log=True),
             Run(_scenario(*sim, formation=_targets(*target.value)), "centroid", keep_log=True)]
     (_, dlog), (_, clog) = run_all(runs, workers, progress, desc="variant", cache=cache)
-    eps, conv, energy = (c.value for c in metric)
-    dt, de = measure(dlog, eps, conv, energy)
-    ct, ce = measure(clog, eps, conv, energy)
-    return {"distance_conv_time_s": dt, "distance_energy": de, "centroid_conv_time_s": ct, "centroid_energy": ce}
+    return table2_values(measure(dlog, *(c.value for c in metric)), measure(clog, *(c.value for c in metric)))
+
+
+def table2_values(distance: tuple, centroid: tuple) -> dict:
+    """The four Table II values from the ``(time, energy)`` of each strategy."""
+    return {"distance_conv_time_s": distance[0], "distance_energy": distance[1],
+            "centroid_conv_time_s": centroid[0], "centroid_energy": centroid[1]}
 
 
 def scan_runs() -> list[Run]:
@@ -188,15 +191,15 @@ def paper_match(workers=None, progress=True, cache=None, best: int = 10) -> tupl
     runs = scan_runs()
     outs = run_all(runs, workers, progress, desc="paper match", cache=cache)
     logs = {(r.strategy, r.tags["simulation"], r.tags["choice"]): log for r, (_, log) in zip(runs, outs)}
+    metrics = list(itertools.product(*METRICS))
+    measured = {(run_key, metric): measure(log, *(c.value for c in metric))  # each run once per reading
+                for run_key, log in logs.items() for metric in metrics}
     variants = []
     for sim in itertools.product(*SIMULATION):
         key = tuple(c.label for c in sim)
-        for mode, target, metric in itertools.product(SOLVE_MODES, TARGETS, itertools.product(*METRICS)):
-            eps, conv, energy = (c.value for c in metric)
-            dt, de = measure(logs[("distance", key, mode.label)], eps, conv, energy)
-            ct, ce = measure(logs[("centroid", key, target.label)], eps, conv, energy)
-            values = {"distance_conv_time_s": dt, "distance_energy": de, "centroid_conv_time_s": ct,
-                      "centroid_energy": ce}
+        for mode, target, metric in itertools.product(SOLVE_MODES, TARGETS, metrics):
+            values = table2_values(measured[(("distance", key, mode.label), metric)],
+                                   measured[(("centroid", key, target.label), metric)])
             choices = list(sim) + [mode, target] + list(metric)
             variants.append({"choices": choices, **values, "max_relative_error": score(values),
                              "defensible": all(c.defensible for c in choices)})

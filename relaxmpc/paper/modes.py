@@ -14,6 +14,7 @@ each with Clarabel).
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -154,8 +155,6 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
                 bar.close()
             save_certificates(path, entries)
 
-    import os
-
     workers = workers or (os.cpu_count() or 1)
     run_jobs(jobs(lambda s: "shor-rlt" not in s[3]["bounds"]), "shor-rlt", "Shor-RLT bounds")
     if compute_moment2:
@@ -207,15 +206,13 @@ def table2_modes(out: Path, workers=None, progress=True, cache: Path | None = No
     rows, multi = [], {}
     for run, (metrics, log) in zip(runs, outs):
         if run.strategy == "centroid":
-            optimal = sum(r["status"] == "optimal" for r in log.solver)
-            for mode in MODES:  # a convex QP solved to optimality is globally optimal at every sample
-                row = _row(mode, log, metrics)
-                if mode == "certified":
-                    k_conv = _k_conv(log)
-                    row.update(samples_certified=optimal, samples_total=len(log.solver),
-                               transient_samples=k_conv,
-                               transient_certified=sum(r["status"] == "optimal" for r in log.solver[:k_conv]))
-                rows.append(row)
+            # one run for the three modes: a convex QP solved to optimality is globally optimal
+            row, k_conv = _row("", log, metrics), _k_conv(log)
+            rows += [{**row, "mode": mode} for mode in MODES[:2]]
+            rows.append({**row, "mode": "certified",
+                         "samples_certified": sum(r["status"] == "optimal" for r in log.solver),
+                         "samples_total": len(log.solver), "transient_samples": k_conv,
+                         "transient_certified": sum(r["status"] == "optimal" for r in log.solver[:k_conv])})
             continue
         rows.append(_row(run.tags["mode"], log, metrics))
         if run.tags["mode"] == "multi-start":

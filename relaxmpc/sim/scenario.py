@@ -35,6 +35,7 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
+from ..checks import array
 from ..constraints import CONSTRAINTS, InputLimits
 from ..errors import InvalidInputError
 from ..formation import Formation, Graph
@@ -175,13 +176,7 @@ class Scenario:
                 raise InvalidInputError("initial.headings_deg", f"needs {len(p)} finite headings")
             object.__setattr__(self, "initial_headings", tuple(h.tolist()))
         if self.initial_inputs is not None:
-            try:
-                u0 = np.asarray(self.initial_inputs, dtype=float)
-            except (TypeError, ValueError):
-                raise InvalidInputError("initial.inputs", "must be an N x 2 array of numbers") from None
-            if u0.shape != p.shape or not np.all(np.isfinite(u0)):
-                raise InvalidInputError("initial.inputs", f"must be {len(p)} x 2 finite numbers, got shape {u0.shape}")
-            object.__setattr__(self, "initial_inputs", u0)
+            object.__setattr__(self, "initial_inputs", array("initial.inputs", self.initial_inputs, (len(p), 2)))
         object.__setattr__(self, "extra_costs", tuple(self.extra_costs))
         object.__setattr__(self, "extra_constraints", tuple(self.extra_constraints))
 

@@ -22,7 +22,7 @@ import numpy as np
 from ..capabilities import Capabilities
 from ..errors import InvalidInputError
 from . import nlp
-from .nlp import SymbolicTrajectory
+from .nlp import SymbolicTrajectory, _Holder
 from .result import SolveResult
 
 STAGEWISE_COSTS = {"distance", "centroid", "absolute", "bearing", "input-rate", "input-magnitude"}
@@ -51,17 +51,6 @@ class FatropSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise InvalidInputError(f"fatrop.{name}", f"must be positive, got {value!r}")
-
-
-class _Holder:
-    def __init__(self, problem):
-        self.problem = problem
-
-    def __hash__(self):
-        return 0
-
-    def __eq__(self, other):
-        return isinstance(other, _Holder)
 
 
 @lru_cache(maxsize=16)
