@@ -1,77 +1,59 @@
 """relaxmpc: formation-tracking MPC of robot fleets, distance-based (SCP) and centroid-based (QP),
-built from composable parts (models, cost terms, constraints) that every method honours or refuses."""
+built from composable parts (models, cost terms, constraints) that every method honours or refuses.
 
-from . import (
-    limits,
-    sim,  # noqa: E402,I001 (the closed loop builds on everything above)
-)
-from .capabilities import Capabilities
-from .constraints import (
-    CONSTRAINTS,
-    BearingCone,
-    Constraint,
-    InputLimits,
-    LinearInputConstraint,
-    LinearPositionConstraint,
-    MinimumDistance,
-    NonlinearConstraint,
-)
-from .errors import (
-    InvalidInputError,
-    RelaxmpcError,
-    ResourceLimitError,
-    SolverError,
-    SolverNotFoundError,
-    UnsupportedProblemError,
-)
-from .formation import Formation, Graph
-from .instances import load_instance, save_instance
-from .limits import set_limits
-from .models import MODELS, DiscreteTimeModel, Model, SingleIntegrator, Trajectory, Unicycle
-from .problems import AbsoluteMPC, CentroidMPC, DistanceMPC, MPCProblem, RigidityWarning
-from .qp import ROUTES
-from .registry import Registry
-from .relaxations import RELAXATIONS, BoundResult, Relaxation, bound, register_relaxation
-from .sim import (  # noqa: E402
-    PATHS,
-    PLANTS,
-    STRATEGIES,
-    Scenario,
-    SimulationLog,
-    load_scenario,
-    paper_scenario,
-    simulate,
-)
-from .solvers import METHODS, Method, SolveRequest, register_method, solve
-from .solvers.result import STATUSES, SolveResult
-from .terms import (
-    COSTS,
-    AbsoluteTracking,
-    BearingTracking,
-    CentroidTracking,
-    CostTerm,
-    DistanceTracking,
-    InputMagnitude,
-    InputRate,
-    LeastSquaresCost,
-    LeastSquaresTerm,
-    SmoothCost,
-    SmoothTerm,
-    TermGradient,
-    TermJacobian,
-)
+The public names below are loaded on first use (PEP 562), so that ``import relaxmpc`` and the
+command line's ``--help`` load no solver stack and no compiled kernel they do not need.
+"""
 
-__all__ = [
-    "AbsoluteMPC", "AbsoluteTracking", "BearingCone", "BearingTracking", "BoundResult", "CONSTRAINTS", "COSTS",
-    "Capabilities", "CentroidMPC", "CentroidTracking", "Constraint", "CostTerm", "DiscreteTimeModel",
-    "DistanceMPC", "DistanceTracking", "Formation", "Graph", "InputLimits", "InputMagnitude", "InputRate",
-    "InvalidInputError", "LeastSquaresCost", "LeastSquaresTerm", "LinearInputConstraint",
-    "LinearPositionConstraint", "METHODS", "MODELS", "MPCProblem", "Method", "MinimumDistance", "Model",
-    "NonlinearConstraint", "PATHS", "PLANTS", "RELAXATIONS", "ROUTES", "Registry", "Relaxation", "RelaxmpcError",
-    "ResourceLimitError", "RigidityWarning", "STATUSES", "STRATEGIES", "Scenario", "SimulationLog",
-    "SingleIntegrator", "SmoothCost", "SmoothTerm", "SolveRequest", "SolveResult", "SolverError",
-    "SolverNotFoundError", "TermGradient", "TermJacobian", "Trajectory", "Unicycle", "UnsupportedProblemError",
-    "bound", "limits", "load_instance", "load_scenario", "paper_scenario", "register_method",
-    "register_relaxation", "save_instance", "set_limits", "sim", "simulate", "solve",
-]
-__version__ = "0.2.0"
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.3.0"
+
+_NAMES = {
+    "relaxmpc.modelling.capabilities": ("Capabilities",),
+    "relaxmpc.modelling.constraints": ("CONSTRAINTS", "BearingCone", "Constraint", "InputLimits",
+                                       "LinearInputConstraint", "LinearPositionConstraint", "MinimumDistance",
+                                       "NonlinearConstraint"),
+    "relaxmpc.errors": ("InvalidInputError", "RelaxmpcError", "ResourceLimitError", "SolverError",
+                        "SolverNotFoundError", "UnsupportedProblemError"),
+    "relaxmpc.modelling.formation": ("Formation", "Graph"),
+    "relaxmpc.instances": ("load_instance", "save_instance"),
+    "relaxmpc.limits": ("set_limits",),
+    "relaxmpc.modelling.models": ("MODELS", "DiscreteTimeModel", "Model", "SingleIntegrator", "Trajectory",
+                                  "Unicycle"),
+    "relaxmpc.modelling.problems": ("AbsoluteMPC", "CentroidMPC", "DistanceMPC", "MPCProblem", "RigidityWarning"),
+    "relaxmpc.qp": ("ROUTES",),
+    "relaxmpc.registry": ("Registry",),
+    "relaxmpc.relaxations": ("RELAXATIONS", "BoundResult", "Relaxation", "bound", "register_relaxation"),
+    "relaxmpc.sim": ("PATHS", "PLANTS", "STRATEGIES", "Scenario", "SimulationLog", "load_scenario",
+                     "paper_scenario", "simulate"),
+    "relaxmpc.solvers": ("METHODS", "Method", "SolveRequest", "register_method", "solve"),
+    "relaxmpc.solvers.result": ("STATUSES", "SolveResult"),
+    "relaxmpc.modelling.terms": ("COSTS", "AbsoluteTracking", "BearingTracking", "CentroidTracking", "CostTerm",
+                                 "DistanceTracking", "InputMagnitude", "InputRate", "LeastSquaresCost",
+                                 "LeastSquaresTerm", "SmoothCost", "SmoothTerm", "TermGradient", "TermJacobian"),
+}
+_MODULES = ("limits", "sim", "metrics", "plotting", "paper", "qp", "solvers", "relaxations", "modelling",
+            "studies", "kernels", "results", "io")
+_SUBMODULE_HOME = {"plotting": "relaxmpc.studies.plotting"}
+_WHERE = {name: module for module, names in _NAMES.items() for name in names}
+
+__all__ = sorted([*_WHERE, "limits", "sim"])
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(module), name)
+    elif name in _MODULES:
+        value = importlib.import_module(_SUBMODULE_HOME.get(name, f"relaxmpc.{name}"))
+    else:
+        raise AttributeError(f"module 'relaxmpc' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE) | set(_MODULES))

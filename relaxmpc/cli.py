@@ -97,9 +97,9 @@ def cmd_simulate(args) -> int:
         atomic_write_text(out / "log.csv", log.to_csv())
         atomic_write_text(out / "metrics.json", dumps(metrics, indent=1) + "\n")
     if args.bounds:
-        from . import plotting
-        from .certify import bounds_along, bounds_figure
+        from .relaxations.along import bounds_along, bounds_figure
         from .results import write_table
+        from .studies import plotting
 
         rows = bounds_along(log, args.bound_every, args.bounds)
         write_table(out / "bounds.csv", rows, list(rows[0]))
@@ -140,7 +140,7 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_instances(args) -> int:
-    from .instance_sets import generate
+    from .studies.instance_sets import generate
 
     rows = generate(Path(args.out), seed=args.seed, every=args.every, random_starts=args.random_starts,
                     cold=args.cold, progress=sys.stderr.isatty(), family=args.family, sizes=_sizes(args.sizes))
@@ -165,7 +165,7 @@ def _sizes(text: str | None):
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare, parse_methods, skipped, summary_table
+    from .studies.compare import compare, parse_methods, skipped, summary_table
 
     entries = parse_methods(args.methods)
     _check_relaxation(args.bounds)
@@ -185,12 +185,12 @@ def cmd_compare(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench, simulation_timing, write_bench
+    from .studies.bench import run_bench, simulation_timing, write_bench
 
     sizes = _sizes(args.sizes)
     methods = None
     if args.methods:
-        from .compare import parse_methods
+        from .studies.compare import parse_methods
 
         methods = parse_methods(args.methods)
     rows = run_bench(sizes, progress=sys.stderr.isatty(), family=args.family, extra=methods)
@@ -201,7 +201,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import load_config, run_sweep
+    from .studies.sweep import load_config, run_sweep
 
     config = load_config(args.config)
     security = None
@@ -218,7 +218,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_sweep_report(args) -> int:
-    from .sweep_report import report
+    from .studies.sweep_report import report
 
     print(report(args.dir), end="")
     return 0

@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .io import atomic_write_bytes, atomic_write_text, dumps, parse_json, read_text
-from .problems import CentroidMPC, DistanceMPC, MPCProblem
+from .modelling.problems import CentroidMPC, DistanceMPC, MPCProblem
 
 INSTANCE_FORMAT = "relaxmpc-instance/1"
 RESULT_FORMAT = "relaxmpc-result/1"

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from .formation import Formation
+from .modelling.formation import Formation
 
 
 def formation_error(positions: np.ndarray, formation: Formation) -> np.ndarray:

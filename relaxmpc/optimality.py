@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import nnls
 
-from .constraints import InputLimits
+from .modelling.constraints import InputLimits
 
 
 def constraint_gradients(problem, inputs, active_tol: float = 1e-5) -> np.ndarray:

@@ -8,9 +8,9 @@ import pytest
 from conftest import random_problem
 
 import relaxmpc as rm
-from relaxmpc.compare import compare, parse_methods, shifted_geomean
-from relaxmpc.instance_sets import generate
 from relaxmpc.optimality import stationarity_residual
+from relaxmpc.studies.compare import compare, parse_methods, shifted_geomean
+from relaxmpc.studies.instance_sets import generate
 
 pytest.importorskip("casadi")
 

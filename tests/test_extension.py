@@ -200,7 +200,7 @@ def test_custom_path_and_strategy_from_the_registries():
 
 
 def test_trajectory_plots_cover_any_path():
-    from relaxmpc import plotting
+    from relaxmpc.studies import plotting
 
     for path in (rm.sim.CirclePath(radius=3.0), rm.sim.PolylinePath(((0, 0), (5, 0), (5, 5)))):
         log = rm.simulate(rm.paper_scenario(path=path, duration=3.0), "distance")

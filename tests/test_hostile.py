@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import relaxmpc as rm
 from relaxmpc.cli import main
 from relaxmpc.instances import problem_to_dict
-from relaxmpc.sweep import config_from_dict, load_config
+from relaxmpc.studies.sweep import config_from_dict, load_config
 
 
 def cli(*args):
@@ -215,7 +215,7 @@ def test_long_rigidity_messages_stay_one_short_line():
 
 # ---------------------------------------------------------------------------- no code from data
 def test_the_reproduce_cache_is_data_only(tmp_path):
-    from relaxmpc.paper import runs
+    from relaxmpc import runs
 
     run = runs.Run(rm.paper_scenario(duration=0.2), "centroid", keep_log=True)
     runs.run_all([run], workers=1, progress=False, cache=tmp_path)

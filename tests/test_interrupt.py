@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 import relaxmpc as rm
-from relaxmpc.sweep import _matches, config_from_dict, read_results, run_sweep
+from relaxmpc.studies import sweep as sweep_module
+from relaxmpc.studies.sweep import _matches, config_from_dict, read_results, run_sweep
 
 LONG = """
 name = "interrupt"
@@ -68,7 +69,7 @@ def test_ctrl_c_cancels_the_queue_keeps_finished_rows_and_exits_130(tmp_path):
     assert proc.returncode == 130 and time.time() - started < 10, err
     kept = rows(results)
     assert 4 <= len(kept) < 120 and len({r["case"] for r in kept}) == len(kept)
-    config = rm.sweep.load_config(tmp_path / "out.toml")
+    config = sweep_module.load_config(tmp_path / "out.toml")
     again = run_sweep(config, tmp_path / "out", workers=2, progress=False)
     assert len(again) == 120  # the rerun finishes what was cancelled; nothing lost or duplicated
 
@@ -120,7 +121,7 @@ def test_a_torn_row_is_recomputed_on_resume(tmp_path):
     untimed = [{k: v for k, v in r.items() if k not in ("wall_s", "mean_solve_ms", "p95_solve_ms")} for r in again]
     assert untimed == [{k: v for k, v in r.items() if k not in ("wall_s", "mean_solve_ms", "p95_solve_ms")}
                        for r in first]
-    from relaxmpc.sweep_report import report
+    from relaxmpc.studies.sweep_report import report
 
     assert "Sweep report (3 cases)" in report(tmp_path / "out")
 
@@ -128,7 +129,7 @@ def test_a_torn_row_is_recomputed_on_resume(tmp_path):
 def test_foreign_results_are_rejected_and_keys_are_unique_per_run(tmp_path):
     config = config_from_dict({"seed": 1, "repetitions": 1, "duration": 0.3, "grid": {"v_lim": [5.0]}})
     case = config.cases()[0]
-    row = rm.sweep.run_case(case)
+    row = sweep_module.run_case(case)
     assert _matches(row, case, row["_code"])
     planted = dict(row, conv_time_s=0.01, seed=case["seed"] + 1)
     assert not _matches(planted, case, row["_code"])
@@ -153,7 +154,7 @@ def test_a_bad_scheduler_address_is_exit_2_quickly(tmp_path):
 
 
 def test_compare_reports_every_bad_instance_and_runs_the_rest(tmp_path):
-    from relaxmpc.instance_sets import generate
+    from relaxmpc.studies.instance_sets import generate
 
     generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
     files = sorted((tmp_path / "inst").glob("i*.json"))

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from conftest import random_problem
 
-from relaxmpc.formation import Formation, Graph
 from relaxmpc.kernels import distance as kernels
-from relaxmpc.problems import DistanceMPC, distance_parts
+from relaxmpc.modelling.formation import Formation, Graph
+from relaxmpc.modelling.problems import DistanceMPC, distance_parts
 from relaxmpc.solvers import step_native
 
 
@@ -172,7 +172,7 @@ def test_block_stiffening_matches_the_dense_kernel():
 
 def test_block_cholesky_and_solve_match_numpy():
     from relaxmpc.kernels import blocks
-    from relaxmpc.transient import grid_formation, transient_problem
+    from relaxmpc.studies.transient import grid_formation, transient_problem
 
     problem = transient_problem(grid_formation(16), seed=3, prediction_horizon=8, control_horizon=3)
     z = np.random.default_rng(1).uniform(-1, 1, problem.n_vars)
@@ -280,7 +280,7 @@ def test_compiled_loop_gives_the_python_loops_iterates(monkeypatch):
     """The trust-region iteration compiled end to end against the Python loop over the same
     compiled step (from feasible and infeasible starts)."""
     import relaxmpc as rm
-    from relaxmpc.transient import grid_formation, transient_problem
+    from relaxmpc.studies.transient import grid_formation, transient_problem
 
     problems = [transient_problem(grid_formation(12), seed=s) for s in range(3)] + [random_problem("distance", 41)]
     for problem in problems:

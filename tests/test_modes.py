@@ -9,9 +9,9 @@ import pytest
 from conftest import same_cell
 
 import relaxmpc as rm
-from relaxmpc.certify import logged_problem, sample_data
 from relaxmpc.paper import match, modes
 from relaxmpc.paper.reproduction import TIMING_COLUMNS
+from relaxmpc.relaxations.along import logged_problem, sample_data
 from relaxmpc.results import format_value
 from relaxmpc.results import read_table as read
 

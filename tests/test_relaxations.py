@@ -5,8 +5,8 @@ import pytest
 from conftest import random_problem
 
 import relaxmpc as rm
-from relaxmpc.compare import compare, parse_methods
-from relaxmpc.instance_sets import generate
+from relaxmpc.studies.compare import compare, parse_methods
+from relaxmpc.studies.instance_sets import generate
 
 
 def random_feasible_points(problem, count, seed=0):

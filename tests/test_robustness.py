@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import relaxmpc as rm
-from relaxmpc.instance_sets import generate
+from relaxmpc import runs as experiments
 from relaxmpc.instances import atomic_write_text
-from relaxmpc.paper import runs as experiments
 from relaxmpc.sim import paper_scenario, simulate
+from relaxmpc.studies.instance_sets import generate
 
 
 class FailingSolver:

@@ -148,7 +148,7 @@ def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
 
 @pytest.mark.parametrize("model", ["gauss-newton", "newton"])
 def test_sparse_piqp_step_route_matches_dense_daqp_route(model):
-    from relaxmpc.problems import distance_parts
+    from relaxmpc.modelling.problems import distance_parts
     from relaxmpc.solvers import step_native
 
     problem = random_problem("distance", 77, n_robots=6, prediction_horizon=20, control_horizon=4)

@@ -3,8 +3,8 @@
 import pytest
 
 import relaxmpc as rm
-from relaxmpc.sweep import load_config, read_results, run_sweep
-from relaxmpc.sweep_report import paired_claims, report
+from relaxmpc.studies.sweep import load_config, read_results, run_sweep
+from relaxmpc.studies.sweep_report import paired_claims, report
 
 TIMING = {"wall_s", "mean_solve_ms", "p95_solve_ms"}
 

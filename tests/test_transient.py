@@ -5,9 +5,9 @@ import time
 import numpy as np
 import pytest
 
-from relaxmpc.formation import Formation, _henneberg_order, _squared_residuals
 from relaxmpc.instances import load_instance, save_instance
-from relaxmpc.transient import (
+from relaxmpc.modelling.formation import Formation, _henneberg_order, _squared_residuals
+from relaxmpc.studies.transient import (
     grid_formation,
     random_rigid_formation,
     run_transient_bench,
@@ -95,7 +95,7 @@ def test_an_impossible_triangle_is_refused_at_any_size():
 
 def test_transient_bench_rows_compare_the_same_nlp(tmp_path):
     pytest.importorskip("casadi")
-    from relaxmpc.bench import write_transient_bench
+    from relaxmpc.studies.bench import write_transient_bench
 
     rows = run_transient_bench(sizes=(3,), progress=False, repeats=1, scaling=False)
     methods = {r["method"] for r in rows}

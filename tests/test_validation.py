@@ -12,7 +12,7 @@ from conftest import random_problem
 
 import relaxmpc as rm
 from relaxmpc.instances import problem_from_dict, problem_to_dict
-from relaxmpc.problems import RigidityWarning
+from relaxmpc.modelling.problems import RigidityWarning
 
 
 def valid(kind="distance"):

@@ -511,7 +511,7 @@ def edge_endpoints(edges: tuple) -> tuple[np.ndarray, np.ndarray]:
 
 
 def objective_function(problem, parts):
-    """``J(z)`` of a paper distance problem (:class:`~relaxmpc.problems.DistanceParts`) through
+    """``J(z)`` of a paper distance problem (:class:`~relaxmpc.modelling.problems.DistanceParts`) through
     :func:`objective`, with its buffers allocated once."""
     tail, head = edge_endpoints(parts.edges)
     hold = np.ascontiguousarray(problem.hold)

@@ -3,7 +3,8 @@ built on them, and the paper's perspectives as experiments (:mod:`relaxmpc.paper
 :class:`Run` and :func:`run_all` run closed loops on a local process pool with a resumable
 data-only cache, for studies of one's own."""
 
-from .reproduction import five_robot_scenario, paper_problem, reproduce
-from .runs import Run, run_all
+from ..runs import Run, run_all
+from .reproduction import reproduce
+from .scenarios import five_robot_scenario, paper_problem, section_iv_scenario
 
-__all__ = ["Run", "five_robot_scenario", "paper_problem", "reproduce", "run_all"]
+__all__ = ["Run", "five_robot_scenario", "paper_problem", "reproduce", "run_all", "section_iv_scenario"]

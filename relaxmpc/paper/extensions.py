@@ -17,7 +17,7 @@ import numpy as np
 
 import relaxmpc as rm
 from relaxmpc import metrics, plotting
-from relaxmpc.paper import Run, run_all
+from relaxmpc.runs import Run, run_all
 
 ORIENTATION_COLUMNS = ["strategy", "variant", "v_lim", "conv_time_s", "energy", "final_error_m",
                        "orientation_error_deg", "cone_held_fraction"]
@@ -257,9 +257,9 @@ def claims(tables: dict) -> dict:
 
 # ---------------------------------------------------------------------------- output
 def _csv(path: Path, rows: list[dict], columns: list[str]) -> None:
-    from relaxmpc.paper.reproduction import write_csv
+    from relaxmpc.results import write_table
 
-    write_csv(path, rows, columns)
+    write_table(path, rows, columns, digits=6)
 
 
 def figures(out: Path, runs: list[Run], outs: list) -> None:

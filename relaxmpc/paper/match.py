@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..formation import Formation
-from .runs import Run, run_all
+from ..modelling.formation import Formation
+from ..runs import Run, run_all
 
 PAPER = {"distance_conv_time_s": 0.45, "distance_energy": 42.0, "centroid_conv_time_s": 1.05, "centroid_energy": 91.0}
 WITHIN = 0.10  # the goal: every value within 10 %
@@ -95,7 +95,7 @@ def _targets(where: str, mirrored: bool) -> Formation:
 
 def _scenario(init: Choice, gain: Choice, rate: Choice, input_set: Choice, mode: str = "warm-start",
               formation: Formation | None = None):
-    from .reproduction import section_iv_scenario
+    from .scenarios import section_iv_scenario
 
     sc = section_iv_scenario(5.0)
     u0 = np.zeros((sc.n_robots, 2))

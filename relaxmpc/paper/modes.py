@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..certify import logged_problem, sample_data
 from ..errors import InvalidInputError
 from ..instances import problem_to_dict
 from ..io import atomic_write_text, dumps, parse_json, read_text
 from ..metrics import handedness_flips, max_input_change, orientation_flips
 from ..relaxations import bound
-from .runs import Run, run_all
+from ..relaxations.along import logged_problem, sample_data
+from ..runs import Run, run_all
 
 MODES = ("warm-start", "multi-start", "certified")
 V_LIMS = (5.0, 2.3)
@@ -44,7 +44,7 @@ SAMPLE_COLUMNS = ["v_lim", "k", "t", "transient", "objective", "shor_rlt_bound",
 def mode_runs() -> list[Run]:
     """The closed-loop runs behind the table: the distance MPC in both solve modes, the centroid
     QP once per v_lim (convex: the modes coincide)."""
-    from .reproduction import section_iv_scenario
+    from .scenarios import section_iv_scenario
 
     runs = []
     for v in V_LIMS:

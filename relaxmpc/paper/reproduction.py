@@ -9,42 +9,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..formation import Formation
 from ..io import output_folder
 from ..metrics import convergence_energy, convergence_index, shape_measures
+from ..modelling.formation import Formation
 from ..results import write_table
-from ..sim import Scenario, SinePath, paper_scenario
-from ..sim.loop import mpc_problem
-from .runs import Run, run_all
+from ..runs import Run, run_all
+from ..sim import Scenario, SinePath
+from .scenarios import five_robot_scenario, section_iv_scenario
 
 TABLE2_COLUMNS = ["strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
                   "mean_solve_ms"]
 TIMING_COLUMNS = {"mean_solve_ms", "median_solve_ms", "p95_solve_ms", "wall_s"}
-SECTION_IV_MODE = "warm-start"  # the first round's Table II, kept (issue: the new tables sit beside it)
 COMPUTE_BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
-
-
-def paper_problem(strategy: str = "distance", v_lim: float = 5.0):
-    """The MPC problem of the paper scenario at t = 0 (SPEC §4): all inputs zero."""
-    sc = paper_scenario(v_lim=v_lim)
-    N = sc.formation.graph.n_robots
-    problem, _ = mpc_problem(sc, strategy, 0.0, sc.initial_positions, np.zeros((N, 2)))
-    return problem
-
-
-def section_iv_scenario(v_lim: float = 5.0, **changes) -> Scenario:
-    """The paper scenario as the Section IV reproduction runs it: SPEC defaults, solved in the
-    ``warm-start`` mode (Table II as first reproduced; the other modes are in ``table2_modes``)."""
-    return paper_scenario(v_lim=v_lim, **{"solve_mode": SECTION_IV_MODE, **changes})
-
-
-def five_robot_scenario(v_lim: float = 5.0) -> Scenario:
-    """N = 5 (Table I): a regular pentagon of side 1.5 m with the leader at its rear vertex,
-    complete graph; robots start on the line 1 m above the path start, 1.5 m apart."""
-    return section_iv_scenario(
-        v_lim=v_lim, formation=Formation.regular_polygon(5, side=1.5),
-        initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0], [-3.0, 1.0], [3.0, 1.0]]),
-        name="five_robots")
 
 
 # ---------------------------------------------------------------------------- tables
@@ -183,7 +159,7 @@ def reproduce(out: Path, workers: int | None = None, progress: bool = True, cert
     Finished runs are cached in ``out/.cache`` while the command runs, so a killed reproduction
     resumes; the cache is removed when everything is written.
     """
-    from .. import plotting
+    from ..studies import plotting
     from .report import write_reports
 
     out = output_folder(out)

@@ -1,11 +1,11 @@
 """Convex relaxations that bound the distance MPC from below: the registry :data:`RELAXATIONS`,
 :func:`register_relaxation` and :func:`bound`.
 
-Built in (all on the paper's distance problem, :func:`~relaxmpc.problems.distance_parts`):
+Built in (all on the paper's distance problem, :func:`~relaxmpc.modelling.problems.distance_parts`):
 ``"shor"`` and ``"shor-rlt"`` (:mod:`~relaxmpc.relaxations.shor`) and ``"moment2"``, the sparse
 order-2 moment relaxation with an exact SOS certificate (:mod:`~relaxmpc.relaxations.moments`).
 A relaxation is a function ``function(problem, solver) -> BoundResult`` whose problem has passed
-its :class:`~relaxmpc.capabilities.Capabilities`.
+its :class:`~relaxmpc.modelling.capabilities.Capabilities`.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ..capabilities import Capabilities
 from ..errors import InvalidInputError, RelaxmpcError, SolverError, SolverNotFoundError, UnsupportedProblemError
-from ..problems import DistanceMPC, as_problem, distance_parts
+from ..modelling.capabilities import Capabilities
+from ..modelling.problems import DistanceMPC, as_problem, distance_parts
 from ..registry import Registry
 from .result import BoundResult
 
@@ -62,7 +62,7 @@ def register_relaxation(name: str, function: Callable, capabilities: Capabilitie
 
 
 def as_distance_problem(problem) -> DistanceMPC:
-    """The paper's distance problem as a :class:`~relaxmpc.problems.DistanceMPC` (the same
+    """The paper's distance problem as a :class:`~relaxmpc.modelling.problems.DistanceMPC` (the same
     problem rebuilt from its parts when it was composed by hand)."""
     if isinstance(problem, DistanceMPC) and problem.is_paper_problem:
         return problem

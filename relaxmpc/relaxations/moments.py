@@ -35,7 +35,7 @@ from itertools import combinations_with_replacement
 import numpy as np
 import scipy.sparse as sp
 
-from ..problems import DistanceMPC
+from ..modelling.problems import DistanceMPC
 from .result import BoundResult
 
 ZERO = 1e-13  # coefficients below this (relative) are structural zeros

@@ -23,7 +23,7 @@ import warnings
 
 import numpy as np
 
-from ..problems import DistanceMPC
+from ..modelling.problems import DistanceMPC
 from .result import BoundResult
 
 CERTIFY_TOL = 1e-7  # relative duality gap required to call a bound certified

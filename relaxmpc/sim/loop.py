@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..models import SingleIntegrator
+from ..modelling.models import SingleIntegrator
 from ..solvers import METHODS, default_method, solve
 from .estimators import PerfectMeasurement
 from .leader import LeaderTracker

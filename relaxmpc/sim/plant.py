@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..models import Unicycle
+from ..modelling.models import Unicycle
 from ..registry import Registry
 
 

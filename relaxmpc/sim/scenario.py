@@ -36,12 +36,12 @@ from pathlib import Path as FilePath
 import numpy as np
 
 from ..checks import array
-from ..constraints import CONSTRAINTS, InputLimits
 from ..errors import InvalidInputError
-from ..formation import Formation, Graph
-from ..models import MODELS, Model
+from ..modelling.constraints import CONSTRAINTS, InputLimits
+from ..modelling.formation import Formation, Graph
+from ..modelling.models import MODELS, Model
+from ..modelling.terms import COSTS
 from ..registry import build_from
-from ..terms import COSTS
 from .estimators import ESTIMATORS
 from .paths import PATHS, Path, SinePath
 from .plant import PLANTS, ConstantDrift, SingleIntegratorPlant
@@ -237,7 +237,7 @@ def _graph(spec, n: int, where: str):
 
 
 def formation_from_dict(spec: dict, where: str = "formation.") -> Formation:
-    """A :class:`~relaxmpc.formation.Formation` from a ``[formation]`` table."""
+    """A :class:`~relaxmpc.modelling.formation.Formation` from a ``[formation]`` table."""
     kind = spec.get("kind", "isosceles")
     allowed = {"isosceles": {"kind", "leg", "apex_deg", "ahead"}, "polygon": {"kind", "n", "side", "graph"},
                "positions": {"kind", "positions", "graph"}, "distances": {"kind", "n", "edges", "distances"}}

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..problems import AbsoluteMPC, CentroidMPC, DistanceMPC, MPCProblem
+from ..modelling.problems import AbsoluteMPC, CentroidMPC, DistanceMPC, MPCProblem
 from ..registry import Registry
 
 

@@ -4,7 +4,7 @@ can honour the problem, runs it and makes its result the truth about that proble
 A method is a function ``function(problem, request) -> SolveResult`` (``request`` a
 :class:`SolveRequest`: validated settings, start, QP route, workspace, deadline), registered
 with :func:`register_method` together with its settings dataclass and its
-:class:`~relaxmpc.capabilities.Capabilities`. Methods whose optional packages are missing are not
+:class:`~relaxmpc.modelling.capabilities.Capabilities`. Methods whose optional packages are missing are not
 registered.
 """
 
@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from ..capabilities import ANY, Capabilities
 from ..errors import InvalidInputError, RelaxmpcError, SolverError, SolverNotFoundError, UnsupportedProblemError
-from ..problems import MPCProblem, as_problem
+from ..modelling.capabilities import ANY, Capabilities
+from ..modelling.problems import MPCProblem, as_problem
 from ..qp import ROUTES
 from ..registry import Registry
 from .result import FEASIBILITY_TOL, STATUSES, SolveResult
@@ -191,8 +191,8 @@ def solve(problem: MPCProblem, method: str | Callable | None = None, backend: st
     Parameters
     ----------
     problem : MPCProblem
-        Any problem built from terms (:class:`~relaxmpc.problems.DistanceMPC`,
-        :class:`~relaxmpc.problems.CentroidMPC`, ...).
+        Any problem built from terms (:class:`~relaxmpc.modelling.problems.DistanceMPC`,
+        :class:`~relaxmpc.modelling.problems.CentroidMPC`, ...).
     method : str or callable, optional
         A registered method name (:data:`METHODS`) or a function ``(problem, request) ->
         SolveResult``; default ``"qp"`` for convex problems, ``"scp"`` otherwise.

@@ -19,8 +19,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..capabilities import Capabilities
 from ..errors import InvalidInputError
+from ..modelling.capabilities import Capabilities
 from . import nlp
 from .nlp import SymbolicTrajectory, _Holder
 from .result import SolveResult

@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..capabilities import Capabilities
 from ..errors import InvalidInputError
-from ..terms import SmoothCost
+from ..modelling.capabilities import Capabilities
+from ..modelling.terms import SmoothCost
 from . import nlp
 from .result import SolveResult
 
@@ -30,7 +30,7 @@ IPOPT_STATUS = {
 def _smooth_terms_have_expressions(problem) -> list[str]:
     """Smooth terms need a CasADi expression (IPOPT's callbacks carry first derivatives of
     least-squares residuals only)."""
-    from ..terms import SmoothTerm
+    from ..modelling.terms import SmoothTerm
 
     out = []
     for t in problem.costs:

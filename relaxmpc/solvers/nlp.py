@@ -15,10 +15,10 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from ..constraints import InputLimits
 from ..errors import SolverNotFoundError
-from ..models import SingleIntegrator, applied_index, integrator_sensitivity
-from ..terms import LeastSquaresCost, SmoothCost
+from ..modelling.constraints import InputLimits
+from ..modelling.models import SingleIntegrator, applied_index, integrator_sensitivity
+from ..modelling.terms import LeastSquaresCost, SmoothCost
 
 
 def casadi():
@@ -32,7 +32,7 @@ def casadi():
 
 @dataclass
 class SymbolicTrajectory:
-    """The prediction as CasADi expressions, in the layouts of :class:`~relaxmpc.models.Trajectory`
+    """The prediction as CasADi expressions, in the layouts of :class:`~relaxmpc.modelling.models.Trajectory`
     (flattened): ``positions`` ``(Np*N*2)`` ordered (k, i, d), ``states`` ``(Np*F*nx)``,
     ``inputs`` and ``increments`` ``(n)``. ``problem`` is a numeric problem of the same shape."""
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..constraints import InputLimits
+from ..modelling.constraints import InputLimits
 from ..qp import QP, default_backend, get_route
 from .result import SolveResult
 from .step_generic import _dense

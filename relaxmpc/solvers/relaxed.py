@@ -5,8 +5,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 
-from ..capabilities import Capabilities
 from ..errors import InvalidInputError, SolverNotFoundError
+from ..modelling.capabilities import Capabilities
 
 
 def _relaxable(problem) -> list[str]:

@@ -22,7 +22,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..problems import distance_parts
+from ..modelling.problems import distance_parts
 from ..qp import check_backend, default_backend
 from . import step_native, trust_region
 from .result import SolveResult

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from ..constraints import InputLimits
 from ..errors import InvalidInputError
+from ..modelling.constraints import InputLimits
 from .result import SolveResult
 
 

@@ -23,10 +23,10 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 
-from ..constraints import InputLimits
 from ..kernels.distance import DAMPING
+from ..modelling.constraints import InputLimits
+from ..modelling.terms import LeastSquaresCost, SmoothCost
 from ..qp import QP, get_route
-from ..terms import LeastSquaresCost, SmoothCost
 from .trust_region import Step
 
 ACTIVE_TOL = 1e-6  # as the compiled step: a limit this close counts as tight (and is stiffened)

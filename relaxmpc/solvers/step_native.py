@@ -1,5 +1,5 @@
 """The SCP step model on compiled kernels, for the paper's distance problem with box limits
-(:func:`~relaxmpc.problems.distance_parts`): the fast path.
+(:func:`~relaxmpc.modelling.problems.distance_parts`): the fast path.
 
 The model of J at z, ``m(z + δ) = J(z) + gᵀδ + ½ δᵀHδ``, comes from
 :mod:`relaxmpc.kernels.distance` (edge by edge, no Jacobian formed), and the QP is solved in the
@@ -68,7 +68,7 @@ class Layout:
 def layout(n_robots: int, edges: tuple, prediction_horizon: int, control_horizon: int, dense: bool) -> Layout:
     """The compiled model's layout for one problem shape: dense (row-major n x n) or block storage
     (:func:`relaxmpc.kernels.blocks.block_layout`)."""
-    from ..models import hold_matrix
+    from ..modelling.models import hold_matrix
 
     tail, head = kernels.edge_endpoints(edges)
     F, Nc = n_robots - 1, control_horizon

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write_bytes, atomic_write_text, dumps
-from ..sim import Scenario, simulate
-from ..sim.loop import SimulationLog
+from .io import atomic_write_bytes, atomic_write_text, dumps
+from .sim import Scenario, simulate
+from .sim.loop import SimulationLog
 
 CACHE_FORMAT = "relaxmpc-run-cache/1"
 LOG_ARRAYS = ("times", "positions", "inputs", "commands", "headings", "error", "plans", "effort")
@@ -112,8 +112,8 @@ def _inf(value):
 def _restore(path: Path, key: str, run: Run):
     """The cached ``(metrics, log)`` of a run, or None when absent or invalid (never executes
     anything from the file)."""
-    from ..errors import InvalidInputError
-    from ..io import parse_json, read_text
+    from .errors import InvalidInputError
+    from .io import parse_json, read_text
 
     meta_path = path.with_suffix(".json")
     if not meta_path.exists():
@@ -158,7 +158,7 @@ def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, 
     With ``cache``, each finished run is stored there (atomically, data only) and found again by a
     rerun, so an interrupted command resumes where it stopped.
     """
-    from ..pool import run_parallel
+    from .pool import run_parallel
 
     results: list = [None] * len(runs)
     keys = [run_key(r) for r in runs] if cache is not None else [None] * len(runs)

@@ -5,7 +5,7 @@ closed loop driven by the default SCP are taken as instances, each with the warm
 used. Every method solves each instance from that start; step times are wall-clock times of the
 whole ``relaxmpc.solve`` call (median of repeats), speed-ups are against the bare CasADi call of
 IPOPT on the same NLP (its wrapper, ``relaxmpc.solve(method="ipopt")``, is timed beside it), and
-gaps are relative to IPOPT's objective. The transient family (:mod:`relaxmpc.transient`) is
+gaps are relative to IPOPT's objective. The transient family (:mod:`relaxmpc.studies.transient`) is
 reported separately (:func:`write_transient_bench`).
 """
 
@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .formation import Formation, Graph
-from .io import atomic_write_text, output_folder
-from .results import write_table
-from .sim import paper_scenario, simulate
-from .sim.loop import mpc_problem
-from .solvers import METHODS, solve
+from ..io import atomic_write_text, output_folder
+from ..modelling.formation import Formation, Graph
+from ..results import write_table
+from ..sim import paper_scenario, simulate
+from ..sim.loop import mpc_problem
+from ..solvers import METHODS, solve
 
 BENCH_COLUMNS = ["n_robots", "graph", "method", "backend", "instances", "median_ms", "p90_ms", "speedup_vs_ipopt_raw",
                  "median_gap", "worst_gap", "worse_than_ipopt", "median_iterations"]
@@ -90,7 +90,7 @@ class _RawResult:
 
 
 def _timed_raw(problem, repeats, tol):
-    from .solvers import ipopt
+    from ..solvers import ipopt
 
     call = ipopt.raw_call(problem, problem.default_guess().reshape(-1), tol=tol)
     call()
@@ -104,7 +104,7 @@ def _timed_raw(problem, repeats, tol):
 
 def run_bench(sizes=None, progress: bool = True, family: str = "steady", extra=None) -> list[dict]:
     """Benchmark rows, one per (size, graph, method, backend); ``family="transient"`` runs the hard
-    transient family (:mod:`relaxmpc.transient`); ``extra`` adds method entries (e.g. plug-ins)."""
+    transient family (:mod:`relaxmpc.studies.transient`); ``extra`` adds method entries (e.g. plug-ins)."""
     if family == "transient":
         from .transient import run_transient_bench
 

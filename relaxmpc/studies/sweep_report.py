@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
-from .io import atomic_write_text
-from .results import write_table
+from ..errors import InvalidInputError
+from ..io import atomic_write_text
+from ..results import write_table
 from .sweep import read_results
 
 

@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError, RelaxmpcError
+from ..errors import InvalidInputError, RelaxmpcError
+from ..instances import load_instance
+from ..io import atomic_write_text, output_folder, parse_json, read_text
+from ..optimality import stationarity_residual
+from ..results import ResultsTable, lock_folder, numeric, read_table, write_table
+from ..solvers import METHODS, solve
 from .instance_sets import read_manifest
-from .instances import load_instance
-from .io import atomic_write_text, output_folder, parse_json, read_text
-from .optimality import stationarity_residual
-from .results import ResultsTable, lock_folder, numeric, read_table, write_table
-from .solvers import METHODS, solve
 
 RESULT_COLUMNS = ["instance", "source", "n_robots", "entry", "method", "backend", "status", "objective", "best_known",
                   "gap", "violation", "stationarity", "iterations", "qp_iterations", "solve_time_s"]
@@ -57,7 +57,7 @@ DEFAULT_ENTRIES = [Entry("scp", "native-piqp"),
 def parse_methods(text: str | None) -> list[Entry]:
     """``"scp:native-piqp,ipopt"`` -> entries (methods and backends checked now, before any work);
     None -> every registered default entry."""
-    from .qp import ROUTES
+    from ..qp import ROUTES
 
     if not text:
         return [e for e in DEFAULT_ENTRIES if e.method in METHODS]
@@ -125,7 +125,7 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
     out = output_folder(out)
     entries = entries or parse_methods(None)
     if bounds:
-        from .relaxations import check_relaxation
+        from ..relaxations import check_relaxation
 
         check_relaxation(bounds)
     manifest = read_manifest(instances)[:limit]
@@ -174,7 +174,7 @@ def _compare(instances, out, entries, progress, manifest, bounds):
             best[name] = best_known(problem)
             best_table.add({"instance": name, "best_known": best[name]})
         if bounds and name not in lower:
-            from .relaxations import RELAXATIONS, bound
+            from ..relaxations import RELAXATIONS, bound
 
             usable = bounds if problem.input_set in RELAXATIONS[bounds].capabilities.input_sets else "shor"
             try:

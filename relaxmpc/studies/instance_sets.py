@@ -11,20 +11,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError
-from .formation import Formation
-from .instances import save_instance
-from .io import output_folder
-from .problems import DistanceMPC
-from .results import read_table, write_table
-from .sim import paper_scenario, simulate
-from .sim.loop import mpc_problem
+from ..errors import InvalidInputError
+from ..instances import save_instance
+from ..io import output_folder
+from ..modelling.formation import Formation
+from ..modelling.problems import DistanceMPC
+from ..results import read_table, write_table
+from ..sim import paper_scenario, simulate
+from ..sim.loop import mpc_problem
 
 MANIFEST_COLUMNS = ["id", "file", "source", "n_robots", "scenario", "v_lim", "strategy", "sample", "seed"]
 
 
 def _scenarios(seed: int, random_starts: int):
-    from .paper.reproduction import five_robot_scenario
+    from ..paper.scenarios import five_robot_scenario
 
     rng = np.random.default_rng(seed)
     for n_robots, base in ((3, paper_scenario()), (5, five_robot_scenario())):
@@ -76,7 +76,7 @@ def generate(out: Path, seed: int = 0, every: int = 25, random_starts: int = 2, 
 
     ``family="steady"``: states of the paper's closed loops and cold random problems;
     ``family="transient"``: the hard transient states of large fleets
-    (:func:`relaxmpc.transient.transient_instances`, fleet sizes ``sizes``)."""
+    (:func:`relaxmpc.studies.transient.transient_instances`, fleet sizes ``sizes``)."""
     out = output_folder(out)
     if family == "transient":
         from .transient import SIZES, transient_instances

@@ -17,8 +17,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InvalidInputError
-from .registry import Registry
+from ..errors import InvalidInputError
+from ..registry import Registry
 
 
 def hold_matrix(prediction_horizon: int, control_horizon: int) -> np.ndarray:
@@ -343,7 +343,7 @@ class Unicycle(Model):
         return out
 
     def input_limits(self, sample_time: float):
-        """The model's own limits as an :class:`~relaxmpc.constraints.InputLimits` (box)."""
+        """The model's own limits as an :class:`~relaxmpc.modelling.constraints.InputLimits` (box)."""
         from .constraints import InputLimits
 
         low_v = -self.v_max if self.v_min is None else self.v_min

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .relaxations import RELAXATIONS, bound
-from .sim.loop import mpc_problem
+from ..sim.loop import mpc_problem
+from . import RELAXATIONS, bound
 
 
 def sample_data(log, k: int) -> tuple:
@@ -46,7 +46,7 @@ def bounds_along(log, every: int = 10, relaxation: str = "shor-rlt", solver: str
 
 def bounds_figure(rows: list[dict], title: str = ""):
     """J and the lower bound against time (log scale)."""
-    from . import plotting
+    from ..studies import plotting
 
     plt = plotting.plt
     fig, ax = plt.subplots(figsize=(6.2, 3.4), constrained_layout=True)

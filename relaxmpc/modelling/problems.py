@@ -23,10 +23,10 @@ from functools import cached_property, lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from .checks import array as _array
-from .checks import positive as _positive
+from ..checks import array as _array
+from ..checks import positive as _positive
+from ..errors import InvalidInputError
 from .constraints import Constraint, InputLimits
-from .errors import InvalidInputError
 from .formation import Formation, Graph
 from .models import Model, SingleIntegrator, Trajectory, applied_index, hold_matrix, integrator_sensitivity
 from .terms import (
@@ -130,9 +130,9 @@ class MPCProblem:
     costs : sequence of CostTerm
         The objective is the sum of their values.
     constraints : sequence of Constraint
-        At most one :class:`~relaxmpc.constraints.InputLimits` among them.
+        At most one :class:`~relaxmpc.modelling.constraints.InputLimits` among them.
     model : Model
-        The followers' prediction model (default: :class:`~relaxmpc.models.SingleIntegrator`).
+        The followers' prediction model (default: :class:`~relaxmpc.modelling.models.SingleIntegrator`).
     initial_guess : array (Nc, F, nu), optional
         Start for iterative methods.
     follower_states : array (F, nx), optional
@@ -173,7 +173,7 @@ class MPCProblem:
             raise InvalidInputError("positions", "needs a leader and at least one follower")
         set_("positions", p)
         N, nu = len(p), self.model.input_dim
-        from .limits import check_problem_size
+        from ..limits import check_problem_size
 
         check_problem_size(N, Np, Nc, nu, self.model.state_dim)
         self._build_parts()
@@ -209,7 +209,7 @@ class MPCProblem:
     def _check_objective(self) -> None:
         """The data must give a finite J (magnitudes like 1e308 overflow): checked at the default
         start, before any method runs."""
-        from .errors import RelaxmpcError
+        from ..errors import RelaxmpcError
 
         try:
             J0 = self.objective(self.default_guess())
@@ -270,7 +270,7 @@ class MPCProblem:
 
     @property
     def input_limits(self) -> InputLimits | None:
-        """The problem's :class:`~relaxmpc.constraints.InputLimits`, if any."""
+        """The problem's :class:`~relaxmpc.modelling.constraints.InputLimits`, if any."""
         return self._limits
 
     @property
@@ -308,7 +308,7 @@ class MPCProblem:
 
     @cached_property
     def hold(self) -> np.ndarray:
-        """M (Np x Nc), see :func:`relaxmpc.models.hold_matrix`."""
+        """M (Np x Nc), see :func:`relaxmpc.modelling.models.hold_matrix`."""
         M = hold_matrix(self.prediction_horizon, self.control_horizon)
         M.flags.writeable = False
         return M
@@ -344,7 +344,7 @@ class MPCProblem:
         return (self.increment_matrix @ z - self.increment_offset).reshape(self.input_shape)
 
     def predict(self, inputs) -> Trajectory:
-        """The predicted :class:`~relaxmpc.models.Trajectory` for an input sequence."""
+        """The predicted :class:`~relaxmpc.modelling.models.Trajectory` for an input sequence."""
         z = self._flat(inputs)
         U = z.reshape(self.input_shape)
         drift = None if self.drift is None else self.drift[1:]
@@ -373,7 +373,7 @@ class MPCProblem:
         return sp.csr_matrix(E @ trajectory.state_jacobian())
 
     def chain(self, trajectory: Trajectory, jac: TermJacobian):
-        """A :class:`~relaxmpc.terms.TermJacobian` as ``d / dz`` (CSR)."""
+        """A :class:`~relaxmpc.modelling.terms.TermJacobian` as ``d / dz`` (CSR)."""
         out = None
         if jac.positions is not None:
             out = sp.csr_matrix(jac.positions) @ trajectory.position_jacobian()
@@ -415,7 +415,7 @@ class MPCProblem:
         parts = distance_parts(self)
         if parts is None or parts.input_set != "box":
             return None
-        from .kernels.distance import objective_function
+        from ..kernels.distance import objective_function
 
         return objective_function(self, parts)
 
@@ -724,7 +724,7 @@ class DistanceMPC(FormationMPC):
 
     @classmethod
     def from_formation(cls, formation: Formation, **data) -> DistanceMPC:
-        """The problem for a :class:`~relaxmpc.formation.Formation`; ``data`` are the other fields."""
+        """The problem for a :class:`~relaxmpc.modelling.formation.Formation`; ``data`` are the other fields."""
         if not isinstance(formation, Formation):
             raise InvalidInputError("formation", f"must be a Formation, got {type(formation).__name__}")
         data.setdefault("formation_positions", formation.positions)
@@ -853,8 +853,8 @@ class AbsoluteMPC(FormationMPC):
 @dataclass(frozen=True)
 class DistanceParts:
     """The data of a problem that is exactly the paper's distance MPC (SPEC §3): one
-    :class:`~relaxmpc.terms.DistanceTracking` term, one :class:`~relaxmpc.terms.InputRate` term,
-    uniform box or norm :class:`~relaxmpc.constraints.InputLimits`, the single integrator, no
+    :class:`~relaxmpc.modelling.terms.DistanceTracking` term, one :class:`~relaxmpc.modelling.terms.InputRate` term,
+    uniform box or norm :class:`~relaxmpc.modelling.constraints.InputLimits`, the single integrator, no
     drift and no overridden evaluation. The compiled kernels, the relaxations and the moment
     bound work on this form."""
 

@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidInputError, ResourceLimitError
-from .formation import Formation, Graph
-from .io import atomic_write_text, dumps, output_folder, parse_json, parse_toml, read_text
-from .limits import LIMITS
-from .results import ResultsTable, lock_folder, numeric, read_table
+from ..errors import InvalidInputError, ResourceLimitError
+from ..io import atomic_write_text, dumps, output_folder, parse_json, parse_toml, read_text
+from ..limits import LIMITS
+from ..modelling.formation import Formation, Graph
+from ..results import ResultsTable, lock_folder, numeric, read_table
 
 GRID_FACTORS = {"n_robots": "int", "v_lim": "float", "a_lim": "float", "strategy": "str", "method": "str",
                 "backend": "str", "graph": "str"}
@@ -117,7 +117,7 @@ def _number(data: dict, key: str, default, kind: str = "float", low: float = 0.0
 def config_from_dict(data: dict, name: str = "sweep") -> SweepConfig:
     """Validate a sweep configuration (errors name the key); methods, backends, strategies,
     plug-ins and the base scenario are checked here, before any work."""
-    from .plugins import load_plugins
+    from ..plugins import load_plugins
 
     if not isinstance(data, dict):
         raise InvalidInputError("config", "must be a table")
@@ -179,9 +179,9 @@ def config_from_dict(data: dict, name: str = "sweep") -> SweepConfig:
 
 
 def _check_names(parsed: dict) -> None:
-    from .qp import ROUTES
-    from .sim import STRATEGIES
-    from .solvers import METHODS
+    from ..qp import ROUTES
+    from ..sim import STRATEGIES
+    from ..solvers import METHODS
 
     for s in parsed.get("strategy", []):
         if s not in STRATEGIES:
@@ -207,8 +207,8 @@ def load_config(path: str | Path) -> SweepConfig:
 def scenario_for(case: dict):
     """The closed-loop scenario of one case: the base scenario (SPEC §4 by default) with N robots,
     the case's limits and a random start."""
-    from .sim import paper_scenario
-    from .sim.scenario import scenario_from_dict
+    from ..sim import paper_scenario
+    from ..sim.scenario import scenario_from_dict
 
     n = case["n_robots"]
     edges = None if case["graph"] == "complete" else Graph.minimally_rigid(n).edges
@@ -236,9 +236,9 @@ def run_case(case: dict) -> dict:
     """Simulate one case; returns its results row (a pure function of the case)."""
     import warnings
 
-    from .paper.runs import code_version
-    from .plugins import load_plugins
-    from .sim import simulate
+    from ..plugins import load_plugins
+    from ..runs import code_version
+    from ..sim import simulate
 
     load_plugins(case.get("plugins", []), entry_points=False)
     start = time.perf_counter()
@@ -322,8 +322,8 @@ def run_sweep(config: SweepConfig, out: Path, workers: int | None = None, schedu
 
 
 def _run_locked(config: SweepConfig, out: Path, workers, progress: bool, client) -> list[dict]:
-    from .paper.runs import code_version
-    from .pool import run_parallel
+    from ..pool import run_parallel
+    from ..runs import code_version
 
     with lock_folder(out, "sweep results"):
         _check_folder(out, config)

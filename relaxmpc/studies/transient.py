@@ -1,7 +1,7 @@
 """The transient-state family: the hard MPC problems a closed loop meets on the way into formation,
 for large fleets, and the benchmark on them.
 
-Formations: grids (rows of robots 1.5 m apart, :meth:`~relaxmpc.formation.Graph.grid_rigid`) and
+Formations: grids (rows of robots 1.5 m apart, :meth:`~relaxmpc.modelling.formation.Graph.grid_rigid`) and
 random rigid ones (robots at least 1.2 m apart in a disc, each joined to its two nearest earlier
 robots: a Henneberg construction). States: positions perturbed by 0.15-0.5 m (random directions),
 previous inputs the leader's velocity perturbed by up to 0.2 m/s, and a turning leader whose heading
@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from .formation import Formation
-from .problems import DistanceMPC
+from ..modelling.formation import Formation
+from ..modelling.problems import DistanceMPC
 
 SIZES = (3, 5, 10, 20, 50, 100, 200)
 SPACING = 1.5
@@ -138,7 +138,7 @@ def _entries(problem, have_casadi: bool, fatrop: bool, extra) -> list:
     FATROP staged, plus ``extra`` method entries."""
     import relaxmpc as rm
 
-    from .solvers import ipopt
+    from ..solvers import ipopt
 
     entries = [("scp-local", "single-start SCP (scp-local)", lambda: rm.solve(problem, method="scp-local"))]
     if have_casadi:

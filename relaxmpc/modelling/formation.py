@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .checks import array
-from .errors import InvalidInputError
+from ..checks import array
+from ..errors import InvalidInputError
 
 Edge = tuple[int, int]
 

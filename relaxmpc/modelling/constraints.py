@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InvalidInputError
-from .registry import Registry
+from ..errors import InvalidInputError
+from ..registry import Registry
 from .terms import TermJacobian, _check_edges, _edge_columns, _edge_vectors
 
 INPUT_SETS = ("box", "norm")
@@ -190,7 +190,7 @@ class InputLimits(Constraint):
     def violation(self, problem, z: np.ndarray, increments: np.ndarray | None = None) -> float:
         """Largest violation (0 when feasible); ``increments`` (Δu, flat) are computed when not given."""
         if increments is None and self._uniform and self.set == "box":
-            from .kernels.distance import box_violation
+            from ..kernels.distance import box_violation
 
             return float(box_violation(z, problem.previous_inputs[1:].reshape(-1), self._v, self._rho,
                                        problem.n_followers * problem.n_inputs))

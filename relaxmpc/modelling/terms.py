@@ -9,7 +9,7 @@ A term is either
 
 Derivatives are given with respect to the predicted *positions* of every robot ``(Np, N, 2)``
 (flattened ``(k, i, d)``), the follower *states* ``(Np, F, nx)`` and the *inputs* z; the problem
-chains them through its prediction model (:meth:`relaxmpc.problems.MPCProblem.position_jacobian`).
+chains them through its prediction model (:meth:`relaxmpc.modelling.problems.MPCProblem.position_jacobian`).
 
 Built in: :class:`DistanceTracking` (the paper's distance objective, SPEC §3),
 :class:`CentroidTracking` (the centroid objective), :class:`AbsoluteTracking` (Table III's
@@ -27,8 +27,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InvalidInputError
-from .registry import Registry
+from ..errors import InvalidInputError
+from ..registry import Registry
 
 
 @dataclass
@@ -609,7 +609,7 @@ class LeastSquaresTerm(LeastSquaresCost):
     Parameters
     ----------
     residual_function : callable
-        ``residual_function(trajectory) -> r`` (1-D array; see :class:`~relaxmpc.models.Trajectory`).
+        ``residual_function(trajectory) -> r`` (1-D array; see :class:`~relaxmpc.modelling.models.Trajectory`).
     jacobian_function : callable
         ``jacobian_function(trajectory) -> TermJacobian`` (or a dict with keys ``positions``,
         ``states``, ``inputs``).
