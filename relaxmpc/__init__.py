@@ -33,7 +33,8 @@ _NAMES = {
     "relaxmpc.solvers.result": ("STATUSES", "SolveResult"),
     "relaxmpc.modelling.terms": ("COSTS", "AbsoluteTracking", "BearingTracking", "CentroidTracking", "CostTerm",
                                  "DistanceTracking", "InputMagnitude", "InputRate", "LeastSquaresCost",
-                                 "LeastSquaresTerm", "SmoothCost", "SmoothTerm", "TermGradient", "TermJacobian"),
+                                 "LeastSquaresTerm", "PairTerm", "SmoothCost", "SmoothTerm", "TermGradient",
+                                 "TermJacobian"),
 }
 _MODULES = ("limits", "sim", "metrics", "plotting", "paper", "qp", "solvers", "relaxations", "modelling",
             "studies", "kernels", "results", "io")

@@ -48,22 +48,22 @@ def _positive_int(text: str) -> int:
 def _check_method(name: str | None, field: str = "--method") -> None:
     from .solvers import METHODS
 
-    if name is not None and name not in METHODS:
-        raise InvalidInputError(field, f"unknown method {name!r}; available: {', '.join(METHODS.names())}")
+    if name is not None:
+        METHODS.lookup(name, field)
 
 
 def _check_backend(name: str | None, field: str = "--backend") -> None:
     from .qp import ROUTES
 
-    if name is not None and name not in ROUTES:
-        raise InvalidInputError(field, f"unknown backend {name!r}; available: {', '.join(ROUTES.names())}")
+    if name is not None:
+        ROUTES.lookup(name, field)
 
 
 def _check_relaxation(name: str | None) -> None:
     from .relaxations import RELAXATIONS
 
-    if name is not None and name not in RELAXATIONS:
-        raise InvalidInputError("--bounds", f"unknown relaxation {name!r}; available: {', '.join(RELAXATIONS.names())}")
+    if name is not None:
+        RELAXATIONS.lookup(name, "--bounds")
 
 
 def _print_json(data) -> None:

@@ -30,9 +30,10 @@ class Registry(Mapping[str, T], Generic[T]):
     9
     """
 
-    def __init__(self, kind: str):
+    def __init__(self, kind: str, renamed: Mapping[str, str] | None = None):
         self.kind = kind
         self._entries: dict[str, T] = {}
+        self.renamed = dict(renamed or {})  # old name -> what to use instead (shown in the error)
 
     def register(self, name: str, entry: T | None = None, *, replace: bool = False):
         """Add ``entry`` under ``name``; without ``entry``, a decorator that registers its target.
@@ -65,13 +66,29 @@ class Registry(Mapping[str, T], Generic[T]):
         """Remove an entry (no error if it is absent)."""
         self._entries.pop(name, None)
 
+    def missing(self, name) -> str:
+        """The one message for a name that is not registered: what is available (and, for a
+        renamed entry, what it became)."""
+        shown = repr(name) if isinstance(name, str) else f"of type {type(name).__name__}"
+        text = f"unknown {self.kind} {shown[:60]}; available: {', '.join(self.names())}"
+        if isinstance(name, str) and name in self.renamed:
+            text += f" ({name!r} was renamed: {self.renamed[name]})"
+        return text
+
     def get_entry(self, name: str) -> T:
         """The entry called ``name``; an unknown name raises :class:`SolverNotFoundError`
         listing the available ones."""
         try:
             return self._entries[name]
         except (KeyError, TypeError):
-            raise SolverNotFoundError(f"unknown {self.kind} {name!r}; available: {', '.join(self.names())}") from None
+            raise SolverNotFoundError(self.missing(name)) from None
+
+    def lookup(self, name, field: str) -> T:
+        """The entry called ``name``; an unknown name is an :class:`InvalidInputError` naming
+        ``field`` (input from a file or the command line)."""
+        if not isinstance(name, str) or name not in self._entries:
+            raise InvalidInputError(field, self.missing(name))
+        return self._entries[name]
 
     def names(self) -> list[str]:
         """The registered names, sorted."""
@@ -102,10 +119,8 @@ def build_from(registry: Registry[Callable], spec: Mapping, where: str):
     kind = params.pop("kind", None)
     if not isinstance(kind, str):
         raise InvalidInputError(f"{where}.kind", f"is required; available: {', '.join(registry.names())}")
-    if kind not in registry:
-        raise InvalidInputError(f"{where}.kind", f"unknown {registry.kind} {kind!r}; available: "
-                                                 f"{', '.join(registry.names())}")
+    factory = registry.lookup(kind, f"{where}.kind")
     try:
-        return registry[kind](**params)
+        return factory(**params)
     except TypeError as exc:
         raise InvalidInputError(where, f"bad parameters for {registry.kind} {kind!r}: {exc}") from None

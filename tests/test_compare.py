@@ -62,7 +62,7 @@ def test_instance_generation_is_deterministic(tmp_path):
 
 def test_compare_writes_tables_and_resumes(tmp_path):
     generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
-    entries = parse_methods("scp:native-piqp,ipopt,slsqp")
+    entries = parse_methods("scp:piqp,ipopt,slsqp")
     rows = compare(tmp_path / "inst", tmp_path / "out", entries, progress=False, limit=4)
     assert len(rows) == 4 * 3
     for r in rows:
@@ -97,11 +97,12 @@ def test_unknown_method_in_compare_list_is_named():
 
 def test_rerun_into_the_same_folder_adds_no_rows_for_entries_without_a_backend(tmp_path):
     generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
-    entries = parse_methods("slsqp,scp,scp-local:native-piqp")
+    entries = parse_methods("slsqp,scp,scp-local:piqp")
     first = compare(tmp_path / "inst", tmp_path / "out", entries, progress=False, limit=3)
     again = compare(tmp_path / "inst", tmp_path / "out", entries, progress=False, limit=3)
     assert len(first) == len(again) == 9
     with open(tmp_path / "out" / "results.csv") as fh:
         assert len(fh.read().splitlines()) == 10
-    assert {r["entry"] for r in again} == {"slsqp", "scp", "scp-local:native-piqp"}
-    assert {r["backend"] for r in again if r["entry"] == "scp"} == {"native-piqp"}  # what actually ran
+    assert {r["entry"] for r in again} == {"slsqp", "scp", "scp-local:piqp"}
+    ran = {r["backend"] for r in again if r["entry"] == "scp"}  # what actually solved the last step
+    assert ran and ran <= {"block-activeset", "block-dual", "block-ipm", "piqp"}

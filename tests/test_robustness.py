@@ -97,7 +97,7 @@ def _results(path):
 def test_killed_compare_resumes_without_duplicates_or_gaps(tmp_path):
     generate(tmp_path / "inst", every=50, random_starts=0, cold=2, progress=False)
     args = [sys.executable, "-m", "relaxmpc.cli", "compare", "--instances", str(tmp_path / "inst"),
-            "--methods", "scp:native-piqp,slsqp", "--limit", "10"]
+            "--methods", "scp:piqp,slsqp", "--limit", "10"]
     proc = subprocess.Popen(args + ["--out", str(tmp_path / "killed")], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     partial = tmp_path / "killed" / "results.csv"

@@ -8,7 +8,8 @@ from scipy.optimize import linprog
 import relaxmpc as rm
 from relaxmpc.optimality import stationarity_residual
 
-QP_BACKENDS = ["cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp", "native-daqp", "native-piqp", "native-clarabel"]
+QP_BACKENDS = ["cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp", "daqp", "piqp", "clarabel", "osqp", "block",
+               "block-activeset", "block-dual", "block-ipm"]
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -59,7 +60,7 @@ def test_scp_matches_or_beats_slsqp_from_the_same_start(seed):
     assert stationarity_residual(problem, scp.inputs) <= 1e-5
 
 
-@pytest.mark.parametrize("backend", ["native-piqp", "cvxpy-clarabel"])
+@pytest.mark.parametrize("backend", ["block", "piqp", "cvxpy-clarabel"])
 def test_scp_accepted_iterates_never_increase_j(backend):
     problem = random_problem("distance", 21, prediction_horizon=12)
     result = rm.solve(problem, backend=backend)
@@ -72,7 +73,7 @@ def test_scp_accepted_iterates_never_increase_j(backend):
 @pytest.mark.parametrize("seed", range(3))
 def test_native_and_cvxpy_routes_give_the_same_iterates(seed):
     problem = random_problem("distance", 30 + seed, prediction_horizon=20, control_horizon=4)
-    backends = ["native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel"]
+    backends = ["block", "daqp", "piqp", "clarabel", "cvxpy-clarabel"]
     runs = {b: rm.solve(problem, backend=b, starts=1) for b in backends}  # one path per route
     ref = runs["cvxpy-clarabel"]
     for name, run in runs.items():
@@ -146,24 +147,6 @@ def test_newton_model_matches_cvxpy_reference_and_gauss_newton(seed):
     assert stationarity_residual(problem, fast.inputs) <= 1e-6
 
 
-@pytest.mark.parametrize("model", ["gauss-newton", "newton"])
-def test_sparse_piqp_step_route_matches_dense_daqp_route(model):
-    from relaxmpc.modelling.problems import distance_parts
-    from relaxmpc.solvers import step_native
-
-    problem = random_problem("distance", 77, n_robots=6, prediction_horizon=20, control_horizon=4)
-    key = step_native.workspace_key(problem, "native-piqp")
-    sparse = {key: step_native.NativeWorkspace(problem, distance_parts(problem), "native-piqp", dense=False)}
-    assert not sparse[key].layout.dense
-    a = rm.solve(problem, backend="native-piqp", workspace=sparse, model=model, starts=1)
-    b = rm.solve(problem, backend="native-daqp", model=model, starts=1)
-    assert a.status == b.status == "optimal"
-    assert a.objective == pytest.approx(b.objective, rel=1e-8)
-    k = min(5, len(a.history), len(b.history))
-    np.testing.assert_allclose([h["objective"] for h in a.history[:k]], [h["objective"] for h in b.history[:k]],
-                               rtol=1e-8)
-
-
 def test_default_scp_escapes_the_paper_problems_worse_stationary_point(paper_first_problem):
     """SPEC §4 at t = 0: from its own start SCP stops at 59.27, as IPOPT does from zero; the
     default's extra starts reach the best known 49.0153 (IPOPT's best-of-10 agrees)."""
@@ -173,7 +156,7 @@ def test_default_scp_escapes_the_paper_problems_worse_stationary_point(paper_fir
     ipopt_zero = rm.solve(paper_first_problem, method="ipopt", initial_guess=np.zeros(paper_first_problem.n_vars))
     assert single.objective == pytest.approx(59.2653, abs=1e-3) == ipopt_zero.objective
     assert default.objective == pytest.approx(best.objective, rel=1e-8) == pytest.approx(49.0153, abs=1e-3)
-    assert default.stats["starts"] == 3  # given = held = zero at t = 0: two seeded random starts
+    assert [s["start"] for s in default.stats["starts"]] == ["given", "random 1", "random 2"]  # given = held = zero
 
 
 def test_closed_loop_solve_modes():

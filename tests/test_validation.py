@@ -120,7 +120,7 @@ def test_non_rigid_graph_warns_or_errors_on_request():
 
 
 def test_unknown_backend_lists_available():
-    with pytest.raises(rm.SolverNotFoundError, match="native-piqp"):
+    with pytest.raises(rm.SolverNotFoundError, match="block-activeset"):
         rm.solve(random_problem("distance", 0), backend="gurobi")
 
 

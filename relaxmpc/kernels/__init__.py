@@ -1,6 +1,5 @@
-"""Compiled (Numba) kernels: the distance MPC's objective and Hessian models edge by edge
-(:mod:`~relaxmpc.kernels.distance`), block-sparse linear algebra on the follower graph
-(:mod:`~relaxmpc.kernels.blocks`), the step QP by predicted active sets
-(:mod:`~relaxmpc.kernels.activeset`) and by an interior-point method
-(:mod:`~relaxmpc.kernels.interior`), and the SCP step and trust-region loop built from them
-(:mod:`~relaxmpc.kernels.blockstep`)."""
+"""Compiled (Numba) kernels of the structured SCP step: the evaluation of the built-in parts
+(:mod:`~relaxmpc.kernels.evaluate`), block-sparse Cholesky (:mod:`~relaxmpc.kernels.blocks`), the
+QP methods of the block routes (:mod:`~relaxmpc.kernels.activeset`, :mod:`~relaxmpc.kernels.dual`,
+:mod:`~relaxmpc.kernels.interior`, chained in :mod:`~relaxmpc.kernels.chain`) and the compiled
+trust-region loop (:mod:`~relaxmpc.kernels.loop`). Only the solver layer imports them."""

@@ -1,26 +1,29 @@
 """The SCP step QP solved exactly on a predicted active set, in block storage
-(:mod:`relaxmpc.kernels.blocks`), verified by the QP's optimality conditions.
+(:mod:`relaxmpc.evaluation.layout`), verified by the QP's optimality conditions.
 
-The step QP of the distance MPC with box input limits is
+The step QP is
 
-    min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi
+    min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi,  Cδ <= u
 
-(D the increment operator: each input's change from the step before). On a working set W (which
-bounds and rate rows hold with equality) the inputs fixed by bounds or by first-step rate rows
-are eliminated, and so are the steps tied together by active rate rows: each input coordinate's
-steps form a chain, and a group of steps joined by active rows moves as one variable, held by
-its first member (:func:`chain_groups`). Every group lies inside one follower's block, so the
-reduced Hessian ``TᵀHT`` has H's block pattern and one block Cholesky gives the step. The
-multipliers then follow along each chain from the stationarity rows; the step is returned as
-optimal only if the inactive constraints hold and every multiplier has its sign, which for a
-convex QP is sufficient: it is then the QP's exact solution.
+(D the increment operator: each input's change from the step before; C general rows, e.g. the
+linearized constraints of the problem, in CSR). On a working set W (which bounds, rate rows and
+general rows hold with equality) the inputs fixed by bounds or by first-step rate rows are
+eliminated, and so are the steps tied together by active rate rows: each input coordinate's
+steps form a chain, and a group of steps joined by active rows moves as one variable, held by its
+first member (:func:`chain_groups`). Every group lies inside one follower's block, so the reduced
+Hessian ``K = TᵀHT`` has H's block pattern and one block Cholesky factors it. Active general
+rows are then imposed through the Schur complement ``Ĉ K⁻¹ Ĉᵀ`` (one block solve per active
+row), so they never change the block pattern. The multipliers of the bounds and rate rows
+follow along each chain from the stationarity rows; the step is returned as optimal only if the
+inactive constraints hold and every multiplier has its sign, which for a convex QP is
+sufficient: it is then the QP's exact solution.
 
-:class:`ActiveSetQP` drives it: the working set predicted from the previous QP's solution (the
-first time: the constraints tight at z), corrected while the answer is not optimal by
+:func:`solve_predicted` drives it: the working set predicted from the previous QP's solution
+(the first time: the constraints tight at δ = 0), corrected while the answer is not optimal by
 primal-dual active-set steps (wrong-signed multipliers leave, violated constraints enter), and
-given up on (None: the caller solves the QP another way) when a correction repeats a set or
-changes more constraints than the one before (measured on the transient family: the corrections
-that end optimal change fewer constraints each time; the ones that do not, more).
+given up on (the caller solves the QP another way) when a correction repeats a set or changes
+more constraints than the one before (measured on the transient family: the corrections that
+end optimal change fewer constraints each time; the ones that do not, more).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import blocks
-from .distance import njit
+from .jit import njit
 
 PRIMAL_TOL = 1e-10  # feasibility of the inactive constraints, relative to max(1, |g|_inf)
 DUAL_TOL = 1e-10  # multiplier sign tolerance, relative to max(1, |g|_inf)
@@ -38,7 +41,7 @@ DIVERGED = 0.25  # ... or as soon as one changes more constraints than the one b
 SMALL = 64  # (up to this many variables a face solve costs microseconds: only cycling stops the corrections)
 
 
-@njit(cache=True)
+@njit
 def chain_groups(act, lo, hi, dlo, dhi, width):
     """The working set's elimination: ``(status, own, value, rep, link)``.
 
@@ -101,11 +104,11 @@ def chain_groups(act, lo, hi, dlo, dhi, width):
     return 0, own, value, rep, link
 
 
-@njit(cache=True)
+@njit
 def chain_multipliers(G, act, own, link, width, scale):
     """Multipliers (2n: bounds, then rate rows) of the working set from the stationarity rows
-    ``G + Dᵀλ + ν = 0`` (G = Hδ + g) along each chain; ``ok`` False when a free group's own
-    stationarity fails (a degenerate working set)."""
+    ``G + Dᵀλ + ν = 0`` (G = Hδ + g + Cᵀμ) along each chain; ``ok`` False when a free group's
+    own stationarity fails (a degenerate working set)."""
     n = G.size
     w = width
     steps = n // w
@@ -143,25 +146,61 @@ def chain_multipliers(G, act, own, link, width, scale):
     return True, mult
 
 
-@njit(cache=True)
-def face_step(diag, off, colptr, rows, slot, structural, zindex, position, g, lo, hi, dlo, dhi, act, width,
-              rdiag, roff, primal_tol, dual_tol):
-    """The step QP's solution on the working set ``act`` (2n: +1 upper, -1 lower, 0 inactive;
-    bounds on δ, then rate rows Dδ), H in block storage (diag, off). ``rdiag``, ``roff`` are
-    work arrays of the same shapes.
+@njit
+def _small_cholesky(S, m):
+    """In-place lower Cholesky of the leading m x m part of S; False if not positive definite."""
+    for j in range(m):
+        s = S[j, j]
+        for k in range(j):
+            s -= S[j, k] * S[j, k]
+        if not s > 1e-300:
+            return False
+        d = np.sqrt(s)
+        S[j, j] = d
+        for i in range(j + 1, m):
+            t = S[i, j]
+            for k in range(j):
+                t -= S[i, k] * S[j, k]
+            S[i, j] = t / d
+    return True
 
-    Returns ``(status, step, multipliers)``: 1 optimal, 0 some inactive constraint violated or
-    some multiplier of the wrong sign, -1 degenerate working set."""
+
+@njit
+def _small_solve(L, m, x):
+    for i in range(m):
+        t = x[i]
+        for k in range(i):
+            t -= L[i, k] * x[k]
+        x[i] = t / L[i, i]
+    for i in range(m - 1, -1, -1):
+        t = x[i]
+        for k in range(i + 1, m):
+            t -= L[k, i] * x[k]
+        x[i] = t / L[i, i]
+
+
+@njit
+def face_step(diag, off, lay, g, lo, hi, dlo, dhi, act, width, rind, ridx, rdat, ru, ract, rdiag, roff,
+              primal_tol, dual_tol):
+    """The step QP's solution on the working set (``act``: 2n, +1 upper, -1 lower, 0 inactive,
+    bounds on δ then rate rows Dδ; ``ract``: 1 for the active general rows), H in block storage
+    (diag, off). ``rdiag``, ``roff`` are work arrays of the same shapes.
+
+    Returns ``(status, step, multipliers (2n), row multipliers)``: status 1 optimal, 0 some
+    inactive constraint violated or some multiplier of the wrong sign, -1 degenerate working
+    set."""
+    zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     n = g.size
     F = diag.shape[0]
     b = diag.shape[1]
     w = width
+    nr = ru.size
     step = np.zeros(n)
+    rmult = np.zeros(nr)
     status, own, value, rep, link = chain_groups(act, lo, hi, dlo, dhi, w)
     if status < 0:
-        return -1, step, np.zeros(2 * n)
-    # reduced index (in its block) of each variable's representative, -1: fixed; the reduced
-    # system keeps only the representatives, so each block shrinks to ``size[k]``
+        return -1, step, np.zeros(2 * n), rmult
+    # reduced index (in its block) of each variable's representative, -1: fixed
     rloc = np.full((F, b), -1, np.int64)
     size = np.zeros(F, np.int64)
     for k in range(F):
@@ -173,7 +212,7 @@ def face_step(diag, off, colptr, rows, slot, structural, zindex, position, g, lo
         for l in range(b):
             ri = rep[zindex[k, l]]
             if ri >= 0 and ri != zindex[k, l]:
-                rloc[k, l] = rloc[k, 2 * (ri // w) + (ri % 2)]
+                rloc[k, l] = rloc[k, local_of[ri]]
     t0 = np.empty((F, b))
     for k in range(F):
         for l in range(b):
@@ -215,9 +254,57 @@ def face_step(diag, off, colptr, rows, slot, structural, zindex, position, g, lo
                     rb = rloc[k, lb]
                     if rb >= 0:
                         R[ra, rb] += B[la, lb]
-    if not blocks.cholesky(rdiag, roff, colptr, rows, slot, size):
-        return -1, step, np.zeros(2 * n)
+    if not blocks.cholesky(rdiag, roff, colptr, rows, slot, size, np.bool_(False)):
+        return -1, step, np.zeros(2 * n), rmult
     blocks.solve(rdiag, roff, colptr, rows, size, rhs)
+    # active general rows: Schur complement on the reduced factor
+    nw = 0
+    for r in range(nr):
+        if ract[r] != 0:
+            nw += 1
+    wrow = np.empty(nw, np.int64)
+    if nw > 0:
+        q = 0
+        for r in range(nr):
+            if ract[r] != 0:
+                wrow[q] = r
+                q += 1
+        Y = np.zeros((nw, F, b))
+        rhat = np.zeros(nw)  # the row's right-hand side in the reduced variables
+        for q in range(nw):
+            r = wrow[q]
+            rhat[q] = ru[r]
+            for t in range(rind[r], rind[r + 1]):
+                c = ridx[t]
+                rhat[q] -= rdat[t] * value[c]
+                if rep[c] >= 0:
+                    k, l = block_of[c], local_of[c]
+                    Y[q, k, rloc[k, l]] += rdat[t]
+        Chat = Y.copy()
+        for q in range(nw):
+            blocks.solve(rdiag, roff, colptr, rows, size, Y[q])
+        S = np.empty((nw, nw))
+        lam = np.empty(nw)
+        for p in range(nw):
+            acc = -rhat[p]
+            for k in range(F):
+                for ra in range(size[k]):
+                    acc += Chat[p, k, ra] * rhs[k, ra]
+            lam[p] = acc
+            for q in range(nw):
+                acc = 0.0
+                for k in range(F):
+                    for ra in range(size[k]):
+                        acc += Chat[p, k, ra] * Y[q, k, ra]
+                S[p, q] = acc
+        if not _small_cholesky(S, nw):
+            return -1, step, np.zeros(2 * n), rmult
+        _small_solve(S, nw, lam)
+        for q in range(nw):
+            rmult[wrow[q]] = lam[q]
+            for k in range(F):
+                for ra in range(size[k]):
+                    rhs[k, ra] -= lam[q] * Y[q, k, ra]
     xb = np.empty((F, b))
     for k in range(F):
         for l in range(b):
@@ -236,12 +323,19 @@ def face_step(diag, off, colptr, rows, slot, structural, zindex, position, g, lo
         for l in range(b):
             zi = zindex[k, l]
             G[zi] = Hx[k, l] + g[zi]
+    for q in range(nw):
+        r = wrow[q]
+        for t in range(rind[r], rind[r + 1]):
+            G[ridx[t]] += rmult[r] * rdat[t]
     ok, mult = chain_multipliers(G, act, own, link, w, scale)
     if not ok:
-        return -1, step, mult
+        return -1, step, mult, rmult
     optimal = True
     for k in range(2 * n):
         if (act[k] > 0 and mult[k] < -dual_tol * scale) or (act[k] < 0 and mult[k] > dual_tol * scale):
+            optimal = False
+    for r in range(nr):
+        if ract[r] != 0 and rmult[r] < -dual_tol * scale:
             optimal = False
     tol = primal_tol * scale
     for i in range(n):
@@ -250,19 +344,32 @@ def face_step(diag, off, colptr, rows, slot, structural, zindex, position, g, lo
         d = step[i] - (step[i - w] if i >= w else 0.0)
         if d > dhi[i] + tol or d < dlo[i] - tol:
             optimal = False
-    return (1 if optimal else 0), step, mult
+    for r in range(nr):
+        if ract[r] == 0 and row_value(r, step, rind, ridx, rdat) > ru[r] + tol * max(1.0, abs(ru[r])):
+            optimal = False
+    return (1 if optimal else 0), step, mult, rmult
 
 
-@njit(cache=True)
-def predict_active(step, lo, hi, dlo, dhi, width):
+@njit
+def row_value(r, x, rind, ridx, rdat):
+    """``C[r] · x`` for a CSR row."""
+    v = 0.0
+    for t in range(rind[r], rind[r + 1]):
+        v += rdat[t] * x[ridx[t]]
+    return v
+
+
+@njit
+def predict_active(step, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, ract):
     """The working set a QP solution points to (2n int8: +1 upper, -1 lower; bounds, then rate
-    rows): the constraints within ``ACTIVE_TOL`` (relative) of their bounds."""
+    rows; ``ract`` filled for the general rows): the constraints within ``ACTIVE_TOL``
+    (relative) of their bounds."""
     n = step.size
     act = np.zeros(2 * n, np.int8)
     for i in range(n):
         d = step[i] - (step[i - width] if i >= width else 0.0)
-        sb = max(1.0, abs(hi[i] - lo[i]))
-        sr = max(1.0, abs(dhi[i] - dlo[i]))
+        sb = max(1.0, abs(hi[i] - lo[i])) if np.isfinite(hi[i] - lo[i]) else 1.0
+        sr = max(1.0, abs(dhi[i] - dlo[i])) if np.isfinite(dhi[i] - dlo[i]) else 1.0
         if step[i] >= hi[i] - ACTIVE_TOL * sb:
             act[i] = 1
         elif step[i] <= lo[i] + ACTIVE_TOL * sb:
@@ -271,30 +378,39 @@ def predict_active(step, lo, hi, dlo, dhi, width):
             act[n + i] = 1
         elif d <= dlo[i] + ACTIVE_TOL * sr:
             act[n + i] = -1
+    for r in range(ru.size):
+        ract[r] = 1 if row_value(r, step, rind, ridx, rdat) >= ru[r] - ACTIVE_TOL * max(1.0, abs(ru[r])) else 0
     return act
 
 
-@njit(cache=True)
-def solve_predicted(diag, off, colptr, rows, slot, structural, zindex, position, g, lo, hi, dlo, dhi, act, width,
-                    rdiag, roff, corrections):
-    """The QP's solution from the working set ``act`` after at most ``corrections`` primal-dual
-    corrections (see the module docstring): ``(ok, step, working set, face solves)``."""
+@njit
+def solve_predicted(diag, off, lay, g, lo, hi, dlo, dhi, act, width, rind, ridx, rdat, ru, ract, rdiag, roff,
+                    corrections, patient):
+    """The QP's solution from the working set (act, ract) after at most ``corrections``
+    primal-dual corrections (see the module docstring): ``(ok, step, act, ract, row multipliers,
+    face solves)``. ``patient``: keep correcting while the sets do not repeat (the route used
+    alone, with nothing to hand over to), instead of stopping at the first sign of divergence."""
     n = g.size
+    nr = ru.size
     scale = 1.0
     for i in range(n):
         scale = max(scale, abs(g[i]))
     tol, dual = PRIMAL_TOL * scale, DUAL_TOL * scale
-    seen = np.zeros((corrections + 1, 2 * n), np.int8)
-    previous = 2 * n + 1
+    seen = np.zeros((corrections + 1, 2 * n + nr), np.int8)
+    previous = 2 * n + nr + 1
     step = np.zeros(n)
+    rmult = np.zeros(nr)
+    act = act.copy()
+    ract = ract.copy()
     for attempt in range(corrections + 1):
-        status, step, mult = face_step(diag, off, colptr, rows, slot, structural, zindex, position, g, lo, hi, dlo,
-                                       dhi, act, width, rdiag, roff, PRIMAL_TOL, DUAL_TOL)
+        status, step, mult, rmult = face_step(diag, off, lay, g, lo, hi, dlo, dhi, act, width, rind, ridx, rdat, ru,
+                                              ract, rdiag, roff, PRIMAL_TOL, DUAL_TOL)
         if status == 1:
-            return True, step, act, attempt + 1
+            return True, step, act, ract, rmult, attempt + 1
         if status < 0:
-            return False, step, act, attempt + 1
+            return False, step, act, ract, rmult, attempt + 1
         new = act.copy()
+        rnew = ract.copy()
         changes = 0
         for k in range(2 * n):
             i = k if k < n else k - n
@@ -311,9 +427,17 @@ def solve_predicted(diag, off, colptr, rows, slot, structural, zindex, position,
                 new[k] = -1
             if new[k] != act[k]:
                 changes += 1
-        seen[attempt] = act
-        if n > SMALL and (changes > previous or changes > DIVERGED * n):
-            return False, step, act, attempt + 1  # diverging: more changes than the last correction
+        for r in range(nr):
+            if ract[r] != 0 and rmult[r] < -dual:
+                rnew[r] = 0
+            elif ract[r] == 0 and row_value(r, step, rind, ridx, rdat) > ru[r] + tol * max(1.0, abs(ru[r])):
+                rnew[r] = 1
+            if rnew[r] != ract[r]:
+                changes += 1
+        seen[attempt, :2 * n] = act
+        seen[attempt, 2 * n:] = ract
+        if not patient and n > SMALL and (changes > previous or changes > DIVERGED * n):
+            return False, step, act, ract, rmult, attempt + 1  # diverging: more changes than the last correction
         for old in range(attempt + 1):
             same = True
             for k in range(2 * n):
@@ -321,59 +445,13 @@ def solve_predicted(diag, off, colptr, rows, slot, structural, zindex, position,
                     same = False
                     break
             if same:
-                return False, step, act, attempt + 1  # cycling
+                for r in range(nr):
+                    if seen[old, 2 * n + r] != rnew[r]:
+                        same = False
+                        break
+            if same:
+                return False, step, act, ract, rmult, attempt + 1  # cycling
         previous = changes
         act = new
-    return False, step, act, corrections + 1
-
-
-class ActiveSetQP:
-    """Exact step QPs on predicted working sets for one block layout (see the module docstring)."""
-
-    def __init__(self, layout: blocks.BlockLayout, width: int):
-        self.layout, self.width = layout, width
-        F, b = layout.n_followers, layout.block
-        self.rdiag = np.empty((F, b, b))
-        self.roff = np.empty((layout.n_off, b, b))
-        self.active = None  # int8 (2n): +1 upper, -1 lower, 0 inactive; bounds then rate rows
-        self.verified = 0  # steps found on a predicted working set
-        self.attempts = 0  # face solves (each one block factorization)
-
-    def rate_rows(self, step: np.ndarray) -> np.ndarray:
-        """``D step``: each input's change from the step before (the first step: the step itself)."""
-        Dstep = step.copy()
-        Dstep[self.width:] -= step[:-self.width]
-        return Dstep
-
-    def remember(self, step, lo, hi, dlo, dhi) -> None:
-        """Predict the next QP's working set from this QP's solution."""
-        self.active = predict_active(np.ascontiguousarray(step, dtype=float), lo, hi, dlo, dhi, self.width)
-
-    def solve(self, diag, off, g, lo, hi, dlo, dhi, corrections: int = CORRECTIONS):
-        """The QP's solution from the predicted working set, or None (see the class docstring)."""
-        if self.active is None:
-            return None
-        lay = self.layout
-        ok, step, act, attempts = solve_predicted(diag, off, lay.colptr, lay.rows, lay.slot, lay.structural,
-                                                  lay.zindex, lay.position, g, lo, hi, dlo, dhi, self.active,
-                                                  self.width, self.rdiag, self.roff, corrections)
-        self.attempts += attempts
-        if not ok:
-            return None
-        self.active = act
-        self.verified += 1
-        return step
-
-
-def warm_up() -> None:
-    """Compile (or load) the kernels on a two-follower example."""
-    lay = blocks.block_layout(3, ((0, 1), (0, 2), (1, 2)), 1)
-    b, F = lay.block, lay.n_followers
-    n = F * b
-    diag = np.tile(np.eye(b) * 4.0, (F, 1, 1))
-    off = np.zeros((lay.n_off, b, b))
-    ones = np.ones(n)
-    act = np.zeros(2 * n, np.int8)
-    solve_predicted(diag, off, lay.colptr, lay.rows, lay.slot, lay.structural, lay.zindex, lay.position, ones,
-                    -ones, ones, -ones, ones, act, n, np.empty_like(diag), np.empty_like(off), 2)
-    predict_active(ones, -ones, ones, -ones, ones, n)
+        ract = rnew
+    return False, step, act, ract, rmult, corrections + 1

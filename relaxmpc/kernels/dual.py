@@ -1,6 +1,6 @@
 """The Goldfarb-Idnani dual active-set method for small dense step QPs, compiled:
 
-    min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi        (H = L Lᵀ positive definite)
+    min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi,  Cδ <= u    (H = L Lᵀ positive definite)
 
 From the unconstrained minimizer it adds the most violated constraint at a time (dropping the
 ones whose multipliers would change sign), keeping ``J = L⁻ᵀ Q`` and the triangular R of the
@@ -8,7 +8,7 @@ active normals up to date with Givens rotations, so every iterate is the exact o
 on its active set and the last one is the QP's solution (Goldfarb and Idnani, Math. Prog. 27,
 1983; the method of quadprog, and in least-distance form of DAQP).
 
-Why not DAQP itself (the dense route ``native-daqp``): it cannot be called from compiled code,
+Why not DAQP itself (the dense route ``daqp``): it cannot be called from compiled code,
 and the compiled SCP loop at N = 3 spent 60 % of its time in the primal-dual active-set
 corrections that this replaces for small problems.
 """
@@ -17,18 +17,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from .distance import njit
+from .jit import njit
 
 TOL = 1e-12  # a constraint violated by less (relative to the data's scale) counts as satisfied
 MAX_ITERATIONS_PER_ROW = 4
 
 
-@njit(cache=True)
-def _normal(r, n, width, at, out):
+@njit
+def _normal(r, n, width, at, rind, ridx, rdat, out):
     """The normal of one-sided row r (δ·normal >= bound): rows 0..n-1 δ_i >= lo_i, n..2n-1
-    -δ_i >= -hi_i, 2n..3n-1 (Dδ)_i >= dlo_i, 3n..4n-1 -(Dδ)_i >= -dhi_i (i in z order; the
-    solver's coordinates are ``at[i]``)."""
+    -δ_i >= -hi_i, 2n..3n-1 (Dδ)_i >= dlo_i, 3n..4n-1 -(Dδ)_i >= -dhi_i, 4n.. -C_q δ >= -u_q
+    (i in z order; the solver's coordinates are ``at[i]``)."""
     out[:] = 0.0
+    if r >= 4 * n:
+        q = r - 4 * n
+        for t in range(rind[q], rind[q + 1]):
+            out[at[ridx[t]]] -= rdat[t]
+        return
     kind, i = r // n, r % n
     sign = 1.0 if kind % 2 == 0 else -1.0
     out[at[i]] = sign
@@ -36,8 +41,14 @@ def _normal(r, n, width, at, out):
         out[at[i - width]] = -sign
 
 
-@njit(cache=True)
-def _value(r, x, n, width, at):
+@njit
+def _value(r, x, n, width, at, rind, ridx, rdat):
+    if r >= 4 * n:
+        q = r - 4 * n
+        v = 0.0
+        for t in range(rind[q], rind[q + 1]):
+            v -= rdat[t] * x[at[ridx[t]]]
+        return v
     kind, i = r // n, r % n
     v = x[at[i]]
     if kind >= 2 and i >= width:
@@ -45,7 +56,7 @@ def _value(r, x, n, width, at):
     return v if kind % 2 == 0 else -v
 
 
-@njit(cache=True)
+@njit
 def _givens(a, b):
     """(c, s) with [c s; -s c] [a; b] = [r; 0]."""
     if b == 0.0:
@@ -54,19 +65,23 @@ def _givens(a, b):
     return a / h, b / h
 
 
-@njit(cache=True)
-def solve_dense(L, gs, lo, hi, dlo, dhi, width, at):
-    """``(ok, δ, active rows)``: H = L Lᵀ (L lower triangular, n x n) and the gradient ``gs`` in
-    the solver's coordinates, where z-order variable i is ``at[i]``; δ is returned in z order and
-    ``active`` (4n int8) marks the rows active at the solution (see :func:`_normal`). ok is False
-    on an iteration limit or a numerical breakdown (the caller then uses another method)."""
+@njit
+def solve_dense(L, gs, lo, hi, dlo, dhi, width, at, rind, ridx, rdat, ru):
+    """``(ok, δ, active rows, multipliers)``: H = L Lᵀ (L lower triangular, n x n) and the
+    gradient ``gs`` in the solver's coordinates, where z-order variable i is ``at[i]``; δ is
+    returned in z order, ``active`` (4n + rows, int8) marks the rows active at the solution (see
+    :func:`_normal`) and ``multipliers`` their values. ok is False on an iteration limit, an
+    infeasible QP or a numerical breakdown (the caller then uses another method)."""
     g = gs
     n = g.size
-    m = 4 * n
+    nr = ru.size
+    m = 4 * n + nr
     bound = np.empty(m)
     for i in range(n):
         bound[i], bound[n + i] = lo[i], -hi[i]
         bound[2 * n + i], bound[3 * n + i] = dlo[i], -dhi[i]
+    for q in range(nr):
+        bound[4 * n + q] = -ru[q]
     scale = 1.0
     for i in range(n):
         scale = max(scale, abs(g[i]))
@@ -109,27 +124,29 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at):
         for r in range(m):
             if is_active[r] or not np.isfinite(bound[r]):
                 continue
-            s = _value(r, x, n, width, at) - bound[r]
+            s = _value(r, x, n, width, at, rind, ridx, rdat) - bound[r]
             if s < worst:
                 p, worst = r, s
         if p < 0:
             flags = np.zeros(m, np.int8)
+            mult = np.zeros(m)
             for k in range(q):
                 flags[active[k]] = 1
+                mult[active[k]] = u[k]
             out = np.empty(n)
             for i in range(n):
                 out[i] = x[at[i]]
-            return True, out, flags
-        _normal(p, n, width, at, normal)
+            return True, out, flags, mult
+        _normal(p, n, width, at, rind, ridx, rdat, normal)
         u[q] = 0.0
-        kind, ip = p // n, p % n
-        sign = 1.0 if kind % 2 == 0 else -1.0
-        a1 = at[ip]
-        a2 = at[ip - width] if kind >= 2 and ip >= width else -1
         while True:
-            # d = Jᵀ n_p (n_p has one or two entries); z = J[:, q:] d[q:]; rr = R⁻¹ d[:q]
+            # d = Jᵀ n_p; z = J[:, q:] d[q:]; rr = R⁻¹ d[:q]
             for k in range(n):
-                d[k] = sign * (JT[k, a1] - (JT[k, a2] if a2 >= 0 else 0.0))
+                acc = 0.0
+                for i in range(n):
+                    if normal[i] != 0.0:
+                        acc += JT[k, i] * normal[i]
+                d[k] = acc
             z[:] = 0.0
             for k in range(q, n):
                 dk = d[k]
@@ -150,10 +167,10 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at):
             for i in range(n):
                 zn += z[i] * normal[i]
                 dn += d[i] * d[i]
-            s_p = _value(p, x, n, width, at) - bound[p]
+            s_p = _value(p, x, n, width, at, rind, ridx, rdat) - bound[p]
             t2 = -s_p / zn if zn > 1e-12 * dn else np.inf
             if t1 == np.inf and t2 == np.inf:
-                return False, x, np.zeros(m, np.int8)  # infeasible QP (cannot happen with δ = 0 feasible)
+                return False, x, np.zeros(m, np.int8), np.zeros(m)  # an infeasible QP
             t = min(t1, t2)
             if t2 < np.inf:
                 for i in range(n):
@@ -198,11 +215,4 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at):
                     a, b = JT[k, i], JT[k + 1, i]
                     JT[k, i] = c * a + s * b
                     JT[k + 1, i] = -s * a + c * b
-    return False, x, np.zeros(m, np.int8)
-
-
-def warm_up() -> None:
-    n = 2
-    L = np.eye(n)
-    solve_dense(L, np.array([3.0, -3.0]), -np.ones(n), np.ones(n), -np.ones(n), np.ones(n), 1,
-                np.arange(n, dtype=np.int64))
+    return False, x, np.zeros(m, np.int8), np.zeros(m)

@@ -1,15 +1,19 @@
 """A compiled primal-dual interior-point method (Mehrotra predictor-corrector) for the SCP step QP
-in block storage (:mod:`relaxmpc.kernels.blocks`):
+in block storage (:mod:`relaxmpc.evaluation.layout`):
 
-    min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi        (H positive definite)
+    min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi,  Cδ <= u        (H positive definite)
 
-with D the increment operator. Each iteration solves ``(H + AᵀΣA) Δδ = r`` for A = [I; D]; since
-D only links an input to the same input one step before, AᵀΣA lies in the diagonal blocks, so
-every iteration is one block Cholesky on H's pattern.
+with D the increment operator and C general rows. Every finite bound is a one-sided row
+``aᵀδ >= l`` with a slack and a multiplier. Each iteration solves
+``(H + AᵀΣA) Δδ = r``: the bounds and the rate rows only add to the diagonal blocks (D links an
+input to the same input one step before), so that part is one block Cholesky on H's pattern;
+the general rows enter by the Woodbury identity, one block solve per row and a small dense
+Cholesky, so they never change the pattern.
 
-Why not PIQP (which the step falls back to when this fails): on the transient family's step QPs
-PIQP takes 11-15 iterations at 0.5-0.75 ms each for N = 50 (its general sparse LDLᵀ, setup and
-Python round trip); the same iterations here cost one block factorization each (~0.1 ms).
+Why not PIQP (which the default route falls back to when the compiled methods fail): on the
+transient family's step QPs PIQP takes 11-15 iterations at 0.5-0.75 ms each for N = 50 (its
+general sparse LDLᵀ, setup and Python round trip); the same iterations here cost one block
+factorization each (~0.1 ms).
 """
 
 from __future__ import annotations
@@ -17,33 +21,47 @@ from __future__ import annotations
 import numpy as np
 
 from . import blocks
-from .distance import njit
+from .activeset import _small_cholesky, _small_solve
+from .jit import njit
 
 TOL = 1e-9  # residuals and complementarity, relative to the data's scale
 MAX_ITERATIONS = 60
 STALL = 1e-7  # below this error, three iterations without halving it end the method (rounding level)
+LOOSE, TIGHT = 1e-6, 1e-9  # the tolerances of the polished and the plain solution
 
 
-@njit(cache=True)
-def _rows(x, width, out):
-    """``out[:n] = x``, ``out[n:] = D x``."""
-    n = x.size
-    for i in range(n):
-        out[i] = x[i]
-        out[n + i] = x[i] - (x[i - width] if i >= width else 0.0)
+@njit
+def _row_value(kind, index, x, width, rind, ridx, rdat):
+    """aᵀx of a one-sided row: kinds 0/1 bound (δ_i, -δ_i), 2/3 rate ((Dδ)_i, -(Dδ)_i), 4 general
+    (-C_q δ)."""
+    if kind <= 1:
+        v = x[index]
+    elif kind <= 3:
+        v = x[index] - (x[index - width] if index >= width else 0.0)
+    else:
+        v = 0.0
+        for t in range(rind[index], rind[index + 1]):
+            v += rdat[t] * x[ridx[t]]
+        return -v
+    return v if kind % 2 == 0 else -v
 
 
-@njit(cache=True)
-def _rows_t(y, width, out):
-    """``out = Aᵀ y`` for A = [I; D]."""
-    n = out.size
-    for i in range(n):
-        out[i] = y[i] + y[n + i]
-        if i + width < n:
-            out[i] -= y[n + i + width]
+@njit
+def _add_transpose(kind, index, coef, width, rind, ridx, rdat, out):
+    """``out += coef * a`` for a one-sided row."""
+    if kind <= 1:
+        out[index] += coef if kind == 0 else -coef
+    elif kind <= 3:
+        c = coef if kind == 2 else -coef
+        out[index] += c
+        if index >= width:
+            out[index - width] -= c
+    else:
+        for t in range(rind[index], rind[index + 1]):
+            out[ridx[t]] -= coef * rdat[t]
 
 
-@njit(cache=True)
+@njit
 def _max_step(s, ds, fraction):
     a = 1.0
     for i in range(s.size):
@@ -52,78 +70,98 @@ def _max_step(s, ds, fraction):
     return a
 
 
-@njit(cache=True)
-def solve_qp(diag, off, colptr, rows, slot, structural, zindex, position, g, lo, hi, dlo, dhi, width,
-             kdiag, koff, tol, max_iterations):
-    """Returns ``(status, δ, active, iterations)``: status 1 solved to ``tol`` (the largest of the
-    residuals and the mean complementarity, relative to the data's scale), 2 stalled at rounding
-    level before ``tol`` (below ``STALL``, three iterations without halving the error), 0
-    iteration limit, -1 a failed factorization. ``active`` (2n, int8: +1 upper, -1 lower) are the
-    rows whose slack is below their multiplier (the active set the iterate points to).
-    ``kdiag``, ``koff`` are work arrays shaped like ``diag``, ``off``."""
+@njit
+def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, kdiag, koff, tol, max_iterations):
+    """Returns ``(status, δ, act, ract, iterations)``: status 1 solved to ``tol`` (the largest of
+    the residuals and the mean complementarity, relative to the data's scale), 2 stalled at
+    rounding level before ``tol``, 0 iteration limit, -1 a failed factorization. ``act`` (2n:
+    +1 upper, -1 lower; bounds then rate rows) and ``ract`` (general rows) mark the rows whose
+    slack is below their multiplier: the active set the iterate points to. ``kdiag``, ``koff``
+    are work arrays shaped like ``diag``, ``off``."""
+    zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     n = g.size
-    m = 2 * n
-    F = diag.shape[0]
-    b = diag.shape[1]
+    F, b = diag.shape[0], diag.shape[1]
     w = width
+    nr = ru.size
     size = np.full(F, b, np.int64)
-    low = np.empty(m)
-    up = np.empty(m)
+    # the one-sided rows with a finite bound
+    cap = 4 * n + nr
+    rkind = np.empty(cap, np.int64)
+    rindex = np.empty(cap, np.int64)
+    low = np.empty(cap)
+    floor = np.empty(cap)  # the starting slack's floor: a quarter of the row's interval, at least 1e-4
+    m = 0
     for i in range(n):
-        low[i], up[i] = lo[i], hi[i]
-        low[n + i], up[n + i] = dlo[i], dhi[i]
+        wb = hi[i] - lo[i]
+        wr = dhi[i] - dlo[i]
+        for kind, bound, span in ((0, lo[i], wb), (1, -hi[i], wb), (2, dlo[i], wr), (3, -dhi[i], wr)):
+            if np.isfinite(bound):
+                rkind[m], rindex[m], low[m] = kind, i, bound
+                floor[m] = max(1e-4, 0.25 * span) if np.isfinite(span) else 1.0
+                m += 1
+    first_general = m
+    for q in range(nr):
+        if np.isfinite(ru[q]):
+            rkind[m], rindex[m], low[m], floor[m] = 4, q, -ru[q], 1e-2
+            m += 1
+    ng = m - first_general
+    x = np.zeros(n)
+    act = np.zeros(2 * n, np.int8)
+    ract = np.zeros(nr, np.int8)
+    if m == 0:  # unconstrained
+        kdiag[:] = diag
+        koff[:] = off
+        if not blocks.cholesky(kdiag, koff, colptr, rows, slot, size, np.bool_(False)):
+            return -1, x, act, ract, 0
+        rhs = np.empty((F, b))
+        for k in range(F):
+            for l in range(b):
+                rhs[k, l] = -g[zindex[k, l]]
+        blocks.solve(kdiag, koff, colptr, rows, size, rhs)
+        for k in range(F):
+            for l in range(b):
+                x[zindex[k, l]] = rhs[k, l]
+        return 1, x, act, ract, 0
     scale_g = 1.0
     for i in range(n):
         scale_g = max(scale_g, abs(g[i]))
     scale_b = 1.0
     for r in range(m):
-        scale_b = max(scale_b, abs(low[r]), abs(up[r]))
-    x = np.zeros(n)
-    Ax = np.zeros(m)
-    sl = np.empty(m)
-    su = np.empty(m)
-    yl = np.empty(m)
-    yu = np.empty(m)
+        scale_b = max(scale_b, abs(low[r]))
+    s = np.empty(m)
+    y = np.ones(m)
     for r in range(m):
-        width_r = up[r] - low[r]
-        floor = max(1e-4, 0.25 * width_r)
-        sl[r] = max(Ax[r] - low[r], floor)
-        su[r] = max(up[r] - Ax[r], floor)
-        yl[r] = 1.0
-        yu[r] = 1.0
+        s[r] = max(-low[r], floor[r])  # x = 0: slack a·0 - l, kept away from zero
     xb = np.empty((F, b))
     Hx = np.empty((F, b))
     rd = np.empty(n)
-    rpl = np.empty(m)
-    rpu = np.empty(m)
+    rp = np.empty(m)
     sig = np.empty(m)
-    t = np.empty(m)
     At = np.empty(n)
     rhs = np.empty((F, b))
     dx = np.empty(n)
     dAx = np.empty(m)
-    dsl = np.empty(m)
-    dsu = np.empty(m)
-    dyl = np.empty(m)
-    dyu = np.empty(m)
-    dsl_a = np.empty(m)
-    dsu_a = np.empty(m)
-    dyl_a = np.empty(m)
-    dyu_a = np.empty(m)
+    ds = np.empty(m)
+    dy = np.empty(m)
+    ds_a = np.empty(m)
+    dy_a = np.empty(m)
+    # Woodbury data of the general rows
+    Y = np.empty((ng, F, b))
+    M = np.empty((ng, ng))
+    cw = np.empty(ng)
     sigma = 0.0
     best = np.inf
     stalled = 0
     status = 0
     it = 0
     for it in range(max_iterations):  # noqa: B007 - the count is returned
-        # residuals
         for k in range(F):
             for l in range(b):
                 xb[k, l] = x[zindex[k, l]]
         blocks.product(diag, off, colptr, rows, structural, xb, Hx)
+        At[:] = 0.0
         for r in range(m):
-            t[r] = yl[r] - yu[r]
-        _rows_t(t, w, At)
+            _add_transpose(rkind[r], rindex[r], y[r], w, rind, ridx, rdat, At)
         res_d = 0.0
         for k in range(F):
             for l in range(b):
@@ -133,11 +171,10 @@ def solve_qp(diag, off, colptr, rows, slot, structural, zindex, position, g, lo,
         res_p = 0.0
         mu = 0.0
         for r in range(m):
-            rpl[r] = Ax[r] - low[r] - sl[r]
-            rpu[r] = up[r] - Ax[r] - su[r]
-            res_p = max(res_p, abs(rpl[r]), abs(rpu[r]))
-            mu += sl[r] * yl[r] + su[r] * yu[r]
-        mu /= 2 * m
+            rp[r] = _row_value(rkind[r], rindex[r], x, w, rind, ridx, rdat) - low[r] - s[r]
+            res_p = max(res_p, abs(rp[r]))
+            mu += s[r] * y[r]
+        mu /= m
         err = max(res_d / scale_g, res_p / scale_b, mu / scale_g)
         if err <= tol:
             status = 1
@@ -149,114 +186,108 @@ def solve_qp(diag, off, colptr, rows, slot, structural, zindex, position, g, lo,
         if stalled >= 3 and best <= STALL:
             status = 2
             break
-        # the reduced matrix H + AᵀΣA (diagonal blocks only change)
         for r in range(m):
-            sig[r] = yl[r] / sl[r] + yu[r] / su[r]
+            sig[r] = y[r] / s[r]
         kdiag[:] = diag
         koff[:] = off
-        for i in range(n):
-            j, rest = i // w, i % w
-            kk, d = position[rest // 2], rest % 2
-            a = 2 * j + d
-            kdiag[kk, a, a] += sig[i] + sig[n + i]
-            if j >= 1:
-                kdiag[kk, a - 2, a - 2] += sig[n + i]
-                kdiag[kk, a, a - 2] -= sig[n + i]
-                kdiag[kk, a - 2, a] -= sig[n + i]
+        for r in range(first_general):
+            kind, i = rkind[r], rindex[r]
+            kk, a = block_of[i], local_of[i]
+            kdiag[kk, a, a] += sig[r]
+            if kind >= 2 and i >= w:
+                a2 = local_of[i - w]
+                kdiag[kk, a2, a2] += sig[r]
+                kdiag[kk, a, a2] -= sig[r]
+                kdiag[kk, a2, a] -= sig[r]
         # a pivot lost to cancellation (huge weights of nearly active rows) is made infinite:
         # that direction is then fixed, as the row's activity asks (Wright's treatment)
-        if not blocks.cholesky(kdiag, koff, colptr, rows, slot, size, True):
+        if not blocks.cholesky(kdiag, koff, colptr, rows, slot, size, np.bool_(True)):
             status = -1
             break
-        # predictor (sigma = 0), then corrector, on the same factor
+        if ng > 0:  # Woodbury: (K + CᵀΣC)⁻¹ = K⁻¹ - Y (Σ⁻¹ + C Y)⁻¹ Yᵀ, Y = K⁻¹Cᵀ
+            for q in range(ng):
+                Y[q] = 0.0
+                row = rindex[first_general + q]
+                for t in range(rind[row], rind[row + 1]):
+                    c = ridx[t]
+                    Y[q, block_of[c], local_of[c]] += rdat[t]
+                blocks.solve(kdiag, koff, colptr, rows, size, Y[q])
+            for p in range(ng):
+                rp_ = rindex[first_general + p]
+                for q in range(ng):
+                    acc = 0.0
+                    for t in range(rind[rp_], rind[rp_ + 1]):
+                        c = ridx[t]
+                        acc += rdat[t] * Y[q, block_of[c], local_of[c]]
+                    M[p, q] = acc
+                M[p, p] += 1.0 / sig[first_general + p]
+            if not _small_cholesky(M, ng):
+                status = -1
+                break
         for phase in range(2):
+            At[:] = 0.0
             for r in range(m):
-                if phase == 0:
-                    cl = -sl[r] * yl[r]
-                    cu = -su[r] * yu[r]
-                else:
-                    cl = -sl[r] * yl[r] + sigma * mu - dsl_a[r] * dyl_a[r]
-                    cu = -su[r] * yu[r] + sigma * mu - dsu_a[r] * dyu_a[r]
-                # dyl = (cl - yl (dAx + rpl)) / sl ; dyu = (cu - yu (-dAx + rpu)) / su
-                t[r] = (cl - yl[r] * rpl[r]) / sl[r] - (cu - yu[r] * rpu[r]) / su[r]
-            _rows_t(t, w, At)
+                cc = -s[r] * y[r]
+                if phase == 1:
+                    cc += sigma * mu - ds_a[r] * dy_a[r]
+                # dy = (cc - y (dAx + rp)) / s; stationarity: (H + AᵀΣA) dx = -rd + Aᵀ(cc/s - y rp / s)
+                _add_transpose(rkind[r], rindex[r], (cc - y[r] * rp[r]) / s[r], w, rind, ridx, rdat, At)
             for k in range(F):
                 for l in range(b):
                     i = zindex[k, l]
                     rhs[k, l] = -rd[i] + At[i]
             blocks.solve(kdiag, koff, colptr, rows, size, rhs)
+            if ng > 0:
+                for p in range(ng):
+                    row = rindex[first_general + p]
+                    acc = 0.0
+                    for t in range(rind[row], rind[row + 1]):
+                        c = ridx[t]
+                        acc += rdat[t] * rhs[block_of[c], local_of[c]]
+                    cw[p] = acc
+                _small_solve(M, ng, cw)
+                for p in range(ng):
+                    for k in range(F):
+                        for l in range(b):
+                            rhs[k, l] -= cw[p] * Y[p, k, l]
             for k in range(F):
                 for l in range(b):
                     dx[zindex[k, l]] = rhs[k, l]
-            _rows(dx, w, dAx)
             for r in range(m):
-                if phase == 0:
-                    cl = -sl[r] * yl[r]
-                    cu = -su[r] * yu[r]
-                else:
-                    cl = -sl[r] * yl[r] + sigma * mu - dsl_a[r] * dyl_a[r]
-                    cu = -su[r] * yu[r] + sigma * mu - dsu_a[r] * dyu_a[r]
-                dsl[r] = dAx[r] + rpl[r]
-                dsu[r] = -dAx[r] + rpu[r]
-                dyl[r] = (cl - yl[r] * dsl[r]) / sl[r]
-                dyu[r] = (cu - yu[r] * dsu[r]) / su[r]
-            a_p = min(_max_step(sl, dsl, 1.0), _max_step(su, dsu, 1.0))
-            a_d = min(_max_step(yl, dyl, 1.0), _max_step(yu, dyu, 1.0))
+                cc = -s[r] * y[r]
+                if phase == 1:
+                    cc += sigma * mu - ds_a[r] * dy_a[r]
+                dAx[r] = _row_value(rkind[r], rindex[r], dx, w, rind, ridx, rdat)
+                ds[r] = dAx[r] + rp[r]
+                dy[r] = (cc - y[r] * ds[r]) / s[r]
+            a_p = _max_step(s, ds, 1.0)
+            a_d = _max_step(y, dy, 1.0)
             if phase == 0:
                 mu_aff = 0.0
                 for r in range(m):
-                    mu_aff += (sl[r] + a_p * dsl[r]) * (yl[r] + a_d * dyl[r]) + \
-                              (su[r] + a_p * dsu[r]) * (yu[r] + a_d * dyu[r])
-                mu_aff /= 2 * m
+                    mu_aff += (s[r] + a_p * ds[r]) * (y[r] + a_d * dy[r])
+                mu_aff /= m
                 sigma = (mu_aff / mu) ** 3 if mu > 0 else 0.0
                 for r in range(m):
-                    dsl_a[r], dsu_a[r], dyl_a[r], dyu_a[r] = dsl[r], dsu[r], dyl[r], dyu[r]
-        a_p = min(_max_step(sl, dsl, 0.995), _max_step(su, dsu, 0.995))
-        a_d = min(_max_step(yl, dyl, 0.995), _max_step(yu, dyu, 0.995))
+                    ds_a[r], dy_a[r] = ds[r], dy[r]
+        a_p = _max_step(s, ds, 0.995)
+        a_d = _max_step(y, dy, 0.995)
         for i in range(n):
             x[i] += a_p * dx[i]
         for r in range(m):
-            Ax[r] += a_p * dAx[r]
-            sl[r] += a_p * dsl[r]
-            su[r] += a_p * dsu[r]
-            yl[r] += a_d * dyl[r]
-            yu[r] += a_d * dyu[r]
-    active = np.zeros(m, np.int8)
+            s[r] += a_p * ds[r]
+            y[r] += a_d * dy[r]
     for r in range(m):
-        if sl[r] < yl[r]:
-            active[r] = -1
-        elif su[r] < yu[r]:
-            active[r] = 1
-    return status, x, active, it
-
-
-class InteriorPointQP:
-    """:func:`solve_qp` with its work arrays for one block layout."""
-
-    def __init__(self, layout: blocks.BlockLayout, width: int):
-        self.layout, self.width = layout, width
-        F, b = layout.n_followers, layout.block
-        self.kdiag = np.empty((F, b, b))
-        self.koff = np.empty((layout.n_off, b, b))
-        self.iterations = 0
-
-    def solve(self, diag, off, g, lo, hi, dlo, dhi, tol: float = TOL):
-        """``(δ, active)``, δ None when the method did not reach ``tol`` or a stall at rounding
-        level."""
-        lay = self.layout
-        status, x, active, its = solve_qp(diag, off, lay.colptr, lay.rows, lay.slot, lay.structural, lay.zindex,
-                                          lay.position, g, lo, hi, dlo, dhi, self.width, self.kdiag, self.koff,
-                                          tol, MAX_ITERATIONS)
-        self.iterations += its
-        return (x if status in (1, 2) else None), active
-
-
-def warm_up() -> None:
-    lay = blocks.block_layout(3, ((0, 1), (0, 2), (1, 2)), 1)
-    b, F = lay.block, lay.n_followers
-    n = F * b
-    diag = np.tile(np.eye(b) * 4.0, (F, 1, 1))
-    off = np.zeros((lay.n_off, b, b))
-    ones = np.ones(n)
-    solve_qp(diag, off, lay.colptr, lay.rows, lay.slot, lay.structural, lay.zindex, lay.position, ones, -ones,
-             ones, -ones, ones, n, np.empty_like(diag), np.empty_like(off), TOL, MAX_ITERATIONS)
+        if s[r] < y[r]:
+            kind, i = rkind[r], rindex[r]
+            if kind == 4:
+                ract[i] = 1
+            elif kind == 0:
+                act[i] = -1
+            elif kind == 1:
+                act[i] = 1
+            elif kind == 2:
+                act[n + i] = -1
+            else:
+                act[n + i] = 1
+    return status, x, act, ract, it

@@ -189,11 +189,6 @@ class InputLimits(Constraint):
 
     def violation(self, problem, z: np.ndarray, increments: np.ndarray | None = None) -> float:
         """Largest violation (0 when feasible); ``increments`` (Δu, flat) are computed when not given."""
-        if increments is None and self._uniform and self.set == "box":
-            from ..kernels.distance import box_violation
-
-            return float(box_violation(z, problem.previous_inputs[1:].reshape(-1), self._v, self._rho,
-                                       problem.n_followers * problem.n_inputs))
         if increments is None:
             width = problem.n_followers * problem.n_inputs
             increments = np.empty_like(z)

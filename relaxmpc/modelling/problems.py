@@ -402,22 +402,8 @@ class MPCProblem:
         z = self._flat(inputs)
         if not np.all(np.isfinite(z)):
             return np.nan
-        fast = self._kernel_objective
-        if fast is not None:
-            return fast(z)
         trajectory = self.predict(z)
         return float(sum(term.value(trajectory) for term in self.costs))
-
-    @cached_property
-    def _kernel_objective(self):
-        """The compiled evaluation of J for the paper's distance problem (the same value as the
-        sum of its terms; every result and closed-loop sample reports J, so it is worth it)."""
-        parts = distance_parts(self)
-        if parts is None or parts.input_set != "box":
-            return None
-        from ..kernels.distance import objective_function
-
-        return objective_function(self, parts)
 
     def gradient(self, inputs) -> np.ndarray:
         """dJ/dU, same shape as ``inputs``."""
@@ -848,50 +834,6 @@ class AbsoluteMPC(FormationMPC):
         if formation.positions is None:
             raise InvalidInputError("desired_positions", "the formation has no realizing positions")
         return cls(desired_positions=formation.positions, **data)
-
-
-@dataclass(frozen=True)
-class DistanceParts:
-    """The data of a problem that is exactly the paper's distance MPC (SPEC §3): one
-    :class:`~relaxmpc.modelling.terms.DistanceTracking` term, one :class:`~relaxmpc.modelling.terms.InputRate` term,
-    uniform box or norm :class:`~relaxmpc.modelling.constraints.InputLimits`, the single integrator, no
-    drift and no overridden evaluation. The compiled kernels, the relaxations and the moment
-    bound work on this form."""
-
-    edges: tuple
-    distances: np.ndarray
-    squared_targets: np.ndarray
-    q: float
-    r: float
-    v_lim: float
-    rate_limit: float
-    input_set: str
-    free_features: np.ndarray  # (Np, m, 2): edge vectors with every follower input zero
-    incidence_rows: np.ndarray  # S = Hᵀ (m x N)
-
-
-
-def distance_parts(problem: MPCProblem) -> DistanceParts | None:
-    """:class:`DistanceParts` of ``problem``, or None when it has any other part."""
-    cached = problem.__dict__.get("_distance_parts", False)
-    if cached is not False:
-        return cached
-    parts = None
-    terms = problem.costs
-    cons = problem.constraints
-    if (len(terms) == 2 and type(terms[0]) is DistanceTracking and type(terms[1]) is InputRate
-            and len(cons) == 1 and type(cons[0]) is InputLimits and cons[0].uniform_limits
-            and isinstance(problem.model, SingleIntegrator) and problem.drift is None
-            and not problem.custom_evaluation()):
-        t, lim = terms[0], cons[0]
-        S = Graph(problem.n_robots, t.edges).incidence().T
-        P = np.repeat(problem.positions[None], problem.prediction_horizon, axis=0)
-        P[:, 0, :] = problem.leader_positions
-        free = np.einsum("rn,knd->krd", S, P)
-        parts = DistanceParts(t.edges, t.distances, t.squared_targets, t.weight, terms[1].weight,
-                              float(lim.upper[0]), float(lim.rate[0]), lim.set, free, S)
-    object.__setattr__(problem, "_distance_parts", parts)
-    return parts
 
 
 @lru_cache(maxsize=256)

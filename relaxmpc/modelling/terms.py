@@ -664,6 +664,99 @@ class LeastSquaresTerm(LeastSquaresCost):
 
 
 @dataclass(frozen=True, eq=False)
+class PairTerm(LeastSquaresCost):
+    """A user least-squares term on pairs of robots, written on the vectors between them: the
+    residuals of ``x_e(k) = p_b(k) - p_a(k)`` for pairs ``e = (a, b)`` at every step, vectorized
+    over steps and pairs. The structured SCP step assembles it with the compiled edge kernel,
+    as it does the built-in distance and bearing terms, so it costs about what they cost.
+
+    Parameters
+    ----------
+    pairs : sequence of (a, b)
+        Robot pairs (robot 0 the leader).
+    residual_function : callable
+        ``residual_function(X) -> r``: X of shape ``(Np, m, 2)`` (frame R), r of shape
+        ``(Np, m)`` or ``(Np, m, p)``.
+    jacobian_function : callable
+        ``jacobian_function(X) -> ∂r/∂x``, shape ``(Np, m, p, 2)`` (or ``(Np, m, 2)`` for p = 1).
+    weight : float
+    name : str
+    casadi_function : callable, optional
+        ``casadi_function(sym) -> expression`` for IPOPT (else a callback is used).
+    """
+
+    pairs: tuple = ()
+    residual_function: Callable = None  # type: ignore[assignment]
+    jacobian_function: Callable = None  # type: ignore[assignment]
+    weight: float = 1.0
+    name: str = "pair"
+    casadi_function: Callable | None = None
+
+    kind = "pair"
+    affine = False
+    needs = frozenset({"positions"})
+
+    def __post_init__(self) -> None:
+        if not callable(self.residual_function) or not callable(self.jacobian_function):
+            raise InvalidInputError(f"{self.name}", "a pair term needs callable residuals and jacobian")
+        pairs = tuple((int(a), int(b)) for a, b in self.pairs)
+        if not pairs:
+            raise InvalidInputError(f"{self.name}.pairs", "at least one pair of robots is required")
+        object.__setattr__(self, "pairs", pairs)
+        object.__setattr__(self, "weight", _weight(f"{self.name}.weight", self.weight))
+
+    def describe(self) -> str:
+        return f"cost term {self.name!r}"
+
+    def check(self, problem) -> None:
+        _check_edges(problem, self.pairs, f"{self.name}.pairs")
+
+    def structure_key(self) -> tuple:
+        return ("pair", id(self))
+
+    def parameters(self) -> np.ndarray:
+        return np.array([self.weight])
+
+    def pairs_for(self, problem) -> tuple:
+        """The robot pairs of this term for a problem."""
+        return self.pairs
+
+    def pair_residuals(self, X: np.ndarray) -> np.ndarray:
+        """The residuals (Np, m[, p]) at the pair vectors X (Np, m, 2)."""
+        return np.asarray(self.residual_function(X), dtype=float)
+
+    def pair_jacobian(self, X: np.ndarray) -> np.ndarray:
+        """∂r/∂x (Np, m, p, 2) at the pair vectors X."""
+        return np.asarray(self.jacobian_function(X), dtype=float)
+
+    def residuals(self, trajectory) -> np.ndarray:
+        return self.pair_residuals(_edge_vectors(trajectory, self.pairs)).reshape(-1)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        X = _edge_vectors(trajectory, self.pairs)
+        r = self.pair_residuals(X)
+        Np, m = X.shape[:2]
+        p = 1 if r.ndim == 2 else r.shape[2]
+        Jx = self.pair_jacobian(X).reshape(Np, m, p, 2)
+        tail, head = _edge_columns(trajectory.problem.n_robots, Np, self.pairs)  # (Np, m, 2)
+        rows = np.broadcast_to(np.arange(Np * m * p).reshape(Np, m, p, 1), (Np, m, p, 2))
+        cols_h = np.broadcast_to(head[:, :, None, :], (Np, m, p, 2))
+        cols_t = np.broadcast_to(tail[:, :, None, :], (Np, m, p, 2))
+        n_pos = Np * trajectory.problem.n_robots * 2
+        J = sp.csr_matrix((np.concatenate([Jx.ravel(), -Jx.ravel()]),
+                           (np.concatenate([rows.ravel(), rows.ravel()]),
+                            np.concatenate([cols_h.ravel(), cols_t.ravel()]))), shape=(Np * m * p, n_pos))
+        return TermJacobian(positions=J)
+
+    def casadi_residuals(self, sym, params):
+        return None if self.casadi_function is None else self.casadi_function(sym)
+
+    def casadi_weight(self, params):
+        """The term's weight as read from the CasADi parameter vector."""
+        return params[0]
+
+
+@dataclass(frozen=True, eq=False)
 class SmoothTerm(SmoothCost):
     """A user term from its value, gradient and optional Hessian.
 
@@ -714,5 +807,5 @@ class SmoothTerm(SmoothCost):
 COSTS: Registry = Registry("cost term")
 """Cost terms by name (configuration files build them with ``kind = NAME``)."""
 for _cls in (DistanceTracking, CentroidTracking, AbsoluteTracking, BearingTracking, InputRate, InputMagnitude,
-             LeastSquaresTerm, SmoothTerm):
+             LeastSquaresTerm, PairTerm, SmoothTerm):
     COSTS.register(_cls.kind, _cls)

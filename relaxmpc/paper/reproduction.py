@@ -20,7 +20,7 @@ from .scenarios import five_robot_scenario, section_iv_scenario
 TABLE2_COLUMNS = ["strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_leader_distance_m",
                   "mean_solve_ms"]
 TIMING_COLUMNS = {"mean_solve_ms", "median_solve_ms", "p95_solve_ms", "wall_s"}
-COMPUTE_BACKENDS = ("native-daqp", "native-piqp", "native-clarabel", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
+COMPUTE_BACKENDS = ("block", "daqp", "piqp", "clarabel", "osqp", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 
 
 # ---------------------------------------------------------------------------- tables

@@ -8,10 +8,10 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from . import QP, QPResult
+from .form import QP, QPResult, as_library_qp
 
 STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "MaxIterations": "max_iterations",
-          "MaxTime": "max_iterations", "PrimalInfeasible": "infeasible", "AlmostPrimalInfeasible": "infeasible"}
+          "MaxTime": "time_limit", "PrimalInfeasible": "infeasible", "AlmostPrimalInfeasible": "infeasible"}
 
 
 def settings(clarabel):
@@ -76,10 +76,10 @@ class ClarabelRoute:
         b = np.concatenate(rhs) if rhs else np.zeros(0)
         return Ac, b, cones
 
-    def solve(self, qp: QP) -> QPResult:
-        """Solve a :class:`~relaxmpc.qp.QP` with Clarabel (cones allowed), reusing the solver set up
-        for this structure in ``workspace``: a :class:`~relaxmpc.qp.QPResult`.
-        """
+    def solve(self, step_qp) -> QPResult:
+        """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) with Clarabel
+        (cones allowed), updated in place while the structure is the same."""
+        qp, n_out = as_library_qp(step_qp)
         start = time.perf_counter()
         P = sp.triu(sp.csc_matrix(qp.P), format="csc")
         P.sort_indices()
@@ -95,6 +95,6 @@ class ClarabelRoute:
         wall = time.perf_counter() - start
         name = str(sol.status)
         mapped = STATUS.get(name, "solver_error")
-        z = np.array(sol.x[: qp.n]) if mapped in ("optimal", "optimal_inaccurate", "max_iterations") else None
+        z = np.array(sol.x[:n_out]) if mapped in ("optimal", "optimal_inaccurate", "max_iterations") else None
         return QPResult(z, mapped, int(sol.iterations), float(sol.solve_time), "" if mapped == "optimal" else name,
-                        wall_time=wall)
+                        wall_time=wall, route="clarabel")

@@ -15,7 +15,7 @@ import numpy as np
 import scipy.linalg as la
 
 from ..errors import SolverNotFoundError, UnsupportedProblemError
-from . import QP, QPResult, dense
+from .form import QP, QPResult, as_library_qp, dense
 
 # Tight tolerances: the SCP's stopping test relies on the QP's solution being accurate.
 SOLVER_OPTIONS = {
@@ -128,10 +128,11 @@ class CvxpyRoute:
         self.solver = solver
         self.compiled: dict = {}
 
-    def solve(self, qp: QP) -> QPResult:
-        """Solve a :class:`~relaxmpc.qp.QP` through its CVXPY formulation (DPP parameters updated in
-        place, the problem built once per structure): a :class:`~relaxmpc.qp.QPResult`.
-        """
+    def solve(self, step_qp) -> QPResult:
+        """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) through its CVXPY
+        formulation (DPP parameters updated in place, the problem built once per structure): a
+        :class:`~relaxmpc.qp.QPResult`."""
+        qp, n_out = as_library_qp(step_qp, dense_form=True)
         if qp.cones is not None and self.solver not in SOC_CAPABLE:
             raise UnsupportedProblemError(f"cvxpy-{self.solver}", ["second-order cones (input_set 'norm')"])
         key = qp.signature()
@@ -144,9 +145,11 @@ class CvxpyRoute:
         try:
             c.problem.solve(solver=name, warm_start=self.solver not in NO_WARM_START, **options)
         except cp.SolverError as exc:
-            return QPResult(None, "solver_error", 0, time.perf_counter() - start, str(exc))
+            return QPResult(None, "solver_error", 0, time.perf_counter() - start, str(exc),
+                            route=f"cvxpy-{self.solver}")
         wall = time.perf_counter() - start
         stats = c.problem.solver_stats
         status = _STATUS.get(c.problem.status, "solver_error")
-        z = None if c.x.value is None else np.array(c.x.value)
-        return QPResult(z, status, int(stats.num_iters or 0), float(stats.solve_time or wall), "", wall_time=wall)
+        z = None if c.x.value is None else np.array(c.x.value[:n_out])
+        return QPResult(z, status, int(stats.num_iters or 0), float(stats.solve_time or wall), "", wall_time=wall,
+                        route=f"cvxpy-{self.solver}")

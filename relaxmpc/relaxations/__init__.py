@@ -1,7 +1,7 @@
 """Convex relaxations that bound the distance MPC from below: the registry :data:`RELAXATIONS`,
 :func:`register_relaxation` and :func:`bound`.
 
-Built in (all on the paper's distance problem, :func:`~relaxmpc.modelling.problems.distance_parts`):
+Built in (all on the paper's distance problem, :func:`~relaxmpc.relaxations.parts.distance_parts`):
 ``"shor"`` and ``"shor-rlt"`` (:mod:`~relaxmpc.relaxations.shor`) and ``"moment2"``, the sparse
 order-2 moment relaxation with an exact SOS certificate (:mod:`~relaxmpc.relaxations.moments`).
 A relaxation is a function ``function(problem, solver) -> BoundResult`` whose problem has passed
@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 from ..errors import InvalidInputError, RelaxmpcError, SolverError, SolverNotFoundError, UnsupportedProblemError
 from ..modelling.capabilities import Capabilities
-from ..modelling.problems import DistanceMPC, as_problem, distance_parts
+from ..modelling.problems import DistanceMPC, as_problem
 from ..registry import Registry
+from .parts import distance_parts
 from .result import BoundResult
 
 SDP_SOLVERS = ("clarabel", "scs")
@@ -78,8 +79,6 @@ def as_distance_problem(problem) -> DistanceMPC:
 def check_relaxation(name: str, problem=None, solver: str = "clarabel") -> Relaxation:
     """The relaxation called ``name``, after checking it accepts ``problem`` (if given) and
     ``solver``."""
-    if name not in RELAXATIONS:
-        raise SolverNotFoundError(f"unknown relaxation {name!r}; available: {', '.join(RELAXATIONS.names())}")
     entry = RELAXATIONS[name]
     if solver not in entry.solvers:
         raise SolverNotFoundError(f"relaxation {name!r} uses the SDP solvers {', '.join(entry.solvers)}, "

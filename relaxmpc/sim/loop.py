@@ -196,10 +196,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     sc = scenario
     name = strategy or sc.strategy
     if builder is None:
-        if name not in STRATEGIES:
-            raise InvalidInputError("strategy",
-                                    f"unknown strategy {name!r}; available: {', '.join(STRATEGIES.names())}")
-        builder = STRATEGIES[name]
+        builder = STRATEGIES.lookup(name, "strategy")
     method = method if method is not None else sc.method
     mode = solve_mode if solve_mode is not None else sc.solve_mode
     if mode not in SOLVE_MODES:

@@ -357,9 +357,7 @@ def scenario_from_dict(data: dict, where: str = "") -> Scenario:
     if isinstance(fields.get("strategy"), str):
         from .strategies import STRATEGIES
 
-        if fields["strategy"] not in STRATEGIES:
-            raise InvalidInputError(f"{where}strategy", f"unknown strategy {fields['strategy']!r}; available: "
-                                                        f"{', '.join(STRATEGIES.names())}")
+        STRATEGIES.lookup(fields["strategy"], f"{where}strategy")
     elif "strategy" in fields:
         raise InvalidInputError(f"{where}strategy", "must be a string")
     if fields.get("name") is not None and not isinstance(fields.get("name"), str):

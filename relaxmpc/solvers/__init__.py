@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InvalidInputError, RelaxmpcError, SolverError, SolverNotFoundError, UnsupportedProblemError
+from ..errors import InvalidInputError, RelaxmpcError, SolverError, UnsupportedProblemError
 from ..modelling.capabilities import ANY, Capabilities
 from ..modelling.problems import MPCProblem, as_problem
 from ..qp import ROUTES
@@ -177,9 +177,7 @@ def check_method(entry: Method, problem: MPCProblem, backend: str | None = None)
     if backend is not None:
         if not entry.uses_backend:
             raise InvalidInputError("backend", f"method {entry.name!r} does not use a QP route")
-        if backend not in ROUTES:
-            raise SolverNotFoundError(f"unknown backend {backend!r}; available: {', '.join(ROUTES.names())}")
-        parts += ROUTES[backend].unsupported(problem.input_set == "norm")
+        parts += ROUTES[backend].unsupported(problem.input_set == "norm", problem.n_vars)
     if parts:
         raise UnsupportedProblemError(entry.name, parts)
 

@@ -7,12 +7,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
-from ..modelling.constraints import InputLimits
-from ..qp import QP, default_backend, get_route
+from ..evaluation.program import program_of
+from ..kernels import evaluate
+from ..kernels.evaluate import GAUSS_NEWTON
+from ..qp import BlockMatrix, StepQP, default_route, get_solver
 from .result import SolveResult
-from .step_generic import _dense
+from .step import cone_data
 
 
 @dataclass(frozen=True)
@@ -20,61 +21,39 @@ class QPSettings:
     """Settings of the exact QP (none beyond the route's own tolerances)."""
 
 
-def build_qp(problem) -> QP:
-    """The QP in z: residuals and Jacobians at z = 0 are exact (everything is affine)."""
-    n = problem.n_vars
+def build_qp(problem) -> StepQP:
+    """The QP in z (δ from z = 0): the Gauss-Newton model of affine terms is exact, the
+    constraints' linearization at 0 is the constraint itself."""
+    prog = program_of(problem)
+    n = prog.n
     z0 = np.zeros(n)
-    trajectory = problem.predict(z0)
-    blocks = problem.residual_blocks(trajectory)
-    P = None
-    q = None
-    for term, r, J in blocks:
-        Jd = _dense(J)
-        part_P = term.weight * (Jd.T @ Jd)
-        part_q = term.weight * (Jd.T @ r)
-        P = part_P if P is None else P + part_P
-        q = part_q if q is None else q + part_q
-    P, q = 2.0 * P, 2.0 * q
-    factor = (np.vstack([np.sqrt(t.weight) * _dense(J) for t, _, J in blocks]),
-              np.concatenate([np.sqrt(t.weight) * r for t, r, _ in blocks]))
-    lim = problem.input_limits
-    rows_A, rows_l, rows_u = [], [], []
-    cones = None
-    lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
-    D, d0 = problem.increment_matrix, problem.increment_offset
-    if lim is not None:
-        if lim.set == "box":
-            lb, ub, rho = lim.tiled(problem)
-            rows_A.append(D)
-            rows_l.append(d0 - rho)
-            rows_u.append(d0 + rho)
-        else:
-            M = sp.vstack([sp.eye(n, format="csr"), D], format="csr")
-            cones = (M, np.concatenate([np.zeros(n), -d0]),
-                     np.concatenate([np.full(n // 2, lim.upper[0]), np.full(n // 2, lim.rate[0])]))
-    for con in problem.constraints:
-        if isinstance(con, InputLimits):
-            continue
-        values = con.values(trajectory)
-        C = _dense(problem.chain(trajectory, con.jacobian(trajectory)))
-        rows_A.append(sp.csr_matrix(C))  # values(z) = values(0) + C z <= 0
-        rows_l.append(np.full(len(values), -np.inf))
-        rows_u.append(-values)
-    A = None
-    if rows_A:
-        A = rows_A[0] if len(rows_A) == 1 else sp.vstack(rows_A, format="csr")
-        if A.shape[0] * A.shape[1] <= 40_000:
-            A = _dense(A)
-    return QP(P, q, lb, ub, A, np.concatenate(rows_l) if rows_l else None,
-              np.concatenate(rows_u) if rows_u else None, cones, factor)
+    point = prog.point(z0)
+    H = BlockMatrix.zeros(prog.layout)
+    g = np.zeros(n)
+    evaluate.model_blocks(z0, point.P, point.S, prog.model, prog.costs, prog.lay, GAUSS_NEWTON, 1.0, H.diag, H.off,
+                          g)
+    if prog.user_costs:
+        point.user_model(H, g)
+    lb, ub, rate = prog.lim
+    lo, hi, dlo, dhi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    evaluate.step_bounds(z0, prog.previous, lb, ub, rate, np.inf, lo, hi, dlo, dhi)
+    rows = upper = None
+    if prog.has_rows:
+        rows, values, _ = point.rows(lo, hi, -1.0)
+        upper = -values
+        if rows.shape[0] == 0:
+            rows = upper = None
+    cones = cone_data(prog, z0) if prog.cones else None
+    return StepQP(H, g, lo, hi, dlo if prog.rate_rows else None, dhi if prog.rate_rows else None, prog.F * prog.nu,
+                  rows, upper, False, 0.0, cones)
 
 
 def solve_qp(problem, request) -> SolveResult:
     """Solve a convex problem exactly with one QP."""
     start = time.perf_counter()
-    backend = request.backend or default_backend(problem.input_set, problem.n_vars)
-    route = get_route(backend, ("qp", problem.shape_key()), request.workspace)
-    out = route.solve(build_qp(problem))
+    route = request.backend or default_route(problem.input_set == "norm")
+    solver = get_solver(route, ("qp", problem.shape_key()), request.workspace)
+    out = solver.solve(build_qp(problem))
     if out.success:
         z = problem.repair(out.z)
         status, message = "optimal", out.message
@@ -86,8 +65,9 @@ def solve_qp(problem, request) -> SolveResult:
             # the route's "infeasible" is a numerical failure, not the truth
             status, message = "solver_error", f"the QP route reported infeasible ({out.message}), but the " \
                                               "problem has a feasible point"
-        elif status not in ("infeasible", "max_iterations"):
+        elif status not in ("infeasible", "max_iterations", "time_limit"):
             status = "solver_error"
     U = z.reshape(problem.input_shape)
-    return SolveResult(status, np.nan, U, 1, out.solve_time, solver=backend, qp_iterations=out.iterations,
-                       wall_time=time.perf_counter() - start, message=message)
+    elapsed = time.perf_counter() - start
+    return SolveResult(status, np.nan, U, 1, elapsed, solver=out.route or route, qp_iterations=out.iterations,
+                       wall_time=elapsed, message=message, stats={"qp_time": out.solve_time})

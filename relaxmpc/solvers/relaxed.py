@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 
-from ..errors import InvalidInputError, SolverNotFoundError
+from ..errors import InvalidInputError
 from ..modelling.capabilities import Capabilities
 
 
@@ -29,9 +29,7 @@ class RelaxedSCPSettings:
     def __post_init__(self) -> None:
         from ..relaxations import RELAXATIONS
 
-        if self.relaxation not in RELAXATIONS:
-            raise SolverNotFoundError(f"unknown relaxation {self.relaxation!r}; available: "
-                                      f"{', '.join(RELAXATIONS.names())}")
+        RELAXATIONS[self.relaxation]  # an unknown name: the registry's error
         if not isinstance(self.solver, str):
             raise InvalidInputError("scp-relaxed.solver", f"must be a name, got {self.solver!r}")
 

@@ -7,9 +7,10 @@ minimizes the model over the input limits and the box ``|δ| <= Δ``, then compa
 decrease of J with the predicted one: the step is rejected when their ratio is below rho0, the
 radius shrinks below rho1 and grows above rho2 (:mod:`relaxmpc.solvers.trust_region`).
 
-One loop, two step models: the compiled one for the paper's distance problem on the native
-routes (:mod:`~relaxmpc.solvers.step_native`), and the generic one for every other problem and on
-every route, CVXPY included (:mod:`~relaxmpc.solvers.step_generic`).
+One loop over one step model (:mod:`~relaxmpc.solvers.step`) for every problem and every QP route:
+the paper's problem and its extensions alike, the whole iteration compiled when every part of
+the problem is (:mod:`relaxmpc.kernels.loop`). A start outside the input limits is first projected
+onto them, so that every iterate satisfies them.
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import InvalidInputError
-from ..modelling.problems import distance_parts
-from ..qp import check_backend, default_backend
-from . import step_native, trust_region
+from ..kernels import jit
+from ..qp import default_route
+from . import trust_region
 from .result import SolveResult
-from .step_generic import GenericStep
+from .start import project_start
+from .step import StructuredStep
 
 MODELS = ("gauss-newton", "convexified", "newton")
 LOCAL_RADIUS = 0.1  # default initial trust radius from the given start, relative to v_lim
@@ -133,25 +135,35 @@ class SCPSettings:
             raise InvalidInputError("scp.shrink/grow", "need 0 < shrink < 1 < grow")
 
 
-def start_points(problem, given: np.ndarray, count: int, seed: int = 0) -> list[np.ndarray]:
-    """``count`` distinct deterministic starts: the given one, zero, the previous inputs held,
-    then seeded random points of the input box (a duplicate is replaced by the next point)."""
+START_NAMES = ("given", "zero", "held")
+
+
+def start_points(problem, given: np.ndarray, count: int, seed: int = 0) -> list[tuple[str, np.ndarray]]:
+    """``count`` distinct deterministic starts, named: the given one, zero, the previous inputs
+    held, then seeded random points of the input box (a duplicate is replaced by the next
+    point). Starts outside the input limits are projected onto them when they are run."""
     held = np.repeat(problem.previous_inputs[1:][None], problem.control_horizon, axis=0).reshape(-1)
-    candidates = [given.reshape(-1), np.zeros(problem.n_vars), held]
+    candidates = list(zip(START_NAMES, [given.reshape(-1), np.zeros(problem.n_vars), held]))
     rng = None
-    unique: list[np.ndarray] = []
+    unique: list[tuple[str, np.ndarray]] = []
+    drawn = 0
     while len(unique) < count:
         if candidates:
-            p = candidates.pop(0)
+            name, p = candidates.pop(0)
         else:
             if rng is None:
                 rng = np.random.default_rng(seed)
                 lim = problem.input_limits
-                lo, hi = (lim.tiled(problem)[:2] if lim is not None
-                          else (np.full(problem.n_vars, -1.0), np.ones(problem.n_vars)))
-            p = rng.uniform(lo, hi)
-        if not any(np.array_equal(p, q) for q in unique):
-            unique.append(p)
+                if lim is not None and lim.set == "box":
+                    lo, hi = lim.tiled(problem)[:2]
+                elif lim is not None:
+                    lo, hi = np.full(problem.n_vars, -lim.v_lim), np.full(problem.n_vars, lim.v_lim)
+                else:
+                    lo, hi = np.full(problem.n_vars, -1.0), np.ones(problem.n_vars)
+            drawn += 1
+            name, p = f"random {drawn}", rng.uniform(lo, hi)
+        if not any(np.array_equal(p, q) for _, q in unique):
+            unique.append((name, p))
     return unique
 
 
@@ -175,43 +187,36 @@ def _single(problem, request, z0: np.ndarray, local: bool = True, incumbent=None
     beat it)."""
     settings = request.settings
     start = time.perf_counter()
-    backend = request.backend
-    parts = distance_parts(problem)
-    if backend is None:  # the compiled block step for the paper's problem (fastest at every size)
-        native = parts is not None and parts.input_set == "box"
-        backend = "native-piqp" if native else default_backend(problem.input_set, problem.n_vars)
-    else:
-        check_backend(backend, problem.input_set == "norm")
-    if step_native.supports(problem, parts, backend):
-        model = step_native.NativeDistanceStep(problem, parts, backend, settings.model, request.workspace)
-    else:
-        model = GenericStep(problem, backend, settings.model, settings.penalty, request.workspace)
+    route = request.backend or default_route(problem.input_set == "norm")
+    model = StructuredStep(problem, route, settings.model, settings.penalty, request.workspace)
+    z0, projected = project_start(problem, np.asarray(z0, dtype=float).reshape(-1), request.workspace)
     v = _v_lim(problem)
     radius = settings.initial_radius or (LOCAL_RADIUS * v if local else v)
     max_radius = settings.max_radius or 2.0 * v
-    unbounded = lambda z: v + float(np.max(np.abs(z))) + 1.0  # noqa: E731
-    outcome = None
-    if isinstance(model, step_native.NativeDistanceStep) and request.deadline == math.inf:
-        outcome = model.run_compiled(z0, settings, radius, max_radius, unbounded, incumbent)
-    if outcome is None:
-        outcome = trust_region.run(model, np.asarray(z0, dtype=float).reshape(-1), settings, radius, max_radius,
-                                   unbounded, request.deadline)
+    if model.can_run_compiled() and request.deadline == math.inf:
+        outcome = model.run_compiled(z0, settings, radius, max_radius, incumbent)
+    else:
+        outcome = trust_region.run(model, z0, settings, radius, max_radius, model._unbounded, request.deadline)
     U = outcome.z.reshape(problem.input_shape)
     status, message = outcome.status, outcome.message
-    if status == "optimal" and problem.extra_constraints_present:
-        violation = problem.constraint_violation(U)
-        if violation > 1e-6:
-            status = "infeasible"
-            message = (f"locally infeasible: the constraints stay violated by {violation:.3g} at a stationary point "
-                       "of the exact penalty")
-    result = SolveResult(status, np.nan, U, len(outcome.history) - 1, outcome.qp_time, solver=backend,
-                         qp_iterations=outcome.qp_iterations, wall_time=time.perf_counter() - start, message=message,
-                         history=outcome.history, stats={"settings": settings, **model.stats()})
-    if isinstance(model, step_native.NativeDistanceStep) and outcome.feasible and math.isfinite(outcome.merit):
-        # the compiled kernel's J is the problem's own J (the same kernel on the same data), and the
-        # iterate is feasible: the result needs no second evaluation
-        result.objective = float(outcome.merit)
-        result._verified = True
+    point = model.current
+    violation = point.violation if point is not None else 0.0
+    if status == "optimal" and violation > 1e-6:
+        status = "solver_error"
+        message = (f"stopped at a stationary point of the exact penalty where the constraints are violated by "
+                   f"{violation:.3g} (no certificate that they cannot be met)")
+    elapsed = time.perf_counter() - start
+    jit.mark_compiled("scp")
+    stats = {"settings": settings, **model.stats(), "qp_time": outcome.qp_time, "start_projected": projected}
+    result = SolveResult(status, np.nan, U, len(outcome.history) - 1, elapsed, solver=model.last_route or route,
+                         qp_iterations=outcome.qp_iterations, wall_time=elapsed, message=message,
+                         history=outcome.history, stats=stats)
+    J = outcome.objective
+    if math.isfinite(J) and status != "dominated":
+        # J from the structured evaluation of every part at an iterate within the input limits
+        # (the same function as the problem's own J: a test compares them), and its violation
+        result.objective = float(J)
+        result._verified = violation <= 1e-6 or status != "optimal"
     return result
 
 
@@ -221,18 +226,24 @@ def _one_start(settings: SCPSettings) -> SCPSettings:
 
 
 def _best_of_starts(problem, request) -> SolveResult:
-    """Best of single-start SCP runs from :func:`start_points` (ties: the earlier start); a start
-    that cannot end below the best so far is stopped early (status ``dominated``); iterations
-    and times are totals, the history is the best run's."""
+    """Best of single-start SCP runs from :func:`start_points` (ties: the earlier start). The
+    given start runs first and exactly as ``scp-local`` does (same first radius, nothing to stop
+    it), so the result is never worse than ``scp-local`` from that start; the others explore
+    (first radius ``v_lim``) and one that cannot end below the best so far is stopped early
+    (status ``dominated``). Iterations and times are totals, the history is the best run's, and
+    ``stats["starts"]`` says what each start reached."""
     settings = request.settings
     single = replace(request, settings=_one_start(settings))
     start = time.perf_counter()
-    results, incumbent = [], None
-    for z0 in start_points(problem, request.initial_guess, settings.starts, settings.seed):
-        result = _single(problem, single, z0, local=False, incumbent=incumbent)
-        if not getattr(result, "_verified", False):
+    results, incumbent, reached = [], None, []
+    for index, (name, z0) in enumerate(start_points(problem, request.initial_guess, settings.starts, settings.seed)):
+        given = index == 0
+        result = _single(problem, single, z0, local=given, incumbent=None if given else incumbent)
+        if not math.isfinite(result.objective):
             result.objective = problem.objective(result.inputs)
         results.append(result)
+        reached.append({"start": name, "status": result.status, "objective": float(result.objective),
+                        "iterations": result.iterations, "projected": bool(result.stats.get("start_projected"))})
         if result.status == "time_limit":
             break
         if result.status == "optimal" and (incumbent is None or result.objective < incumbent[1]):
@@ -240,8 +251,8 @@ def _best_of_starts(problem, request) -> SolveResult:
     best = min(results, key=lambda r: (r.status != "optimal", r.objective))
     best.iterations = sum(r.iterations for r in results)
     best.qp_iterations = sum(r.qp_iterations for r in results)
-    best.solve_time = sum(r.solve_time for r in results)
-    best.wall_time = time.perf_counter() - start
-    best.stats = {**best.stats, "settings": settings, "starts": len(results),
+    best.solve_time = time.perf_counter() - start
+    best.wall_time = best.solve_time
+    best.stats = {**best.stats, "settings": settings, "starts": reached,
                   "objectives": [r.objective for r in results]}
     return best

@@ -13,9 +13,9 @@ A step model holds the current point and offers
   is feasible and lowers the merit further (see :func:`run`);
 * ``restart() -> J``: move to a strictly feasible point (after a failed QP from an infeasible start).
 
-Implementations: :class:`relaxmpc.solvers.step_native.NativeDistanceStep` (compiled kernels, the
-paper's distance problem) and :class:`relaxmpc.solvers.step_generic.GenericStep` (any problem built
-from terms, on any QP route).
+The implementation is :class:`relaxmpc.solvers.step.StructuredStep` (any problem built from terms,
+on any QP route); :func:`relaxmpc.kernels.loop.run_loop` is the same iteration compiled, and these
+rules are the functions it calls.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..kernels.blockstep import EXTEND_MAX, EXTEND_RATIO, converged_rule, ratio_rule
+from ..kernels.loop import EXTEND_MAX, EXTEND_RATIO, converged_rule, ratio_rule
 
 CONVERGED = ("optimal", "predicted decrease and step below tolerance")
 COLLAPSED = ("optimal", "trust region collapsed: no further decrease possible")
@@ -53,6 +53,7 @@ class LoopOutcome:
     qp_iterations: int = 0
     qp_time: float = 0.0
     feasible: bool = False
+    objective: float = float("nan")  # J at z (the merit less the constraints' penalty)
 
 
 def converged(settings, feasible: bool, predicted: float, step: float, objective: float) -> bool:
@@ -65,7 +66,7 @@ def ratio_test(settings, feasible: bool, predicted: float, actual: float, radius
                max_radius: float) -> tuple[bool, float]:
     """``(accepted, new radius)`` from the ratio of actual to predicted decrease: reject below
     rho0, shrink below rho1, grow above rho2. From an infeasible start the step is accepted and
-    the radius kept (:func:`relaxmpc.kernels.blockstep.ratio_rule`, the compiled loop's rule)."""
+    the radius kept (:func:`relaxmpc.kernels.loop.ratio_rule`, the compiled loop's rule)."""
     accepted, radius = ratio_rule(settings.rho0, settings.rho1, settings.rho2, settings.shrink, settings.grow,
                                   feasible, predicted, actual, radius, step, max_radius)
     return bool(accepted), float(radius)
@@ -91,13 +92,15 @@ def record(iteration: int, objective: float, radius: float, step: float = 0.0, p
 
 
 def run(model, z0: np.ndarray, settings, radius: float, max_radius: float, unbounded_radius,
-        deadline: float = np.inf) -> LoopOutcome:
+        deadline: float = np.inf, resume: tuple | None = None) -> LoopOutcome:
     """The trust-region iteration from ``z0`` (see the module docstring).
 
     ``unbounded_radius(z)`` gives the non-binding radius used from an infeasible iterate (the
-    first QP there only restores feasibility, and its step is accepted whatever J does).
+    first QP there only restores feasibility, and its step is accepted whatever J does);
+    ``resume = (merit, feasible)`` continues with a model already at z0 (after the compiled
+    loop handed over).
     """
-    J, feasible = model.start(z0)
+    J, feasible = resume if resume is not None else model.start(z0)
     z = z0
     history = [record(0, J, radius)]
     qp_iterations, qp_time = 0, 0.0
@@ -151,4 +154,6 @@ def run(model, z0: np.ndarray, settings, radius: float, max_radius: float, unbou
         if radius < min_radius:
             status, message = COLLAPSED
             break
-    return LoopOutcome(z, J, status, message, history, qp_iterations, qp_time, feasible)
+    current = getattr(model, "current", None)
+    objective = getattr(current, "J", J) if current is not None else J
+    return LoopOutcome(z, J, status, message, history, qp_iterations, qp_time, feasible, float(objective))

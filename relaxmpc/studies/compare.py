@@ -47,15 +47,15 @@ class Entry:
 
 # the default SCP (three starts), then every QP route on one SCP path from the given start
 # ("scp-local", like-for-like with the other local methods), the variants, and the references
-DEFAULT_ENTRIES = [Entry("scp", "native-piqp"),
-                   *(Entry("scp-local", b) for b in ("native-daqp", "native-piqp", "native-clarabel",
-                                                     "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")),
-                   Entry("scp-convex", "native-piqp"), Entry("scp-gn", "native-piqp"),
-                   Entry("scp-multistart", "native-piqp"), Entry("slsqp"), Entry("ipopt"), Entry("fatrop")]
+DEFAULT_ENTRIES = [Entry("scp"),
+                   *(Entry("scp-local", b) for b in ("block", "daqp", "piqp", "clarabel", "osqp", "cvxpy-clarabel",
+                                                     "cvxpy-piqp", "cvxpy-osqp")),
+                   Entry("scp-convex"), Entry("scp-gn"), Entry("scp-multistart"), Entry("slsqp"), Entry("ipopt"),
+                   Entry("fatrop")]
 
 
 def parse_methods(text: str | None) -> list[Entry]:
-    """``"scp:native-piqp,ipopt"`` -> entries (methods and backends checked now, before any work);
+    """``"scp:piqp,ipopt"`` -> entries (methods and backends checked now, before any work);
     None -> every registered default entry."""
     from ..qp import ROUTES
 
@@ -64,12 +64,9 @@ def parse_methods(text: str | None) -> list[Entry]:
     entries = []
     for item in text.split(","):
         method, _, backend = item.strip().partition(":")
-        if method not in METHODS:
-            raise InvalidInputError("--methods", f"unknown method {method!r}; available: {', '.join(METHODS.names())}")
+        METHODS.lookup(method, "--methods")
         if backend:
-            if backend not in ROUTES:
-                raise InvalidInputError("--methods",
-                                        f"unknown backend {backend!r}; available: {', '.join(ROUTES.names())}")
+            ROUTES.lookup(backend, "--methods")
             if not METHODS[method].uses_backend:
                 raise InvalidInputError("--methods", f"method {method!r} does not use a QP route")
         entries.append(Entry(method, backend or None))

@@ -184,15 +184,13 @@ def _check_names(parsed: dict) -> None:
     from ..solvers import METHODS
 
     for s in parsed.get("strategy", []):
-        if s not in STRATEGIES:
-            raise InvalidInputError("grid.strategy",
-                                    f"unknown strategy {s!r}; available: {', '.join(STRATEGIES.names())}")
+        STRATEGIES.lookup(s, "grid.strategy")
     for m in parsed.get("method", []):
-        if m and m not in METHODS:
-            raise InvalidInputError("grid.method", f"unknown method {m!r}; available: {', '.join(METHODS.names())}")
+        if m:
+            METHODS.lookup(m, "grid.method")
     for b in parsed.get("backend", []):
-        if b and b not in ROUTES:
-            raise InvalidInputError("grid.backend", f"unknown backend {b!r}; available: {', '.join(ROUTES.names())}")
+        if b:
+            ROUTES.lookup(b, "grid.backend")
     for g in parsed.get("graph", []):
         if g not in ("complete", "minimally-rigid"):
             raise InvalidInputError("grid.graph", f"must be complete or minimally-rigid, got {g!r}")

@@ -1,0 +1,116 @@
+"""The compiled QP routes on the block layout: ``block-activeset``, ``block-dual``, ``block-ipm``
+and their chain ``block`` (:mod:`relaxmpc.kernels.chain`), exact or polished to exactness, on the
+step QP's block Hessian.
+
+They take soft rows "hard first": the rows' hard solution is the penalty QP's solution exactly when
+it exists with every row multiplier at most the penalty μ (the slack's cost slope at zero); when
+it does not, or when the Hessian is not positive definite, the route declines and the chain hands
+the QP to its fallback (PIQP), which solves the penalty QP with slack variables.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..kernels import chain
+from .form import QPResult, StepQP
+from .routes import ROUTES, get_solver
+
+ROUTE_OF_PATH = {chain.CLOSED_FORM: "block-activeset", chain.ACTIVE_SET: "block-activeset",
+                 chain.DUAL: "block-dual", chain.INTERIOR_POLISHED: "block-ipm", chain.INTERIOR: "block-ipm"}
+
+
+_NO_ROWS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
+            np.zeros(0, np.int8))
+
+
+def _f64(a) -> np.ndarray:
+    """A C-contiguous float64 array (no copy when it already is one)."""
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, dtype=float)
+
+
+class BlockRoute:
+    """One compiled route (or the chain) for QPs of one layout, warm-started from the previous
+    QP's working set."""
+
+    def __init__(self, name: str):
+        entry = ROUTES[name]
+        self.name, self.methods, self.fallback = name, entry.methods, entry.fallback
+        self.act = None
+        self.ract_by_origin: dict = {}
+        self.work = None
+        self.fallback_store: dict = {}
+
+    def reset(self) -> None:
+        """Forget the previous QP's working set (a new SCP run starts without a prediction)."""
+        self.act = None
+        self.ract_by_origin = {}
+
+    def _work(self, layout):
+        if self.work is None or self.work[0] is not layout:
+            F, b, m, n = layout.n_followers, layout.block, layout.n_off, layout.n
+            layt = (layout.zindex, layout.block_of, layout.local_of, layout.position, layout.colptr, layout.rows,
+                    layout.slot, layout.structural)
+            self.work = (layout, layt, np.empty((F, b, b)), np.empty((F, b, b)), np.empty((F, b, b)),
+                         np.empty((m, b, b)), np.empty((m, b, b)), np.empty((m, b, b)), np.full(n, np.inf),
+                         np.full(n, -np.inf), np.zeros(2 * n, np.int8))
+            self.act = None
+        return self.work[1:]
+
+    def solve(self, qp: StepQP) -> QPResult:
+        """Solve the step QP (its rows' ``origin`` map the warm start across QPs whose screened
+        rows differ); declined QPs go to the fallback route, if any."""
+        start = time.perf_counter()
+        if qp.cones is not None:
+            return self._decline(qp, start, "second-order cones")
+        lay = qp.H.layout
+        layt, fdiag, rdiag, kdiag, foff, roff, koff, inf, minus_inf, no_act = self._work(lay)
+        H = qp.H
+        if qp.factor is not None:
+            fdiag, foff = qp.factor
+        elif not chain.factor(H.diag, H.off, fdiag, foff, layt):
+            return self._decline(qp, start, "the Hessian is not positive definite")
+        n = qp.n
+        dlo = minus_inf if qp.dlo is None else qp.dlo
+        dhi = inf if qp.dhi is None else qp.dhi
+        if qp.n_rows:
+            R = qp.rows.tocsr()
+            rind, ridx = R.indptr.astype(np.int64), R.indices.astype(np.int64)
+            rdat, ru = np.ascontiguousarray(R.data, dtype=float), np.ascontiguousarray(qp.upper, dtype=float)
+            origin = np.arange(ru.size) if qp.origin is None else np.asarray(qp.origin)
+            ract = np.array([self.ract_by_origin.get(int(o), 0) for o in origin], dtype=np.int8)
+        else:
+            rind, ridx, rdat, ru, origin, ract = _NO_ROWS
+        nr = ru.size
+        has_act = self.act is not None and self.act.size == 2 * n
+        act = self.act if has_act else no_act
+        path, step, act2, ract2, rmult, faces, its = chain.step_qp(
+            H.diag, H.off, fdiag, foff, layt, _f64(qp.g), _f64(qp.lo), _f64(qp.hi), _f64(dlo), _f64(dhi), qp.width,
+            rind, ridx, rdat, ru, act, ract, has_act, rdiag, roff, kdiag, koff, self.methods, chain.DUAL_MAX_VARS,
+            True)
+        if path == chain.FAILED:
+            return self._decline(qp, start, "every compiled method failed", faces + its)
+        if nr and qp.soft and (path == chain.INTERIOR or np.any(rmult > qp.penalty * (1 + 1e-9))):
+            return self._decline(qp, start, "the soft rows' hard solution is not the penalty QP's", faces + its)
+        self.act = None if path == chain.CLOSED_FORM else act2
+        if nr:
+            self.ract_by_origin = {int(o): int(a) for o, a in zip(origin, ract2) if a}
+        wall = time.perf_counter() - start
+        return QPResult(step, "optimal", int(faces + its), wall, wall_time=wall, route=ROUTE_OF_PATH[path])
+
+    def _decline(self, qp: StepQP, start: float, why: str, iterations: int = 0) -> QPResult:
+        self.act = None
+        if self.fallback is None:
+            wall = time.perf_counter() - start
+            return QPResult(None, "solver_error", iterations, wall, f"{self.name} declined: {why}", wall_time=wall,
+                            route=self.name)
+        solver = get_solver(self.fallback, ("fallback", qp.n, qp.n_rows), self.fallback_store)
+        out = solver.solve(qp)
+        out.iterations += iterations
+        if not out.message and not out.success:
+            out.message = f"{self.name} declined ({why}); {self.fallback}: {out.status}"
+        return out

@@ -1,0 +1,293 @@
+"""The structured evaluation (compiled built-in parts, user parts in NumPy) against a NumPy reference
+that shares no code with it (tests/reference.py), the problems' own term code, and finite
+differences."""
+
+import numpy as np
+import pytest
+import reference as ref
+import scipy.sparse as sp
+from conftest import random_problem
+
+import relaxmpc as rm
+from relaxmpc.evaluation.layout import block_layout
+from relaxmpc.evaluation.program import program_of
+from relaxmpc.modelling.formation import Formation, Graph
+from relaxmpc.studies.transient import grid_formation, transient_problem
+
+
+def _rigid(seed: int, n_robots: int = 6):
+    rng = np.random.default_rng(seed)
+    formation = Formation.regular_polygon(n_robots, side=1.5, edges=Graph.minimally_rigid(n_robots).edges)
+    positions = formation.positions + rng.normal(scale=0.5, size=(n_robots, 2))
+    return rm.DistanceMPC.from_formation(formation, positions=positions,
+                                         previous_inputs=rng.uniform(-1, 1, (n_robots, 2)),
+                                         leader_inputs=np.tile([2.0, 0.3], (10, 1)), prediction_horizon=10,
+                                         control_horizon=3)
+
+
+DISTANCE = [lambda: random_problem("distance", 3), lambda: random_problem("distance", 4, n_robots=5),
+            lambda: _rigid(5), lambda: transient_problem(grid_formation(9), 2, prediction_horizon=12)]
+
+
+@pytest.mark.parametrize("make", DISTANCE)
+def test_distance_objective_gradient_and_newton_hessian_match_the_independent_reference(make):
+    problem = make()
+    D = ref.data(problem)
+    prog = program_of(problem)
+    rng = np.random.default_rng(1)
+    for z in (rng.uniform(-2, 2, problem.n_vars), np.zeros(problem.n_vars)):
+        assert prog.objective(z) == pytest.approx(ref.objective(D, z), rel=1e-12, abs=1e-12)
+        assert problem.objective(z) == pytest.approx(ref.objective(D, z), rel=1e-12, abs=1e-12)
+        g, H = prog.model_at(z, "newton", 1.0)
+        np.testing.assert_allclose(g, ref.gradient(D, z), rtol=1e-10, atol=1e-9)
+        # the exact Hessian (single integrator: affine prediction) against differences of the gradient
+        np.testing.assert_allclose(H.dense(), ref.hessian(D, z), rtol=1e-5, atol=1e-5 * max(1.0, abs(g).max()))
+
+
+@pytest.mark.parametrize("make", DISTANCE[:3])
+def test_gauss_newton_model_is_the_residual_jacobian_product(make):
+    problem = make()
+    D = ref.data(problem)
+    z = np.random.default_rng(2).uniform(-1, 1, problem.n_vars)
+
+    def residuals(w):  # the tracking residuals and the scaled input increments, from the reference
+        P = ref.positions(D, w.reshape(D["Nc"], -1, 2))
+        r = [np.sqrt(D["q"]) * (D["d"][e] ** 2 - np.sum((P[:, j] - P[:, i]) ** 2, axis=1))
+             for e, (i, j) in enumerate(D["edges"])]
+        U = w.reshape(D["Nc"], -1, 2)
+        before = np.concatenate([D["u_prev"][1:][None], U[:-1]], axis=0)
+        return np.concatenate(r + [np.sqrt(D["r"]) * (U - before).reshape(-1)])
+
+    Jr = np.column_stack([(residuals(z + h) - residuals(z - h)) / 2e-6 for h in 1e-6 * np.eye(problem.n_vars)])
+    _, H = program_of(problem).model_at(z, "gauss-newton")
+    np.testing.assert_allclose(H.dense(), 2 * Jr.T @ Jr, rtol=1e-6, atol=1e-6)
+
+
+def _pair_term(edges):
+    """A user pair term: the squared lengths of chosen pairs track 2 m², written on edge vectors."""
+    def r(X):
+        return 4.0 - np.sum(X * X, axis=2)
+
+    def J(X):
+        return -2.0 * X[:, :, None, :]
+
+    return rm.PairTerm(edges, r, J, weight=0.3, name="pair-user")
+
+
+def _ls_term():
+    """A user least-squares term on the followers' positions (a dense Jacobian)."""
+    def r(t):
+        return (t.positions[:, 1:, :] - 1.0).reshape(-1)
+
+    def J(t):
+        Np, N = t.positions.shape[:2]
+        M = np.zeros((Np * (N - 1) * 2, Np * N * 2))
+        row = 0
+        for k in range(Np):
+            for i in range(1, N):
+                for d in range(2):
+                    M[row, (k * N + i) * 2 + d] = 1.0
+                    row += 1
+        return rm.TermJacobian(positions=M)
+
+    return rm.LeastSquaresTerm(r, J, weight=0.2, name="ls-user")
+
+
+def _smooth_term():
+    def v(t):
+        return 0.1 * float(np.sum(t.inputs ** 4))
+
+    def g(t):
+        return rm.TermGradient(inputs=0.4 * t.inputs.reshape(-1) ** 3)
+
+    def h(t):
+        return {("inputs", "inputs"): sp.diags(1.2 * t.inputs.reshape(-1) ** 2)}
+
+    return rm.SmoothTerm(v, g, h, name="quartic")
+
+
+def _unicycle_problem():
+    model = rm.Unicycle(v_max=3.0, omega_max=2.0)
+    rng = np.random.default_rng(4)
+    formation = Formation.isosceles()
+    p = formation.positions + rng.normal(scale=0.4, size=(3, 2))
+    states = np.column_stack([p[1:], rng.uniform(-1, 1, 2)])
+    return rm.DistanceMPC.from_formation(formation, positions=p, previous_inputs=np.zeros((3, 2)),
+                                         leader_inputs=np.tile([1.0, 0.2], (10, 1)), prediction_horizon=10,
+                                         control_horizon=3, model=model, follower_states=states,
+                                         input_limits_override=model.input_limits(0.05))
+
+
+def _discrete_time_problem():
+    """A double integrator as a user model (states: position, velocity; inputs: acceleration)."""
+    Te = 0.05
+
+    def step(x, u, dt):
+        return np.column_stack([x[:, :2] + dt * x[:, 2:], x[:, 2:] + dt * u])
+
+    def jac(x, u, dt):
+        F = len(x)
+        A = np.broadcast_to(np.eye(4), (F, 4, 4)).copy()
+        A[:, 0, 2] = A[:, 1, 3] = dt
+        B = np.zeros((F, 4, 2))
+        B[:, 2, 0] = B[:, 3, 1] = dt
+        return A, B
+
+    model = rm.DiscreteTimeModel(step, jac, state_dim=4, input_dim=2, name="double-integrator")
+    rng = np.random.default_rng(6)
+    formation = Formation.isosceles()
+    p = formation.positions + rng.normal(scale=0.4, size=(3, 2))
+    states = np.column_stack([p[1:], rng.normal(scale=0.3, size=(2, 2))])
+    return rm.DistanceMPC.from_formation(formation, positions=p, previous_inputs=np.zeros((3, 2)),
+                                         leader_inputs=np.tile([1.0, 0.2], (10, 1)), prediction_horizon=10,
+                                         control_horizon=3, model=model, follower_states=states, sample_time=Te,
+                                         a_lim=400.0)
+
+
+KINDS = {
+    "centroid": lambda: random_problem("centroid", 5, n_robots=4),
+    "absolute": lambda: rm.AbsoluteMPC.from_formation(Formation.isosceles(), positions=np.random.default_rng(1)
+                                                      .normal(size=(3, 2)), previous_inputs=np.zeros((3, 2)),
+                                                      leader_inputs=np.ones((8, 2)), prediction_horizon=8),
+    "bearing": lambda: random_problem("distance", 6).with_costs(
+        rm.BearingTracking(edges=((0, 1), (1, 2)), angles_deg=(30.0, -80.0), weight=0.7)),
+    "magnitude": lambda: random_problem("distance", 7).with_costs(rm.InputMagnitude(weight=0.3)),
+    "pair-term": lambda: random_problem("distance", 8, n_robots=4).with_costs(_pair_term(((0, 2), (1, 3)))),
+    "least-squares-term": lambda: random_problem("distance", 9).with_costs(_ls_term()),
+    "smooth-term": lambda: random_problem("distance", 10).with_costs(_smooth_term()),
+    "drift": lambda: random_problem("distance", 11, drift=np.random.default_rng(0).normal(scale=0.2, size=(3, 2))),
+    "unicycle": _unicycle_problem,
+    "discrete-time": _discrete_time_problem,
+}
+
+
+@pytest.mark.parametrize("kind", sorted(KINDS))
+def test_every_part_kind_matches_the_problems_own_evaluation_and_finite_differences(kind):
+    problem = KINDS[kind]()
+    prog = program_of(problem)
+    rng = np.random.default_rng(3)
+    z = rng.uniform(-0.8, 0.8, problem.n_vars)
+    assert prog.objective(z) == pytest.approx(problem.objective(z), rel=1e-11, abs=1e-11)
+    g, H = prog.model_at(z, "gauss-newton")
+    np.testing.assert_allclose(g, ref.finite_gradient(problem.objective, z), rtol=1e-6,
+                               atol=1e-6 * max(1.0, abs(g).max()))
+    dense = H.dense()
+    np.testing.assert_allclose(dense, dense.T, atol=1e-12)
+    assert np.linalg.eigvalsh(dense).min() >= -1e-9 * max(1.0, abs(dense).max())  # Gauss-Newton is PSD
+
+
+@pytest.mark.parametrize("kind", ["bearing", "centroid", "absolute", "magnitude", "drift"])
+def test_exact_model_of_affine_prediction_is_the_hessian(kind):
+    problem = KINDS[kind]()
+    z = np.random.default_rng(5).uniform(-0.8, 0.8, problem.n_vars)
+    _, H = program_of(problem).model_at(z, "newton", 1.0)
+    fd = np.column_stack([(ref.finite_gradient(problem.objective, z + h, 1e-5)
+                           - ref.finite_gradient(problem.objective, z - h, 1e-5)) / 2e-4
+                          for h in 1e-4 * np.eye(problem.n_vars)])
+    np.testing.assert_allclose(H.dense(), 0.5 * (fd + fd.T), rtol=1e-3, atol=1e-3 * max(1.0, abs(fd).max()))
+
+
+def _within_reach(t):
+    rel = t.positions[:, 1:, :] - t.positions[:, :1, :]
+    return (np.sum(rel ** 2, axis=2) - 4.0).reshape(-1)
+
+
+def _within_reach_jacobian(t):
+    Np, N = t.positions.shape[:2]
+    J = np.zeros((Np * (N - 1), Np * N * 2))
+    for k in range(Np):
+        for f in range(1, N):
+            rel = t.positions[k, f] - t.positions[k, 0]
+            row = k * (N - 1) + f - 1
+            J[row, (k * N + f) * 2:(k * N + f) * 2 + 2] = 2 * rel
+            J[row, (k * N) * 2:(k * N) * 2 + 2] = -2 * rel
+    return rm.TermJacobian(positions=J)
+
+
+CONSTRAINED = {
+    "minimum-distance": lambda: random_problem("distance", 12, n_robots=4).with_constraints(
+        rm.MinimumDistance(distance=1.0)),
+    "bearing-cone": lambda: random_problem("distance", 13).with_constraints(
+        rm.BearingCone(edges=((0, 1),), angles_deg=(40.0,), half_angle_deg=25.0, steps=(3, 8))),
+    "linear-input": lambda: random_problem("distance", 14).with_constraints(rm.LinearInputConstraint(
+        np.random.default_rng(0).normal(size=(4, 12)), upper=np.full(4, 0.5), lower=np.full(4, -0.7))),
+    "nonlinear": lambda: random_problem("distance", 15).with_constraints(
+        rm.NonlinearConstraint(_within_reach, _within_reach_jacobian, name="reach")),
+    "unicycle-minimum-distance": lambda: _unicycle_problem().with_constraints(rm.MinimumDistance(distance=1.0)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CONSTRAINED))
+def test_linearized_rows_are_the_constraint_values_and_their_derivatives(kind):
+    problem = CONSTRAINED[kind]()
+    prog = program_of(problem)
+    z = np.random.default_rng(7).uniform(-0.8, 0.8, problem.n_vars)
+    point = prog.point(z)
+    inf = np.full(problem.n_vars, np.inf)
+    C, values, origin = point.rows(-inf, inf, -1.0)  # nothing screened
+    assert np.array_equal(origin, np.arange(len(values)))
+
+    def all_values(w):
+        t = problem.predict(w)
+        parts = [c for c in problem.constraints if not isinstance(c, rm.InputLimits)]
+        out = []
+        for c in parts:
+            if isinstance(c, rm.LinearPositionConstraint) or isinstance(c, rm.LinearInputConstraint):
+                A, lo, up = c.rows(problem)
+                A = sp.csr_matrix(A)
+                x = t.positions.reshape(-1) if isinstance(c, rm.LinearPositionConstraint) else w
+                v = A @ x
+                out += [(v - up)[np.isfinite(up)], (lo - v)[np.isfinite(lo)]]
+            else:
+                out.append(c.values(t))
+        return np.concatenate(out)
+
+    np.testing.assert_allclose(values, all_values(z), rtol=1e-12, atol=1e-12)
+    fd = np.column_stack([(all_values(z + h) - all_values(z - h)) / 2e-6 for h in 1e-6 * np.eye(problem.n_vars)])
+    np.testing.assert_allclose(C.toarray(), fd, rtol=1e-6, atol=1e-6)
+    assert point.violation_sum == pytest.approx(float(np.sum(np.maximum(values, 0))), rel=1e-12, abs=1e-14)
+
+
+def test_screened_rows_cannot_become_active_within_the_step_box():
+    problem = CONSTRAINED["minimum-distance"]()
+    point = program_of(problem).point(np.zeros(problem.n_vars))
+    lo, hi = np.full(problem.n_vars, -0.05), np.full(problem.n_vars, 0.05)
+    C_all, v_all, _ = point.rows(np.full(problem.n_vars, -np.inf), np.full(problem.n_vars, np.inf), -1.0)
+    C, v, origin = point.rows(lo, hi, 1e-9)
+    assert 0 < len(v) < len(v_all)
+    dropped = np.setdiff1d(np.arange(len(v_all)), origin)
+    top = v_all + np.maximum(C_all.toarray() * hi, C_all.toarray() * lo).sum(axis=1)
+    assert np.all(top[dropped] < -1e-9)  # each dropped row stays inactive over the whole box
+
+
+def test_block_layout_holds_the_models_coupling_and_its_factor_is_exact():
+    problem = _rigid(3, n_robots=8)
+    prog = program_of(problem)
+    z = np.random.default_rng(4).uniform(-1, 1, problem.n_vars)
+    _, H = prog.model_at(z, "gauss-newton")
+    dense = H.dense()
+    lay = prog.layout
+    # entries only between coupled followers (an edge) or within one follower
+    follower = (np.arange(problem.n_vars) % lay.width) // lay.nu
+    coupled = {(a - 1, b - 1) for a, b in problem.edges if a > 0} | {(b - 1, a - 1) for a, b in problem.edges if a > 0}
+    for i, j in zip(*np.nonzero(dense)):
+        assert follower[i] == follower[j] or (follower[i], follower[j]) in coupled
+    from relaxmpc.kernels import blocks
+
+    A = dense + 1e-3 * np.eye(problem.n_vars)
+    fd, fo = H.diag.copy() + 1e-3 * np.eye(lay.block), H.off.copy()
+    assert blocks.cholesky(fd, fo, lay.colptr, lay.rows, lay.slot, lay.full, False)
+    x = np.random.default_rng(0).normal(size=problem.n_vars)
+    xb = lay.to_blocks(x)
+    blocks.solve(fd, fo, lay.colptr, lay.rows, lay.full, xb)
+    np.testing.assert_allclose(lay.to_z(xb), np.linalg.solve(A, x), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(H.product(x), dense @ x, rtol=1e-12, atol=1e-12)
+    indefinite = H.diag.copy() - 1e3 * np.eye(lay.block)
+    assert not blocks.cholesky(indefinite, H.off.copy(), lay.colptr, lay.rows, lay.slot, lay.full, False)
+
+
+def test_layout_grows_when_a_user_term_couples_new_followers():
+    lay = block_layout(5, 2, 3, ((0, 1),))
+    assert lay.pair_slot(0, 1) >= 0 and lay.pair_slot(2, 4) < 0
+    grown = block_layout(5, 2, 3, ((0, 1), (2, 4)))
+    assert grown.pair_slot(2, 4) >= 0
