@@ -23,6 +23,9 @@ for name in ("scaling.png",):
 project = "relaxmpc"
 author = "the relaxmpc developers"
 copyright = "2026, the relaxmpc developers"
+import relaxmpc  # noqa: E402
+
+release = version = relaxmpc.__version__  # the one version number, defined in relaxmpc/__init__.py
 
 extensions = [
     "sphinx.ext.autodoc",

@@ -24,6 +24,7 @@ _NAMES = {
     "relaxmpc.modelling.models": ("MODELS", "DiscreteTimeModel", "Model", "SingleIntegrator", "Trajectory",
                                   "Unicycle"),
     "relaxmpc.modelling.problems": ("AbsoluteMPC", "CentroidMPC", "DistanceMPC", "MPCProblem", "RigidityWarning"),
+    "relaxmpc.modelling.template": ("ProblemTemplate",),
     "relaxmpc.qp": ("ROUTES",),
     "relaxmpc.registry": ("Registry",),
     "relaxmpc.relaxations": ("RELAXATIONS", "BoundResult", "Relaxation", "bound", "register_relaxation"),

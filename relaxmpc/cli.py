@@ -127,14 +127,15 @@ def cmd_solve(args) -> int:
         _print_json(data)
     else:
         print(f"status {data['status']}  J = {data['objective']:.10g}  iterations {data['iterations']}"
-              f"  solve time {1e3 * data['solve_time_s']:.2f} ms  ({data['method']}/{data['solver']})")
+              f"  solve time {1e3 * data['solve_time_s']:.3f} ms  wall time {1e3 * data['wall_time_s']:.3f} ms"
+              f"  ({data['method']}/{data['solver']})")
     return 0
 
 
 def cmd_reproduce(args) -> int:
     from .paper import reproduce
 
-    reproduce(Path(args.out), workers=args.workers, progress=sys.stderr.isatty(), certify=args.certify)
+    reproduce(Path(args.out), workers=args.workers, progress=True, certify=args.certify)
     print(f"wrote {args.out}/ (index: {args.out}/README.md)")
     return 0
 
@@ -188,6 +189,15 @@ def cmd_bench(args) -> int:
     from .studies.bench import run_bench, simulation_timing, write_bench
 
     sizes = _sizes(args.sizes)
+    if args.family == "extended":
+        from .studies.extended import run_extended_bench, write_extended_bench
+
+        if args.methods:
+            raise InvalidInputError("--methods", "the extended family times scp-local, scp and raw IPOPT only")
+        rows = run_extended_bench(sizes, progress=True)
+        print(write_extended_bench(rows, Path(args.out)), end="")
+        print(f"wrote {args.out}/bench.csv, bench.md")
+        return 0
     methods = None
     if args.methods:
         from .studies.compare import parse_methods
@@ -203,7 +213,7 @@ def cmd_bench(args) -> int:
 def cmd_sweep(args) -> int:
     from .studies.sweep import load_config, run_sweep
 
-    config = load_config(args.config)
+    config = load_config(args.config, plugins=list(args.global_plugin) + list(getattr(args, "plugin", [])))
     security = None
     if args.tls_ca_file or args.tls_cert or args.tls_key:
         from distributed.security import Security
@@ -283,8 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("bench", help="time the methods on closed-loop instances of several fleet sizes")
-    p.add_argument("--family", choices=["steady", "transient"], default="steady")
-    p.add_argument("--sizes", default=None, help="fleet sizes (default: steady 3,5,10,20,50; transient 3,...,200)")
+    p.add_argument("--family", choices=["steady", "transient", "extended"], default="steady",
+                   help="instances: closed-loop steady states, transient fleets, or the paper problem and each "
+                        "extension of examples/ on both (default steady)")
+    p.add_argument("--sizes", default=None, help="fleet sizes (default: steady 3,5,10,20,50; transient 3,...,200; "
+                                                 "extended 3,20,50,100)")
     p.add_argument("--methods", default=None, help="extra method[:backend] entries to time (e.g. a plug-in's)")
     p.add_argument("--out", default="bench")
     _plugin_option(p)

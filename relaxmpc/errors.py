@@ -52,3 +52,7 @@ class SolverNotFoundError(RelaxmpcError):
 
 class SolverError(RelaxmpcError):
     """A solver failed in a way that cannot be reported as a result status."""
+
+
+class AccuracyWarning(UserWarning):
+    """A backend ended 'optimal_inaccurate'; says what relaxmpc does with that answer."""

@@ -158,6 +158,7 @@ def result_to_dict(result) -> dict[str, Any]:
         "inputs": np.asarray(result.inputs).tolist(),
         "iterations": int(result.iterations),
         "solve_time_s": float(result.solve_time),
+        "wall_time_s": float(result.wall_time),
         "method": result.method,
         "solver": result.solver,
         "qp_iterations": int(result.qp_iterations),

@@ -14,6 +14,8 @@ import hashlib
 import json
 import math
 import os
+import sys
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -44,8 +46,24 @@ class Run:
     solve_fn: object = None
 
 
+_WARM: set = set()
+
+
+def warm_up(run: Run) -> None:
+    """Run two samples of ``run`` once per process and kind of run, untimed, so that compiling or
+    loading the kernels it uses is never charged to the solve times of a table."""
+    kind = (run.strategy, run.method, run.backend, type(run.scenario.model).__name__, run.scenario.n_robots)
+    if kind in _WARM or run.solve_fn is not None:  # a user's solve function may keep state: not rerun
+        return
+    _WARM.add(kind)
+    short = run.scenario.with_(duration=2 * run.scenario.sample_time)
+    simulate(short, run.strategy, method=run.method, backend=run.backend,
+             solver_options=dict(run.solver_options), solve_fn=run.solve_fn)
+
+
 def execute(run: Run):
-    """``(metrics, log or None)`` of one run."""
+    """``(metrics, log or None)`` of one run (after :func:`warm_up`)."""
+    warm_up(run)
     log = simulate(run.scenario, run.strategy, method=run.method, backend=run.backend,
                    solver_options=dict(run.solver_options), solve_fn=run.solve_fn)
     return log.metrics(), (log if run.keep_log else None)
@@ -171,7 +189,8 @@ def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, 
             todo.append(i)
     workers = workers or min(max(len(todo), 1), os.cpu_count() or 1)
     bar = None
-    if progress:
+    started = time.perf_counter()
+    if progress and sys.stderr.isatty():
         from tqdm import tqdm
 
         bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc=desc, unit="run")
@@ -190,4 +209,7 @@ def run_all(runs: list[Run], workers: int | None = None, progress: bool = True, 
     finally:
         if bar:
             bar.close()
+    if progress and bar is None:  # not a terminal (a log, CI): one line per study
+        print(f"{desc}: {len(runs)} runs ({len(runs) - len(todo)} from the cache) in "
+              f"{time.perf_counter() - started:.1f} s", file=sys.stderr, flush=True)
     return results

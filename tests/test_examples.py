@@ -40,6 +40,7 @@ def test_example_uses_public_names_only(path):
     assert private_uses(path) == []
 
 
+@pytest.mark.study  # each example end to end in its own process
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
 def test_example_runs(path, tmp_path):
     env = {**os.environ, "RELAXMPC_EXAMPLES_QUICK": "1", "MPLBACKEND": "Agg"}

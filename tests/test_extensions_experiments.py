@@ -31,6 +31,7 @@ def fresh():
     return tables, extensions.claims(tables)
 
 
+@pytest.mark.study
 @pytest.mark.parametrize("name", sorted(TABLES))
 def test_committed_csvs_are_what_the_code_produces(fresh, name):
     committed = read_table(FIGS / f"{name}.csv")
@@ -41,6 +42,7 @@ def test_committed_csvs_are_what_the_code_produces(fresh, name):
             assert same_cell(format_value(row[column], 6), old[column]), (name, column, row, old)
 
 
+@pytest.mark.study
 def test_acceptance_claims(fresh):
     tables, verdict = fresh
     assert verdict["orientation_cost_holds"]  # the bearing term: <= 0.2x the free orientation error

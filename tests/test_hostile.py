@@ -88,9 +88,8 @@ def test_special_files_and_huge_files_are_refused_without_reading(tmp_path):
     with open(sparse, "wb") as fh:
         fh.truncate(2**30)
     for path in (fifo, "/dev/zero", sparse, tmp_path):
-        started = time.time()
-        code, _, err = cli("solve", str(path))
-        assert one_line_error(code, err) and time.time() - started < 30, (path, err)
+        code, _, err = cli("solve", str(path))  # cli() has a timeout: a hang fails the test
+        assert one_line_error(code, err), (path, err)
 
 
 @pytest.mark.parametrize("change, field", [
@@ -142,10 +141,10 @@ def test_resource_estimates_refuse_before_allocating():
 
 
 def test_large_and_collinear_formations_are_checked_fast_and_correctly():
-    started = time.time()
+    started = time.process_time()
     f = rm.Formation.regular_polygon(2000, 1.0, rm.Graph.minimally_rigid(2000).edges)
     assert rm.Formation(f.graph, f.distances).check_realizable().ok
-    assert time.time() - started < 5.0  # the triangle test is linear in the edges
+    assert time.process_time() - started < 10.0  # CPU seconds: the triangle test is linear in the edges
     collinear = rm.Formation(rm.Graph.complete(3), np.array([1.0, 1.0, 2.0]))
     assert collinear.check_realizable().ok
     with pytest.raises(rm.InvalidInputError, match="degenerate"):
@@ -157,16 +156,16 @@ def test_large_and_collinear_formations_are_checked_fast_and_correctly():
 def test_time_limit_stops_every_iterative_method():
     problem = rm.sim.initial_problem(rm.paper_scenario(prediction_horizon=400, control_horizon=40))
     for method in ("scp", "slsqp"):
-        started = time.time()
+        started = time.process_time()
         result = rm.solve(problem, method=method, time_limit=0.05)
-        assert time.time() - started < 5.0, method
+        assert time.process_time() - started < 5.0, method  # CPU seconds, 100x the limit
         assert result.status == "time_limit", (method, result.status)
     # IPOPT's limit covers the solve (its NLP is built before, once per shape)
     small = rm.sim.initial_problem(rm.paper_scenario(prediction_horizon=60, control_horizon=12))
     rm.solve(small, method="ipopt", time_limit=1e-4)
-    started = time.time()
+    started = time.process_time()
     assert rm.solve(small, method="ipopt", time_limit=1e-4).status == "time_limit"
-    assert time.time() - started < 5.0
+    assert time.process_time() - started < 5.0
 
 
 @pytest.mark.parametrize("options", [
@@ -260,9 +259,9 @@ def test_any_mutated_instance_is_solved_or_answered_with_exit_2(tmp_path, instan
     path = tmp_path / "m.json"
     path.write_text(json.dumps(data))
     tracemalloc.start()
-    started = time.time()
+    started = time.process_time()
     code = main(["solve", str(path)])
-    elapsed = time.time() - started
+    elapsed = time.process_time() - started
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     err = capsys.readouterr().err

@@ -25,6 +25,7 @@ def table(tmp_path_factory):
     return modes.table2_modes(store.parent, progress=False, certificates=store)
 
 
+@pytest.mark.study
 def test_table2_modes_matches_committed(table):
     rows, samples = table
     committed = read(FIGS / "table2_modes.csv")
@@ -36,6 +37,7 @@ def test_table2_modes_matches_committed(table):
     assert len(samples) == len(read(FIGS / "table2_certificates.csv")) == 400
 
 
+@pytest.mark.study
 def test_warm_start_rows_are_table2(table):
     """The warm-start mode is the Section IV closed loop: its rows are Table II's."""
     rows, _ = table
@@ -47,6 +49,7 @@ def test_warm_start_rows_are_table2(table):
             assert same_cell(format_value(r["energy"], 6), old["energy"])
 
 
+@pytest.mark.study
 def test_multi_start_lowers_the_closed_loop_cost(table):
     rows, _ = table
     get = {(r["mode"], r["strategy"], r["v_lim"]): r for r in rows}
@@ -57,6 +60,7 @@ def test_multi_start_lowers_the_closed_loop_cost(table):
         assert multi["max_input_change"] <= 15.0 * 0.05 + 1e-9
 
 
+@pytest.mark.study
 def test_stored_bounds_are_below_J_of_another_solver(table):
     """A certified lower bound never exceeds the J that IPOPT reaches on the same problem, and the
     stored Shor-RLT bound is what a fresh bound computes."""
@@ -75,27 +79,46 @@ def test_stored_bounds_are_below_J_of_another_solver(table):
             assert row["shor_rlt_bound"] == -math.inf
 
 
-def test_moment2_certifies_the_first_sample(table):
-    """At t = 0 the certified global optimum is J = 49.015 (the multi-start SCP's J)."""
+@pytest.mark.study
+def test_shor_rlt_certifies_steady_samples_relatively(table):
+    """Every row's certification follows the relative rule, recomputed here from its numbers."""
     _, samples = table
-    first = next(s for s in samples if s["v_lim"] == 5.0 and s["k"] == 0)
-    assert first["certified"]
-    assert math.isclose(first["objective"], 49.015, abs_tol=1e-3)
-    assert first["moment2_bound"] == pytest.approx(first["objective"], rel=1e-4)
+    for s in samples:
+        J, lb = s["objective"], s["lower_bound"]
+        expected = math.isfinite(lb) and lb <= J * (1 + 1e-9) + 1e-17 and (J - lb) <= 1e-4 * max(abs(J), 1e-8)
+        assert s["certified"] == expected, s
 
 
-def test_certificates_of_other_problems_are_not_used(tmp_path):
-    """A stored bound is used only for the very problem it bounds."""
-    log = rm.simulate(rm.paper_scenario(v_lim=5.0, duration=0.1), "distance")
+def test_a_planted_certificate_store_changes_no_row(tmp_path):
+    """The bound store is a record, never proof: bounds above J, bounds just below J, another
+    problem's entries and garbage all leave the rows as a fresh computation gives them."""
+    log = rm.simulate(rm.paper_scenario(v_lim=5.0, duration=0.15), "distance")
     store = tmp_path / "c.json"
     rows = modes.certify_runs({5.0: log}, store, progress=False)
     entries = modes.load_certificates(store)
-    entry = entries["5/000"]
-    entry["bounds"]["shor-rlt"]["lower_bound"] = 1e6  # a planted, wrong bound
-    entry["instance"]["positions"][1][0] += 1e-3  # ...for another problem
+    assert set(entries["5/000"]) == {"problem_sha256", "bounds"}
+    for key, entry in entries.items():
+        k = int(key.split("/")[1])
+        entry["bounds"]["shor-rlt"] = {"lower_bound": rows[k]["objective"] * (1 - 1e-9), "certified": True}
+        entry["bounds"]["moment2"] = {"lower_bound": 1e9, "certified": True}
     modes.save_certificates(store, entries)
     again = modes.certify_runs({5.0: log}, store, progress=False)
-    assert again[0]["shor_rlt_bound"] == pytest.approx(rows[0]["shor_rlt_bound"])
+    assert [r["certified"] for r in again] == [r["certified"] for r in rows]
+    assert [r["lower_bound"] for r in again] == [r["lower_bound"] for r in rows]
+    store.write_text("not json")
+    assert [r["certified"] for r in modes.certify_runs({5.0: log}, store, progress=False)] == \
+        [r["certified"] for r in rows]
+
+
+def test_the_relative_gap_rule_on_hand_worked_cases():
+    from relaxmpc.relaxations.result import certifies, relative_gap
+
+    assert relative_gap(1.80e-4, 9.9e-5) == pytest.approx(0.45)  # 45 %: not certified any more
+    assert not certifies(1.80e-4, 9.9e-5)
+    assert certifies(49.0153, 49.0152)
+    assert math.isnan(relative_gap(1.0, 1e9)) and not certifies(1.0, 1e9)  # a bound above J
+    assert certifies(0.0, 0.0) and relative_gap(0.0, -1e-13) <= 1e-4
+    assert relative_gap(1.0, -math.inf) == math.inf
 
 
 def test_metric_readings_on_a_hand_worked_log():

@@ -10,6 +10,8 @@ from relaxmpc.paper.reproduction import SENSITIVITY_COLUMNS, TABLE2_COLUMNS, TIM
 from relaxmpc.results import format_value
 from relaxmpc.results import read_table as read
 
+pytestmark = pytest.mark.study  # regenerates the Section IV study (python -m pytest -m study)
+
 FIGS = Path(__file__).resolve().parent.parent / "paper_figs"
 
 

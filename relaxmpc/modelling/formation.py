@@ -219,7 +219,7 @@ def _trilaterate(g: Graph, d: np.ndarray, force: bool = False, budget: int = 40,
     the one on the side of its two anchors' line where the approximate embedding ``guide`` has
     it (else the side away from the robots already placed) is tried first and the other on
     backtracking (at most ``budget`` times the robots in placements, and before ``deadline``, a
-    ``time.perf_counter`` value). None when that
+    ``time.process_time`` value). None when that
     fails, unless ``force`` (then a best-effort placement, as a start for least squares)."""
     import time
 
@@ -240,7 +240,7 @@ def _trilaterate(g: Graph, d: np.ndarray, force: bool = False, budget: int = 40,
     k, steps = 2, 0
     while k < n:
         steps += 1
-        if steps > budget * n or (steps % 64 == 0 and time.perf_counter() > deadline):
+        if steps > budget * n or (steps % 64 == 0 and time.process_time() > deadline):
             return p if force else None
         if len(choices) <= k:  # place robot order[k] afresh
             v = order[k]
@@ -308,12 +308,14 @@ def _levenberg_marquardt(g: Graph, d: np.ndarray, x0: np.ndarray, deadline: floa
     lam = 1e-3 * max(1.0, float(np.mean(d**2)))
     eye = sp.identity(2 * n, format="csc")
     for _ in range(max_iterations):
-        if np.max(np.abs(r)) <= tol or time.perf_counter() > deadline:
+        if np.max(np.abs(r)) <= tol or time.process_time() > deadline:
             break
         J = jacobian(p)
         A, grad = (J.T @ J).tocsc(), J.T @ r
         improved = False
         for _ in range(30):
+            if time.process_time() > deadline:
+                break
             step = -splu(A + lam * eye).solve(grad)
             q = p + step.reshape(n, 2)
             r_new = residual(q)
@@ -477,7 +479,8 @@ class Formation:
         names the edge that cannot be met. Linear in the number of edges for Henneberg graphs.
 
         Deciding realizability of a general graph is NP-hard (Saxe, 1979): when no embedding is
-        found within ``time_budget`` seconds the report is not ok and ``details["undecided"]`` is
+        found within ``time_budget`` seconds of CPU time (this process's, so that a loaded machine does
+        not shorten the search; kept within 20 %) the report is not ok and ``details["undecided"]`` is
         True (the distances may still be realizable); a failed triangle inequality or MDS test is
         a proof.
         """
@@ -513,7 +516,7 @@ class Formation:
         import time
 
         scale = max(1.0, float(np.max(d**2)))
-        deadline = time.perf_counter() + time_budget
+        deadline = time.process_time() + time_budget
 
         def candidates():
             yield self.positions
@@ -544,7 +547,7 @@ class Formation:
         for x0 in starts:
             if x0 is None:
                 continue
-            if best is not None and time.perf_counter() > deadline:
+            if best is not None and time.process_time() > deadline:
                 break
             sol = _levenberg_marquardt(g, d, x0, deadline, tol * scale)
             if best is None or sol.cost < best.cost:

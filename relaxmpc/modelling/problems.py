@@ -26,9 +26,10 @@ import scipy.sparse as sp
 from ..checks import array as _array
 from ..checks import positive as _positive
 from ..errors import InvalidInputError
-from .constraints import Constraint, InputLimits
+from .constraints import INPUT_SETS, Constraint, InputLimits
 from .formation import Formation, Graph
 from .models import Model, SingleIntegrator, Trajectory, applied_index, hold_matrix, integrator_sensitivity
+from .template import DEFAULTS
 from .terms import (
     AbsoluteTracking,
     CentroidTracking,
@@ -40,7 +41,6 @@ from .terms import (
     TermJacobian,
 )
 
-INPUT_SETS = ("box", "norm")
 EVALUATION_METHODS = ("objective", "gradient", "predict", "constraint_violation", "residual_blocks")
 
 
@@ -145,9 +145,9 @@ class MPCProblem:
     positions: np.ndarray
     previous_inputs: np.ndarray
     leader_inputs: np.ndarray
-    prediction_horizon: int = 20
-    control_horizon: int = 4
-    sample_time: float = 0.05
+    prediction_horizon: int = DEFAULTS.prediction_horizon
+    control_horizon: int = DEFAULTS.control_horizon
+    sample_time: float = DEFAULTS.sample_time
     costs: tuple = ()
     constraints: tuple = ()
     model: Model = field(default_factory=SingleIntegrator)
@@ -618,11 +618,11 @@ class FormationMPC(MPCProblem):
         Added to the paper's parts (see also :meth:`with_costs`, :meth:`with_constraints`).
     """
 
-    q: float = 1.0
-    r: float = 0.05
-    v_lim: float = 5.0
-    a_lim: float = 15.0
-    input_set: str = "box"
+    q: float = DEFAULTS.q
+    r: float = DEFAULTS.r
+    v_lim: float = DEFAULTS.v_lim
+    a_lim: float = DEFAULTS.a_lim
+    input_set: str = DEFAULTS.input_set
     input_limits_override: InputLimits | None = None
     extra_costs: tuple = ()
     extra_constraints: tuple = ()

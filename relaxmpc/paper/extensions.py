@@ -416,5 +416,24 @@ def run_extensions(out: Path, workers: int | None = None, progress: bool = True,
         _csv(out / f"{name}.csv", tables[name], columns)
     figures(out, runs, outs)
     verdict = claims(tables)
-    (out / "README.md").write_text(readme(tables, verdict))
-    return {"tables": tables, "claims": verdict}
+    text = readme(tables, verdict)
+    skipped = skipped_rows()
+    if skipped:
+        import sys
+
+        print(f"reproduce: {skipped}", file=sys.stderr, flush=True)
+        text += f"\n**Skipped in this run:** {skipped}\n"
+    from ..io import atomic_write_text
+
+    atomic_write_text(out / "README.md", text)
+    return {"tables": tables, "claims": verdict, "skipped": skipped}
+
+
+def skipped_rows() -> str:
+    """Why rows of the committed tables are left out of this run ('' when none is)."""
+    import relaxmpc as rm
+
+    if "ipopt" in rm.METHODS:
+        return ""
+    return ("the IPOPT rows of unicycle.csv, because CasADi is not installed "
+            "(pip install -e \".[ipopt]\" adds it)")

@@ -1,20 +1,20 @@
 """Table II by solve mode: the closed loop from its warm start alone (``warm-start``), from the
 method's default starts at every sample (``multi-start``), and the multi-start run certified
 sample by sample (``certified``): a lower bound at every sample (Shor-RLT), moment2 on the
-transient where Shor-RLT does not certify, and the samples whose J is within ``GAP`` (relative,
-``(J - LB) / max(1, |J|)``) of that bound counted.
+transient where Shor-RLT does not certify, and the samples whose J is within ``GAP`` (relative to
+J itself, ``(J - LB) / |J|``) of that bound counted.
 
-The bounds are stored in ``table2_certificates.json`` (committed beside the tables): one entry per
-(v_lim, sample) with the problem it bounds, so that an entry is used only for the very problem the
-run solved. ``relaxmpc reproduce`` uses the stored entries and computes missing Shor-RLT bounds
-(~0.1 s each); ``relaxmpc reproduce --certify`` also computes the missing moment2 bounds (~40 s
-each with Clarabel).
+Every bound counted is computed by the run that counts it (``relaxmpc reproduce``: Shor-RLT, ~0.1 s a
+sample; ``relaxmpc reproduce --certify``: also moment2, ~40 s a sample with Clarabel). They are
+recorded in ``table2_certificates.json`` beside the tables, one entry per (v_lim, sample) with the
+SHA-256 of the problem's complete data; the record is written, never read back as proof.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,14 +25,13 @@ from ..io import atomic_write_text, dumps, parse_json, read_text
 from ..metrics import handedness_flips, max_input_change, orientation_flips
 from ..relaxations import bound
 from ..relaxations.along import logged_problem, sample_data
+from ..relaxations.result import CERTIFY_GAP as GAP  # relative gap certifying a sample's J
 from ..runs import Run, run_all
 
 MODES = ("warm-start", "multi-start", "certified")
 V_LIMS = (5.0, 2.3)
-GAP = 1e-4  # relative gap under which a sample's J counts as certified globally optimal
 CERTIFICATE_FORMAT = "relaxmpc-certificates/1"
 CERTIFICATES = "table2_certificates.json"
-MATCH_ATOL = 1e-9  # a stored bound is used for a problem whose data agree to this
 
 TABLE2_MODES_COLUMNS = ["mode", "strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_input_change",
                         "orientation_flips", "handedness_flips", "closed_loop_cost", "samples_certified",
@@ -56,16 +55,6 @@ def mode_runs() -> list[Run]:
 
 
 # ---------------------------------------------------------------------------- certificates
-def _same(a, b) -> bool:
-    if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        return abs(float(a) - float(b)) <= MATCH_ATOL
-    return a == b
-
-
 def load_certificates(path: Path) -> dict:
     """The stored bounds ``{key: entry}`` (empty when the file is absent; an invalid file is an
     error naming it)."""
@@ -99,91 +88,83 @@ def bound_sample(item: tuple) -> dict:
     return {name: _bound_entry(problem, name) for name in relaxations}
 
 
-def _identity(problem) -> dict:
-    """The data that tell a sample's problem from another of the same scenario (frame R): the
-    positions, the previous inputs and the leader's first predicted input."""
-    data = problem_to_dict(problem)
-    return {"positions": data["positions"], "previous_inputs": data["previous_inputs"],
-            "leader_inputs": data["leader_inputs"][:1]}
-
-
 def _key(v_lim: float, k: int) -> str:
     return f"{v_lim:g}/{k:03d}"
 
 
 def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=None, progress=True) -> list[dict]:
-    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim: log}``): stored bounds
-    where they are for the same problem, missing Shor-RLT bounds computed, missing moment2 bounds
-    on the transient computed when ``compute_moment2``; the store is updated."""
+    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim: log}``).
+
+    Every bound a row counts is computed in this call: Shor-RLT at every sample (~0.1 s each);
+    with ``compute_moment2``, moment2 on the transient samples Shor-RLT does not certify. The store
+    at ``path`` is a record of them, keyed by the sample and a hash of the problem's complete data
+    (positions, inputs, formation, weights, limits, horizons, model): it is never evidence, so a
+    stale or planted file changes no row. A bound above J certifies nothing (``certified_gap`` is
+    then NaN); the gap is relative (:func:`relaxmpc.relaxations.result.relative_gap`)."""
     from ..metrics import convergence_index
     from ..pool import run_parallel
+    from ..relaxations.result import relative_gap
 
-    entries = load_certificates(path)
     samples = []
     for v, log in logs.items():
         k_conv = convergence_index(log.error, log.scenario.epsilon)
         for k in range(len(log.inputs)):
             data = sample_data(log, k)
-            instance = _identity(logged_problem(data))
-            entry = entries.get(_key(v, k))
-            if entry is None or not _same(entry.get("instance"), instance):
-                entry = {"instance": instance, "bounds": {}}
-                entries[_key(v, k)] = entry
+            entry = {"problem_sha256": problem_hash(logged_problem(data)), "bounds": {}}
             transient = k_conv is None or k < k_conv
             samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"])))
-
-    def jobs(wanted):
-        return [(i, s) for i, s in enumerate(samples) if wanted(s)]
 
     def run_jobs(todo, relaxation, desc):
         if not todo:
             return
         bar = None
-        if progress:
+        if progress and sys.stderr.isatty():
             from tqdm import tqdm
 
             bar = tqdm(total=len(todo), desc=desc, unit="bound")
 
         def keep(j, out):
-            samples[todo[j][0]][3]["bounds"].update(out)
+            samples[todo[j]][3]["bounds"].update(out)
             if bar:
                 bar.update()
         try:
-            run_parallel(bound_sample, [(s[2], (relaxation,)) for _, s in todo], workers or 1, keep)
+            run_parallel(bound_sample, [(samples[i][2], (relaxation,)) for i in todo], workers or 1, keep)
         finally:
             if bar:
                 bar.close()
-            save_certificates(path, entries)
+        if progress and bar is None:
+            print(f"{desc}: {len(todo)} samples", file=sys.stderr, flush=True)
 
     workers = workers or (os.cpu_count() or 1)
-    run_jobs(jobs(lambda s: "shor-rlt" not in s[3]["bounds"]), "shor-rlt", "Shor-RLT bounds")
+    run_jobs(list(range(len(samples))), "shor-rlt", "Shor-RLT bounds")
     if compute_moment2:
-        def wanted(s):  # a transient sample that Shor-RLT does not certify
-            return s[4] and "moment2" not in s[3]["bounds"] and _gap(s[5], _lb(s[3], ("shor-rlt",))) > GAP
-
-        run_jobs(jobs(wanted), "moment2", "moment2 bounds")
+        wanted = [i for i, s in enumerate(samples)
+                  if s[4] and not (relative_gap(s[5], _lb(s[3], ("shor-rlt",))) <= GAP)]
+        run_jobs(wanted, "moment2", "moment2 bounds")
+    save_certificates(path, {_key(v, k): entry for v, k, _, entry, _, _ in samples})
     rows = []
     for v, k, data, entry, transient, J in samples:
         lb = _lb(entry, ("shor-rlt", "moment2"))
-        gap = _gap(J, lb)
+        gap = relative_gap(J, lb)
         rows.append({"v_lim": v, "k": k, "t": data[1], "transient": transient, "objective": J,
                      "shor_rlt_bound": _lb(entry, ("shor-rlt",)), "moment2_bound": _lb(entry, ("moment2",)),
                      "lower_bound": lb, "certified_gap": gap, "certified": bool(gap <= GAP)})
     return rows
 
 
+def problem_hash(problem) -> str:
+    """SHA-256 of a problem's complete data (its instance dictionary, canonical JSON)."""
+    import hashlib
+
+    return hashlib.sha256(dumps(problem_to_dict(problem), sort_keys=True).encode()).hexdigest()
+
+
 def _lb(entry: dict, names) -> float:
-    """The best valid (certified) lower bound among ``names`` in a stored entry; -inf if none."""
+    """The best valid (certified) lower bound among ``names`` in an entry; -inf if none."""
     values = [entry["bounds"][n]["lower_bound"] for n in names
               if n in entry["bounds"] and entry["bounds"][n].get("certified") and
               entry["bounds"][n].get("lower_bound") is not None]
     return max(values) if values else -math.inf
-
-
-def _gap(J: float, lb: float) -> float:
-    if not (math.isfinite(J) and math.isfinite(lb)):
-        return math.inf
-    return max(0.0, (J - lb) / max(1.0, abs(J)))
 
 
 # ---------------------------------------------------------------------------- the table

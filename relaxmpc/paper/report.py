@@ -226,7 +226,7 @@ unchanged. The multi-start runs reach the formation's mirror image of the warm-s
 of the SPEC's P*), a basin the warm start never leaves.
 
 Certificates: at every sample a Shor-RLT bound, and on the transient a moment2 bound where Shor-RLT
-does not certify; a sample counts when (J - LB)/max(1, |J|) ≤ 1e-4. {c5['samples_certified']}/{c5['samples_total']}
+does not certify; a sample counts when (J - LB)/|J| ≤ 1e-4 (relative to J itself). {c5['samples_certified']}/{c5['samples_total']}
 samples are certified at 5 m/s and {c2['samples_certified']}/{c2['samples_total']} at 2.3 m/s (transient:
 {c5['transient_certified']}/{c5['transient_samples']} and {c2['transient_certified']}/{c2['transient_samples']}).
 moment2 certifies {', '.join(by_moment2) if by_moment2 else 'no sample'} (at 5 m/s the t = 0 problem's J = 49.015, the

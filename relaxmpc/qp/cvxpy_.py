@@ -9,12 +9,13 @@ reference every native route is tested against.
 from __future__ import annotations
 
 import time
+import warnings
 
 import cvxpy as cp
 import numpy as np
 import scipy.linalg as la
 
-from ..errors import SolverNotFoundError, UnsupportedProblemError
+from ..errors import AccuracyWarning, SolverNotFoundError, UnsupportedProblemError
 from .form import QP, QPResult, as_library_qp, dense
 
 # Tight tolerances: the SCP's stopping test relies on the QP's solution being accurate.
@@ -41,6 +42,23 @@ def psd_factor(P: np.ndarray) -> np.ndarray:
     except la.LinAlgError:
         w, V = np.linalg.eigh(0.5 * (P + P.T))
         return (V * np.sqrt(np.maximum(w, 0.0))).T
+
+
+_SAID: set[str] = set()
+
+
+def solve_quietly(problem, what: str, consequence: str, **options):
+    """``problem.solve(**options)`` with CVXPY's "Solution may be inaccurate. Try another solver…"
+    replaced by one line of relaxmpc's own (once per kind of problem and process): what was
+    inaccurate and what that means for the result."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+        value = problem.solve(**options)
+    if problem.status == cp.OPTIMAL_INACCURATE and what not in _SAID:
+        _SAID.add(what)
+        warnings.warn(f"{what} ended optimal_inaccurate (solver tolerances not reached); "
+                      f"{consequence}", AccuracyWarning, stacklevel=3)
+    return value
 
 
 class _Compiled:
@@ -116,6 +134,38 @@ class _Compiled:
             self.M.value, self.e.value, self.rho.value = dense(M), np.asarray(e, float), np.asarray(rho, float)
 
 
+DPP_MAX_VARS = 120
+
+
+def _direct(qp: QP):
+    """The QP as a CVXPY problem with constant (sparse) data."""
+    import scipy.sparse as sp
+
+    n = qp.n
+    x = cp.Variable(n, name="x")
+    P = sp.csc_matrix(qp.P)
+    objective = 0.5 * cp.quad_form(x, cp.psd_wrap(P)) + qp.q @ x
+    constraints = []
+    up, lo = np.flatnonzero(np.isfinite(qp.ub)), np.flatnonzero(np.isfinite(qp.lb))
+    if up.size:
+        constraints.append(x[up] <= qp.ub[up])
+    if lo.size:
+        constraints.append(x[lo] >= qp.lb[lo])
+    if qp.A is not None:
+        A = sp.csr_matrix(qp.A)
+        ru, rl = np.flatnonzero(np.isfinite(qp.u)), np.flatnonzero(np.isfinite(qp.l))
+        if ru.size:
+            constraints.append(A[ru] @ x <= qp.u[ru])
+        if rl.size:
+            constraints.append(A[rl] @ x >= qp.l[rl])
+    if qp.cones is not None:
+        M, e, rho = qp.cones
+        M = sp.csr_matrix(M)
+        for c in range(len(rho)):
+            constraints.append(cp.norm(M[2 * c:2 * c + 2] @ x + e[2 * c:2 * c + 2]) <= rho[c])
+    return cp.Problem(cp.Minimize(objective), constraints), x
+
+
 class CvxpyRoute:
     """Any :class:`~relaxmpc.qp.QP` through CVXPY with Clarabel, PIQP or OSQP."""
 
@@ -132,24 +182,30 @@ class CvxpyRoute:
         """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) through its CVXPY
         formulation (DPP parameters updated in place, the problem built once per structure): a
         :class:`~relaxmpc.qp.QPResult`."""
-        qp, n_out = as_library_qp(step_qp, dense_form=True)
+        qp, n_out = as_library_qp(step_qp, dense_form=False)
         if qp.cones is not None and self.solver not in SOC_CAPABLE:
             raise UnsupportedProblemError(f"cvxpy-{self.solver}", ["second-order cones (input_set 'norm')"])
-        key = qp.signature()
-        if key not in self.compiled:
-            self.compiled[key] = _Compiled(qp, self.solver)
-        c = self.compiled[key]
-        c.load(qp)
         name, options = SOLVER_OPTIONS[self.solver]
+        if qp.n <= DPP_MAX_VARS:  # small: one parametrized problem per structure, updated in place
+            key = qp.signature()
+            if key not in self.compiled:
+                self.compiled[key] = _Compiled(qp, self.solver)
+            c = self.compiled[key]
+            c.load(qp)
+            problem, x = c.problem, c.x
+        else:  # large: the parametrized form's coefficient tensors grow as n³; state it directly
+            problem, x = _direct(qp)
         start = time.perf_counter()
         try:
-            c.problem.solve(solver=name, warm_start=self.solver not in NO_WARM_START, **options)
+            solve_quietly(problem, "a step QP (cvxpy-" + self.solver + ")",
+                          "the step is kept only if the true objective then decreases",
+                          solver=name, warm_start=self.solver not in NO_WARM_START, **options)
         except cp.SolverError as exc:
             return QPResult(None, "solver_error", 0, time.perf_counter() - start, str(exc),
                             route=f"cvxpy-{self.solver}")
         wall = time.perf_counter() - start
-        stats = c.problem.solver_stats
-        status = _STATUS.get(c.problem.status, "solver_error")
-        z = None if c.x.value is None else np.array(c.x.value[:n_out])
+        stats = problem.solver_stats
+        status = _STATUS.get(problem.status, "solver_error")
+        z = None if x.value is None else np.array(x.value[:n_out])
         return QPResult(z, status, int(stats.num_iters or 0), float(stats.solve_time or wall), "", wall_time=wall,
                         route=f"cvxpy-{self.solver}")

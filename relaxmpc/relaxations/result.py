@@ -6,6 +6,30 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+GAP_FLOOR = 1e-8  # the denominator of a relative gap never goes below this (J = 0 is the only case)
+CERTIFY_GAP = 1e-4  # an answer is certified globally optimal when its relative gap is at most this
+
+
+def relative_gap(objective: float, lower_bound: float) -> float:
+    """``(J - LB) / max(|J|, GAP_FLOOR)``: the gap relative to the answer itself, also when J is
+    small (a 45 % gap at J = 1.8e-4 is 0.45, not 1e-4). ``inf`` when either is not finite;
+    ``nan`` when the bound is above J beyond rounding (the bound or J is wrong: nothing is
+    certified by it)."""
+    J, lb = float(objective), float(lower_bound)
+    if not (np.isfinite(J) and np.isfinite(lb)):
+        return float("inf")
+    scale = max(abs(J), GAP_FLOOR)
+    if lb > J + 1e-9 * scale:
+        return float("nan")
+    return max(0.0, (J - lb) / scale)
+
+
+def certifies(objective: float, lower_bound: float, gap: float = CERTIFY_GAP) -> bool:
+    """Whether a valid lower bound proves an answer of objective J optimal to the relative
+    ``gap`` (:func:`relative_gap`; a bound above J proves nothing)."""
+    value = relative_gap(objective, lower_bound)
+    return bool(np.isfinite(value) and value <= gap)
+
 
 @dataclass
 class BoundResult:
@@ -45,5 +69,8 @@ class BoundResult:
     message: str = ""
 
     def certified_gap(self, objective: float) -> float:
-        """``(J - LB) / max(1, |J|)`` for an answer with objective J."""
-        return (objective - self.lower_bound) / max(1.0, abs(objective))
+        """The relative gap :func:`relative_gap` of an answer with objective J to this bound
+        (``inf`` when the bound is not certified; ``nan`` when it is above J)."""
+        if not self.certified:
+            return float("inf")
+        return relative_gap(objective, self.lower_bound)

@@ -66,7 +66,10 @@ def project(problem: DistanceMPC, z: np.ndarray) -> np.ndarray:
     else:
         cons = [cp.norm(cp.reshape(var, (-1, 2), order="C"), 2, axis=1) <= problem.v_lim,
                 cp.norm(cp.reshape(inc, (-1, 2), order="C"), 2, axis=1) <= problem.rate_limit]
-    cp.Problem(cp.Minimize(cp.sum_squares(var - z)), cons).solve(solver=cp.CLARABEL)
+    from ..qp.cvxpy_ import solve_quietly
+
+    solve_quietly(cp.Problem(cp.Minimize(cp.sum_squares(var - z)), cons), "the projection of a relaxation's point",
+                  "the point is repaired and checked before it is used", solver=cp.CLARABEL)
     return problem.repair(np.asarray(var.value))
 
 
@@ -118,7 +121,10 @@ def bound_shor(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str =
             accuracy = {"primal_residual": float(raw.r_prim), "dual_residual": float(raw.r_dual),
                         "gap": abs(primal - dual) / max(1.0, abs(primal)), "solver_status": str(raw.status)}
         else:
-            prob.solve(solver=cp.SCS, eps=1e-9, max_iters=100000)
+            from ..qp.cvxpy_ import solve_quietly
+
+            solve_quietly(prob, "a Shor relaxation (SCS)", "its bound is reported optimal_inaccurate and is not "
+                          "counted as a certificate", solver=cp.SCS, eps=1e-9, max_iters=100000)
             primal = float(prob.value) if prob.value is not None else np.nan
             accuracy = {"solver_status": prob.status}
     except (cp.SolverError, ValueError) as exc:

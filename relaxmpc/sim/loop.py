@@ -90,11 +90,10 @@ class SimulationLog:
         return table_text(rows, ["k", "t"] + pos + inp + ["formation_error_m"] + keys, digits=10)
 
 
-def _closed_loop_settings(method, options: dict, v_lim: float, mode: str) -> None:
-    """The closed loop's SCP settings: in ``"warm-start"`` mode one start from the warm start
-    (``starts=1``), in ``"multi-start"`` mode the method's default starts; the whole input box as
-    the first trust region (``initial_radius=v_lim``, as in the paper runs); options the user gave
-    win."""
+def _solve_mode_options(method, options: dict, mode: str) -> None:
+    """What the scenario's solve mode asks of the method: in ``"warm-start"`` mode one start from
+    the warm start (``starts=1``, for methods that count starts), in ``"multi-start"`` mode the
+    method's own default; a ``starts`` the user gave wins. Nothing else is added to the options."""
     entry = METHODS[method] if isinstance(method, str) and method in METHODS else None
     if entry is None or entry.settings is None:
         return
@@ -102,8 +101,6 @@ def _closed_loop_settings(method, options: dict, v_lim: float, mode: str) -> Non
     counted = "starts" in fields and isinstance(fields["starts"].default, int)  # (IPOPT's is "given" | "best")
     if mode == "warm-start" and counted and "starts" not in entry.preset:
         options.setdefault("starts", 1)
-    if "initial_radius" in fields and "initial_radius" not in entry.preset:
-        options.setdefault("initial_radius", v_lim)
 
 
 def mpc_problem(scenario: Scenario, strategy: str, t: float, positions: np.ndarray,
@@ -258,7 +255,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
             problem = builder(context)
             if first_method is None:
                 first_method = method or default_method(problem)
-                _closed_loop_settings(first_method, options, sc.v_lim, mode)
+                _solve_mode_options(first_method, options, mode)
             result = solve_fn(problem, method=method, backend=backend, **options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
             # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent

@@ -35,54 +35,55 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from ..checks import array
+from ..checks import array, positive
 from ..errors import InvalidInputError
-from ..modelling.constraints import CONSTRAINTS, InputLimits
+from ..modelling.constraints import CONSTRAINTS
 from ..modelling.formation import Formation, Graph
-from ..modelling.models import MODELS, Model
+from ..modelling.models import MODELS
+from ..modelling.template import DEFAULTS, FIELDS, ProblemTemplate
 from ..modelling.terms import COSTS
 from ..registry import build_from
 from .estimators import ESTIMATORS
 from .paths import PATHS, Path, SinePath
 from .plant import PLANTS, ConstantDrift, SingleIntegratorPlant
 
-
-def _check_positive(name: str, value, integer: bool = False):
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral if integer else numbers.Real):
-        raise InvalidInputError(name, f"must be {'an integer' if integer else 'a number'}, got {value!r}"[:100])
-    if not math.isfinite(value) or value <= 0:
-        raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
-
-
 SOLVE_MODES = ("multi-start", "warm-start")
 
 
-@dataclass(frozen=True)
+_RUN_FIELDS = ("formation", "initial_positions", "path", "duration", "leader_gain", "epsilon", "name", "strategy",
+               "plant", "estimator", "leader_predictor", "initial_headings", "initial_inputs", "method", "backend",
+               "solver_options", "solve_mode", "problem")
+
+
+@dataclass(frozen=True, init=False)
 class Scenario:
     """Everything a closed-loop run needs (defaults: SPEC §4, Table I).
+
+    The MPC problem the strategy builds at every sample is given by ``problem``, a
+    :class:`~relaxmpc.ProblemTemplate` (horizons, sample time, weights, limits, model, extra parts);
+    its fields may also be given directly (``Scenario(..., v_lim=3.0)`` is
+    ``Scenario(..., problem=ProblemTemplate(v_lim=3.0))``) and read as attributes of the scenario
+    (``scenario.v_lim``).
 
     Attributes
     ----------
     formation : Formation
         The desired formation (frame R; row 0 the leader).
     initial_positions : array (N, 2)
-        World-frame positions at t = 0.
+        World-frame positions at t = 0 (m).
     path : Path
         The leader's reference path.
-    duration, sample_time : float
-        Seconds.
-    prediction_horizon, control_horizon : int
-    q, r, v_lim, a_lim, input_set : the MPC's weights and limits (SPEC §3).
+    duration : float
+        Seconds simulated.
     leader_gain : float
         k_p of the leader's tracking law (1/s).
     epsilon : float
         Convergence threshold of the formation error (m).
+    name : str
     strategy : str
         A registered strategy (the problem builder).
-    model : Model, optional
-        The followers' prediction model (default: single integrator).
-    input_limits : InputLimits, optional
-        Replaces the limits built from v_lim and a_lim (e.g. a unicycle's).
+    problem : ProblemTemplate
+        The MPC problem less the measured data (SPEC §3 defaults).
     plant : Plant, optional
         Default :class:`~relaxmpc.sim.plant.SingleIntegratorPlant` (SPEC §1).
     estimator : Estimator, optional
@@ -95,10 +96,9 @@ class Scenario:
     initial_inputs : array (N, 2), optional
         The inputs applied just before t = 0 (m/s, world frame; default all zero, robots at rest):
         the first sample's rate limits and Δu are counted from them.
-    extra_costs, extra_constraints : sequences
-        Added to every problem the strategy builds.
     method, backend : str, optional; solver_options : dict
-        The solver the loop uses (arguments of :func:`~relaxmpc.sim.simulate` override them).
+        The solver the loop uses (arguments of :func:`~relaxmpc.sim.simulate` override them);
+        the loop adds nothing to these options.
     solve_mode : str
         ``"multi-start"`` (default: the method's default starts at every sample, the best kept) or
         ``"warm-start"`` (the shifted previous plan alone, ``starts=1``). See
@@ -109,31 +109,45 @@ class Scenario:
     initial_positions: np.ndarray
     path: Path = field(default_factory=SinePath)
     duration: float = 10.0
-    sample_time: float = 0.05
-    prediction_horizon: int = 20
-    control_horizon: int = 4
-    q: float = 1.0
-    r: float = 0.05
-    v_lim: float = 5.0
-    a_lim: float = 15.0
     leader_gain: float = 2.0
-    input_set: str = "box"
     epsilon: float = 0.05
     name: str = "paper"
     strategy: str = "distance"
-    model: Model | None = None
-    input_limits: InputLimits | None = None
     plant: object | None = None
     estimator: object | None = None
     leader_predictor: object | None = None
     initial_headings: tuple | None = None
     initial_inputs: np.ndarray | None = None
-    extra_costs: tuple = ()
-    extra_constraints: tuple = ()
     method: str | None = None
     backend: str | None = None
     solver_options: dict = field(default_factory=dict)
     solve_mode: str = "multi-start"
+    problem: ProblemTemplate = DEFAULTS
+
+    def __init__(self, formation, initial_positions, path=None, duration=10.0, leader_gain=2.0, epsilon=0.05,
+                 name="paper", strategy="distance", plant=None, estimator=None, leader_predictor=None,
+                 initial_headings=None, initial_inputs=None, method=None, backend=None, solver_options=None,
+                 solve_mode="multi-start", problem=None, **template):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        unknown = set(template) - set(TEMPLATE_FIELDS)
+        if unknown:
+            raise InvalidInputError(sorted(unknown)[0], "is not a scenario field nor a problem-template field")
+        if problem is None:
+            problem = DEFAULTS
+        if not isinstance(problem, ProblemTemplate):
+            raise InvalidInputError("problem", f"must be a ProblemTemplate, got {type(problem).__name__}")
+        if template:
+            problem = problem.replace(**template)
+        for key, value in (("formation", formation), ("initial_positions", initial_positions),
+                           ("path", SinePath() if path is None else path), ("duration", duration),
+                           ("leader_gain", leader_gain), ("epsilon", epsilon), ("name", name), ("strategy", strategy),
+                           ("plant", plant), ("estimator", estimator), ("leader_predictor", leader_predictor),
+                           ("initial_headings", initial_headings), ("initial_inputs", initial_inputs),
+                           ("method", method), ("backend", backend),
+                           ("solver_options", {} if solver_options is None else solver_options),
+                           ("solve_mode", solve_mode), ("problem", problem)):
+            set_(key, value)
+        self.__post_init__()
 
     def __post_init__(self) -> None:
         if not isinstance(self.formation, Formation):
@@ -148,10 +162,8 @@ class Scenario:
         if not np.all(np.isfinite(p)):
             raise InvalidInputError("initial_positions", "contains NaN or infinite values")
         object.__setattr__(self, "initial_positions", p)
-        for name in ("duration", "sample_time", "v_lim", "a_lim", "epsilon", "q", "r"):
-            _check_positive(name, getattr(self, name))
-        for name in ("prediction_horizon", "control_horizon"):
-            _check_positive(name, getattr(self, name), integer=True)
+        for name in ("duration", "epsilon"):
+            positive(name, getattr(self, name))
         if isinstance(self.leader_gain, bool) or not isinstance(self.leader_gain, numbers.Real) or \
                 not math.isfinite(self.leader_gain) or self.leader_gain < 0:
             raise InvalidInputError("leader.gain", f"must be a non-negative number, got {self.leader_gain!r}")
@@ -159,8 +171,8 @@ class Scenario:
             raise InvalidInputError("path", f"must be a relaxmpc Path, got {type(self.path).__name__}")
         if self.solve_mode not in SOLVE_MODES:
             raise InvalidInputError("solver.mode", f"must be one of {', '.join(SOLVE_MODES)}, got {self.solve_mode!r}")
-        if self.input_set not in ("box", "norm"):
-            raise InvalidInputError("limits.input_set", f"must be 'box' or 'norm', got {self.input_set!r}")
+        if not isinstance(self.solver_options, dict):
+            raise InvalidInputError("solver.options", "must be a table of option names and values")
         from ..limits import check_problem_size, check_steps
 
         check_problem_size(len(p), self.prediction_horizon, self.control_horizon)
@@ -177,8 +189,6 @@ class Scenario:
             object.__setattr__(self, "initial_headings", tuple(h.tolist()))
         if self.initial_inputs is not None:
             object.__setattr__(self, "initial_inputs", array("initial.inputs", self.initial_inputs, (len(p), 2)))
-        object.__setattr__(self, "extra_costs", tuple(self.extra_costs))
-        object.__setattr__(self, "extra_constraints", tuple(self.extra_constraints))
 
     @property
     def steps(self) -> int:
@@ -188,7 +198,7 @@ class Scenario:
     @property
     def rate_limit(self) -> float:
         """The input change allowed per sample, ``a_lim * sample_time`` (m/s)."""
-        return self.a_lim * self.sample_time
+        return self.problem.rate_limit
 
     @property
     def n_robots(self) -> int:
@@ -196,18 +206,32 @@ class Scenario:
         return self.formation.graph.n_robots
 
     def with_(self, **changes) -> Scenario:
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed, problem-template fields included (validated again)."""
         return replace(self, **changes)
 
 
-def paper_scenario(v_lim: float = 5.0, **changes) -> Scenario:
-    """SPEC §4: leader at (0, 1), followers at (-1.5, 1) and (1.5, 1), isosceles triangle ahead."""
+TEMPLATE_FIELDS = tuple(f for f in FIELDS)
+
+
+def _template_property(name: str):
+    return property(lambda self: getattr(self.problem, name),
+                    doc=f"The problem template's ``{name}`` (:class:`~relaxmpc.ProblemTemplate`).")
+
+
+for _name in TEMPLATE_FIELDS:
+    setattr(Scenario, _name, _template_property(_name))
+
+
+def paper_scenario(v_lim: float | None = None, **changes) -> Scenario:
+    """SPEC §4: leader at (0, 1), followers at (-1.5, 1) and (1.5, 1), isosceles triangle ahead;
+    ``v_lim`` and the other arguments change the scenario's (or its problem template's) fields."""
     base = Scenario(
         formation=Formation.isosceles(leg=1.5, apex_deg=90.0, ahead=True),
         initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0]]),
-        v_lim=v_lim,
     )
-    return replace(base, **changes)
+    if v_lim is not None:
+        changes["v_lim"] = v_lim
+    return replace(base, **changes) if changes else base
 
 
 # ---------------------------------------------------------------------------- the TOML schema
@@ -248,15 +272,15 @@ def formation_from_dict(spec: dict, where: str = "formation.") -> Formation:
         raise InvalidInputError(f"{where}{sorted(unknown)[0]}", f"unknown key for kind {kind!r}")
     if kind == "isosceles":
         leg, apex, ahead = spec.get("leg", 1.5), spec.get("apex_deg", 90.0), spec.get("ahead", True)
-        _check_positive(f"{where}leg", leg)
-        _check_positive(f"{where}apex_deg", apex)
+        positive(f"{where}leg", leg)
+        positive(f"{where}apex_deg", apex)
         if not isinstance(ahead, bool):
             raise InvalidInputError(f"{where}ahead", "must be true or false")
         return Formation.isosceles(leg=leg, apex_deg=apex, ahead=ahead)
     if kind == "polygon":
         n, side = spec.get("n", 5), spec.get("side", 1.5)
-        _check_positive(f"{where}n", n, integer=True)
-        _check_positive(f"{where}side", side)
+        positive(f"{where}n", n, integer=True)
+        positive(f"{where}side", side)
         return Formation.regular_polygon(n, side, _graph(spec.get("graph"), n, where))
     if kind == "positions":
         positions = spec.get("positions")
@@ -265,7 +289,7 @@ def formation_from_dict(spec: dict, where: str = "formation.") -> Formation:
         p = np.asarray(positions, dtype=float)
         return Formation.from_positions(p, _graph(spec.get("graph"), len(p), where))
     n = spec.get("n")
-    _check_positive(f"{where}n", n, integer=True)
+    positive(f"{where}n", n, integer=True)
     return Formation.from_distances(n, spec.get("edges", []), spec.get("distances", []))
 
 
@@ -275,7 +299,7 @@ def _initial(spec: dict, formation: Formation) -> tuple[np.ndarray, tuple | None
     headings = None if headings is None else tuple(np.deg2rad(np.asarray(headings, dtype=float)).tolist())
     if spec.get("kind") == "line":
         spacing, offset = spec.get("spacing", 1.5), spec.get("offset", [0.0, 1.0])
-        _check_positive("initial.spacing", spacing)
+        positive("initial.spacing", spacing)
         line = np.array([[0.0, 0.0]] + [[spacing * ((k + 2) // 2) * (-1) ** (k + 1), 0.0] for k in range(n - 1)])
         return line + np.asarray(offset, dtype=float), headings
     if "positions" not in spec:

@@ -48,18 +48,9 @@ class MPCContext:
     def common(self) -> dict:
         """The fields every formation problem takes (data, horizons, weights, limits, model and
         the scenario's extra parts)."""
-        sc = self.scenario
-        data = dict(positions=self.positions, previous_inputs=self.previous_inputs, leader_inputs=self.leader_inputs,
-                    initial_guess=self.initial_guess, prediction_horizon=sc.prediction_horizon,
-                    control_horizon=sc.control_horizon, sample_time=sc.sample_time, q=sc.q, r=sc.r,
-                    v_lim=sc.v_lim, a_lim=sc.a_lim, input_set=sc.input_set, drift=self.drift,
-                    follower_states=self.follower_states, extra_costs=tuple(sc.extra_costs),
-                    extra_constraints=tuple(sc.extra_constraints))
-        if sc.model is not None:
-            data["model"] = sc.model
-        if sc.input_limits is not None:
-            data["input_limits_override"] = sc.input_limits
-        return data
+        return dict(positions=self.positions, previous_inputs=self.previous_inputs, leader_inputs=self.leader_inputs,
+                    initial_guess=self.initial_guess, drift=self.drift, follower_states=self.follower_states,
+                    **self.scenario.problem.problem_fields())
 
 
 def distance_problem(context: MPCContext) -> MPCProblem:

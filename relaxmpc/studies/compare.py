@@ -113,7 +113,7 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
     """Run ``entries`` on every instance of ``instances``; resumable; returns the result rows.
 
     With ``bounds`` (a relaxation name) every instance is also bounded from below and each answer
-    gets ``lower_bound`` and ``certified_gap = (J - LB) / max(1, |J|)``. Bad instances are listed
+    gets ``lower_bound`` and the relative ``certified_gap = (J - LB) / |J|``. Bad instances are listed
     in ``skipped.csv`` and in the summary (see :func:`skipped`).
     """
     instances = Path(instances)
@@ -240,7 +240,7 @@ def _representatives(manifest: list[dict], per_source: int = 2) -> set[str]:
 
 def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None) -> list[dict]:
     """Best known J* = min(IPOPT best-known, every feasible answer); gap = (J - J*) / max(1, J*);
-    with bounds, certified_gap = (J - LB) / max(1, |J|) (empty when the bound is not certified)."""
+    with bounds, the relative certified_gap = (J - LB) / |J| (empty when the bound is not certified)."""
     star = dict(best)
     for r in rows:
         if float(r["violation"]) <= 1e-6 and r["status"] not in ("solver_error", "invalid_input") \
@@ -256,22 +256,29 @@ def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None
             b = lower.get(r["instance"])
             if b is not None:
                 row["lower_bound"] = b["lower_bound"]
-                row["certified_gap"] = ((J - float(b["lower_bound"])) / max(1.0, abs(J))
+                row["certified_gap"] = (relative_gap(J, float(b["lower_bound"]))
                                         if b["certified"] == "True" and math.isfinite(J) else "")
         out.append(row)
     return out
 
 
+def relative_gap(objective: float, lower_bound: float) -> float:
+    """:func:`relaxmpc.relaxations.result.relative_gap`."""
+    from ..relaxations.result import relative_gap as gap
+
+    return gap(objective, lower_bound)
+
+
 def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
     """Certified answers per method, and the relaxation's tightness by fleet size."""
     lines = ["", f"## Certificates ({relaxation})", "",
-             f"An answer is *certified globally optimal* when its certified gap `(J - LB) / max(1, |J|)` is at most "
+             f"An answer is *certified globally optimal* when its relative certified gap `(J - LB) / |J|` is at most "
              f"{CERTIFIED:g} and the bound's solve passed the accuracy check.", "",
              "| method | backend | certified optimal | median certified gap |", "|---|---|---|---|"]
     for entry in dict.fromkeys(r["entry"] for r in rows):
         rs = [r for r in rows if r["entry"] == entry]
         gaps = [float(r["certified_gap"]) for r in rs if r.get("certified_gap") not in ("", None)]
-        cert = sum(g <= CERTIFIED for g in gaps)
+        cert = sum(g <= CERTIFIED for g in gaps)  # NaN (a bound above J) certifies nothing
         lines.append(f"| {rs[0]['method']} | {rs[0]['backend']} | {cert}/{len(rs)} "
                      f"| {np.median(gaps) if gaps else float('nan'):.2e} |")
     star = {r["instance"]: float(r["best_known"]) for r in rows}

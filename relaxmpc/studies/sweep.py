@@ -38,7 +38,7 @@ RESULT_COLUMNS = ["case", "n_robots", "v_lim", "strategy", "method", "backend", 
 FACTOR_COLUMNS = ("n_robots", "v_lim", "strategy", "method", "backend", "graph", "a_lim", "repetition", "seed")
 DEFAULTS = {"strategy": "distance", "method": "", "backend": "", "graph": "complete", "a_lim": 15.0, "v_lim": 5.0,
             "n_robots": 3}
-TOP_KEYS = {"name", "seed", "repetitions", "duration", "grid", "random", "scenario", "plugins"}
+TOP_KEYS = {"name", "seed", "repetitions", "duration", "grid", "random", "scenario"}
 
 
 @dataclass(frozen=True)
@@ -114,19 +114,25 @@ def _number(data: dict, key: str, default, kind: str = "float", low: float = 0.0
     return value
 
 
-def config_from_dict(data: dict, name: str = "sweep") -> SweepConfig:
-    """Validate a sweep configuration (errors name the key); methods, backends, strategies,
-    plug-ins and the base scenario are checked here, before any work."""
+def config_from_dict(data: dict, name: str = "sweep", plugins: list[str] | tuple = ()) -> SweepConfig:
+    """Validate a sweep configuration (errors name the key); methods, backends, strategies and
+    the base scenario are checked here, before any work.
+
+    A configuration is data: it runs no code. ``plugins`` are the modules the caller asked for
+    (``--plugin`` on the command line), imported here and again in every worker."""
     from ..plugins import load_plugins
 
     if not isinstance(data, dict):
         raise InvalidInputError("config", "must be a table")
+    if "plugins" in data:
+        raise InvalidInputError("plugins", "a sweep config runs no code; load plug-ins with --plugin MODULE on "
+                                           "the command line")
     unknown = set(data) - TOP_KEYS
     if unknown:
         raise InvalidInputError(sorted(unknown)[0], f"unknown key; known: {', '.join(sorted(TOP_KEYS))}")
-    plugins = data.get("plugins", [])
-    if not isinstance(plugins, list) or not all(isinstance(p, str) for p in plugins):
-        raise InvalidInputError("plugins", "must be a list of module names")
+    plugins = list(plugins)
+    if not all(isinstance(p, str) for p in plugins):
+        raise InvalidInputError("plugins", "must be module names")
     load_plugins(plugins, entry_points=False)
     grid = data.get("grid")
     if not isinstance(grid, dict) or not grid:
@@ -196,10 +202,11 @@ def _check_names(parsed: dict) -> None:
             raise InvalidInputError("grid.graph", f"must be complete or minimally-rigid, got {g!r}")
 
 
-def load_config(path: str | Path) -> SweepConfig:
-    """Read and validate a sweep TOML file (errors name the key)."""
+def load_config(path: str | Path, plugins: list[str] | tuple = ()) -> SweepConfig:
+    """Read and validate a sweep TOML file (errors name the key); ``plugins`` as in
+    :func:`config_from_dict` (the file itself runs no code)."""
     text = read_text(path, "config")
-    return config_from_dict(parse_toml(text, repr(str(path))), Path(path).stem)
+    return config_from_dict(parse_toml(text, repr(str(path))), Path(path).stem, plugins)
 
 
 def scenario_for(case: dict):
