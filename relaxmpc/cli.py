@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -114,6 +115,9 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_solve(args) -> int:
+    from .kernels import jit
+
+    jit.prefer_background_compile()  # one solve: never wait a minute for a compile
     from .instances import load_instance, result_to_dict
     from .solvers import solve
 
@@ -343,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command is None:
             raise UsageError("relaxmpc: a command is required (simulate, solve, reproduce, ...)")
+        os.environ["RELAXMPC_CLI"] = "1"  # the environment's limits are checked here: exit 2, one line
         from .limits import apply_environment
         from .plugins import load_plugins
 

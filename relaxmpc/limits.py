@@ -66,8 +66,8 @@ def _parse_env(text: str) -> dict:
             out[key] = int(value) if names[key] in ("int", int) else float(value)
         except ValueError:
             raise InvalidInputError("RELAXMPC_LIMITS", f"{key} must be a number, got {value!r}") from None
-        if out[key] <= 0:
-            raise InvalidInputError("RELAXMPC_LIMITS", f"{key} must be positive, got {value!r}")
+        if not (out[key] > 0 and out[key] < float("inf")):  # NaN and inf would disable the check
+            raise InvalidInputError("RELAXMPC_LIMITS", f"{key} must be a positive finite number, got {value!r}")
     return out
 
 
@@ -78,7 +78,7 @@ def set_limits(**changes) -> Limits:
     for key, value in changes.items():
         if key not in names:
             raise InvalidInputError("limits", f"unknown limit {key!r}; known: {', '.join(sorted(names))}")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
             raise InvalidInputError(f"limits.{key}", f"must be a positive number, got {value!r}")
         setattr(LIMITS, key, value)
     return previous
@@ -138,4 +138,10 @@ def check_steps(steps: int, field: str = "duration") -> None:
         raise ResourceLimitError(field, f"{steps} samples exceed the limit of {LIMITS.max_duration_steps}")
 
 
-apply_environment()
+try:
+    apply_environment()
+except InvalidInputError as _exc:  # at import: one line, the defaults kept (the command line exits 2 on it)
+    if os.environ.get("RELAXMPC_CLI") != "1":
+        import sys
+
+        print(f"relaxmpc: warning: {_exc}; the default limits apply", file=sys.stderr)

@@ -61,41 +61,61 @@ def read_table(path: str | os.PathLike) -> list[dict]:
     return list(csv.DictReader(io.StringIO(text)))
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+_HELD: dict[str, int] = {}  # folders this process holds: (re-entrant for one process)
 
 
 @contextlib.contextmanager
 def lock_folder(folder: str | os.PathLike, what: str = "results"):
-    """Hold ``folder/.relaxmpc.lock`` while writing: a second writer is refused (naming the first
-    one's process); a lock left by a process that no longer exists is taken over."""
+    """Hold an OS-level exclusive lock (``flock``) on ``folder/.relaxmpc.lock`` while writing: a
+    second writer is refused at once, naming the first one's process. The lock dies with its
+    process, so a killed writer leaves nothing to clean up, and there is no window between
+    taking the lock and owning it. Re-entrant within one process."""
     path = Path(folder) / ".relaxmpc.lock"
-    for _ in range(2):
+    key = str(path.resolve())
+    if key in _HELD:
+        _HELD[key] += 1
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                pid = int(path.read_text().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid and _pid_alive(pid) and pid != os.getpid():
-                raise InvalidInputError("--out", f"another relaxmpc process (pid {pid}) is writing {what} into "
-                                                 f"{str(folder)!r}") from None
-            path.unlink(missing_ok=True)
-            continue
-        with os.fdopen(fd, "w") as fh:
-            fh.write(str(os.getpid()))
-        break
+            yield path
+        finally:
+            _HELD[key] -= 1
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
     try:
-        yield path
+        if not _try_lock(fd):
+            try:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            except OSError:
+                holder = "?"
+            raise InvalidInputError("--out", f"another relaxmpc process (pid {holder}) is writing {what} into "
+                                             f"{str(folder)!r}")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        _HELD[key] = 1
+        try:
+            yield path
+        finally:
+            del _HELD[key]
+            os.ftruncate(fd, 0)
     finally:
-        path.unlink(missing_ok=True)
+        os.close(fd)  # closing releases the lock
+
+
+def _try_lock(fd: int) -> bool:
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        import msvcrt
+
+        try:
+            msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+            return True
+        except OSError:
+            return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
 
 
 class ResultsTable:

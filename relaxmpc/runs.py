@@ -92,6 +92,7 @@ def describe(value):
 
 
 @lru_cache(maxsize=1)
+@lru_cache(maxsize=1)
 def code_version() -> str:
     """A hash of the package's source files: any code change invalidates cached runs."""
     root = Path(__file__).resolve().parents[1]
@@ -108,18 +109,95 @@ def run_key(run: Run) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
+_SECRET: bytes | None = None
+
+
+def _secret() -> bytes:
+    """This user's key for signing cached runs: 32 random bytes in a file only the user can read
+    (``$XDG_CACHE_HOME/relaxmpc/run-cache.key``, created once), or a key for this process alone
+    when no such file can be kept (then a cache does not outlive its process)."""
+    global _SECRET
+    if _SECRET is not None:
+        return _SECRET
+    import secrets
+
+    try:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        folder = (Path(xdg) if xdg else Path.home() / ".cache") / "relaxmpc"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / "run-cache.key"
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        except FileExistsError:
+            data = path.read_bytes()
+            if len(data) != 32:
+                raise OSError("malformed key") from None
+            _SECRET = data
+        else:
+            data = secrets.token_bytes(32)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+            _SECRET = data
+    except (OSError, RuntimeError, KeyError):
+        _SECRET = secrets.token_bytes(32)
+    return _SECRET
+
+
+def _signature(meta: dict, arrays: bytes | None) -> str:
+    import hmac
+
+    body = dumps({k: v for k, v in meta.items() if k != "mac"}, sort_keys=True).encode()
+    digest = hmac.new(_secret(), body, hashlib.sha256)
+    if arrays is not None:
+        digest.update(hashlib.sha256(arrays).digest())
+    return digest.hexdigest()
+
+
+def store_signed(path: Path, data: dict) -> None:
+    """Write a JSON record signed with this user's key (atomically)."""
+    record = json.loads(dumps(data))
+    record["mac"] = _signature(record, None)
+    atomic_write_text(path, dumps(record))
+
+
+def load_signed(path: Path) -> dict | None:
+    """A record written by :func:`store_signed` of this user, or None (absent, edited, planted)."""
+    import hmac
+
+    from .errors import InvalidInputError
+    from .io import parse_json, read_text
+
+    try:
+        record = parse_json(read_text(path), str(path))
+    except (InvalidInputError, OSError):
+        return None
+    if not isinstance(record, dict) or not isinstance(record.get("mac"), str):
+        return None
+    if not hmac.compare_digest(record["mac"], _signature(record, None)):
+        return None
+    return {k: v for k, v in record.items() if k != "mac"}
+
+
 def _store(path: Path, key: str, run: Run, out) -> None:
+    """Write a finished run: its complete description and the code version (checked field by
+    field when read back), its metrics and log, signed with this user's key (HMAC-SHA256), so
+    that an edited, stale or planted entry is recomputed, never used."""
     metrics, log = out
-    meta = {"format": CACHE_FORMAT, "key": key, "metrics": metrics, "has_log": log is not None}
+    meta = {"format": CACHE_FORMAT, "key": key, "code": code_version(), "run": describe(run),
+            "metrics": metrics, "has_log": log is not None}
+    arrays = None
     if log is not None:
         import io
 
         buffer = io.BytesIO()
         np.savez(buffer, **{name: np.asarray(getattr(log, name), dtype=float) for name in LOG_ARRAYS})
-        atomic_write_bytes(path.with_suffix(".npz"), buffer.getvalue())
+        arrays = buffer.getvalue()
+        atomic_write_bytes(path.with_suffix(".npz"), arrays)
         meta["solver"] = log.solver
         meta["strategy"] = log.strategy
         meta["failures"] = [log.failures, log.first_failure]
+    meta = json.loads(dumps(meta))  # as it reads back
+    meta["mac"] = _signature(meta, arrays)
     atomic_write_text(path.with_suffix(".json"), dumps(meta))
 
 
@@ -142,6 +220,18 @@ def _restore(path: Path, key: str, run: Run):
         return None
     if not isinstance(meta, dict) or meta.get("format") != CACHE_FORMAT or meta.get("key") != key:
         return None
+    if meta.get("code") != code_version() or meta.get("run") != json.loads(dumps(describe(run))):
+        return None  # another configuration's entry under this name, or another code version
+    arrays_bytes = None
+    if meta.get("has_log"):
+        try:
+            arrays_bytes = path.with_suffix(".npz").read_bytes()
+        except OSError:
+            return None
+    import hmac
+
+    if not isinstance(meta.get("mac"), str) or not hmac.compare_digest(meta["mac"], _signature(meta, arrays_bytes)):
+        return None  # edited, or not written by this user's relaxmpc
     metrics = meta.get("metrics")
     if not isinstance(metrics, dict):
         return None
@@ -150,8 +240,10 @@ def _restore(path: Path, key: str, run: Run):
             metrics[name] = _inf(metrics[name])
     if not meta.get("has_log"):
         return (metrics, None) if not run.keep_log else None
+    import io
+
     try:
-        with np.load(path.with_suffix(".npz"), allow_pickle=False) as data:
+        with np.load(io.BytesIO(arrays_bytes), allow_pickle=False) as data:
             arrays = {name: np.array(data[name]) for name in LOG_ARRAYS}
     except (OSError, ValueError, KeyError):
         return None

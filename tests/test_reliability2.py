@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import relaxmpc as rm
@@ -38,3 +39,196 @@ def test_plugins_asked_for_on_the_command_line_reach_the_config(tmp_path):
     loaded = load_config(config, plugins=[str(code)])
     assert marker.exists() and loaded.describe()["plugins"] == [str(code)]
     assert os.path.exists(marker)
+
+
+def test_figures_never_follow_a_planted_symlink(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from relaxmpc.studies import plotting
+
+    out = tmp_path / "out"
+    out.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    for ext in ("png", "pdf"):  # the names the figures used to be written through
+        (out / f".fig.tmp.{ext}").symlink_to(victim)
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    assert plotting.save(fig, out / "fig") == ["fig.png", "fig.pdf"]
+    assert victim.read_text() == "precious"
+    assert (out / "fig.png").read_bytes()[:4] == b"\x89PNG" and (out / "fig.pdf").read_bytes()[:4] == b"%PDF"
+    assert sorted(p.name for p in out.iterdir() if not p.is_symlink()) == ["fig.pdf", "fig.png"]
+
+
+def _hold(args):
+    folder, sentinel, start = args
+    import time
+
+    from relaxmpc.results import lock_folder
+
+    while time.time() < start:
+        pass
+    try:
+        with lock_folder(folder):
+            if os.path.exists(sentinel):
+                return "overlap"
+            open(sentinel, "w").close()
+            time.sleep(0.05)
+            os.unlink(sentinel)
+            return "held"
+    except rm.InvalidInputError:
+        return "refused"
+
+
+@pytest.mark.parametrize("stale", [False, True])
+def test_the_folder_lock_has_no_race_under_concurrent_starts(tmp_path, stale):
+    import multiprocessing
+    import time
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    if stale:  # a lock file left by a process that no longer exists
+        (folder / ".relaxmpc.lock").write_text("999999")
+    outcomes = []
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(8) as pool:
+        for trial in range(15):
+            start = time.time() + 0.3
+            sentinel = str(tmp_path / f"inside-{trial}")
+            outcomes += pool.map(_hold, [(str(folder), sentinel, start)] * 8)
+    assert "overlap" not in outcomes
+    assert outcomes.count("held") >= 15  # at least one holder per trial, one at a time
+
+
+def test_a_reproduction_into_a_busy_folder_is_refused(tmp_path):
+    from relaxmpc.results import lock_folder
+
+    with lock_folder(tmp_path, "a test"):
+        done = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "reproduce", "--out", str(tmp_path)],
+                              capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"pid {os.getpid()}" in done.stderr and "reproduction" not in os.listdir(tmp_path)
+
+
+def test_the_run_cache_recomputes_edited_foreign_and_unsigned_entries(tmp_path):
+    import json
+
+    from relaxmpc.runs import Run, run_all
+
+    run = Run(rm.paper_scenario(duration=0.2), "distance", keep_log=True)
+    cache = tmp_path / "cache"
+    [(metrics, log)] = run_all([run], workers=1, progress=False, cache=cache)
+    [entry] = sorted(cache.glob("*.json"))
+    meta = json.loads(entry.read_text())
+    edits = []
+    edited = dict(meta, metrics={**meta["metrics"], "energy": 1.0})  # edited metrics
+    edits.append(edited)
+    other = dict(meta, run={**meta["run"], "strategy": "centroid"})  # another configuration's description
+    edits.append(other)
+    unsigned = {k: v for k, v in meta.items() if k != "mac"}
+    edits.append(unsigned)
+    for bad in edits:
+        entry.write_text(json.dumps(bad))
+        [(again, _)] = run_all([run], workers=1, progress=False, cache=cache)
+        assert again["energy"] == metrics["energy"] != 1.0
+    # an intact entry is used (and is what a fresh run gives)
+    stamp = entry.stat().st_mtime_ns
+    [(cached, cached_log)] = run_all([run], workers=1, progress=False, cache=cache)
+    assert entry.stat().st_mtime_ns == stamp  # read, not rewritten
+    untimed = [k for k in metrics if "time" not in k]
+    assert [cached[k] for k in untimed] == [metrics[k] for k in untimed]
+    assert np.array_equal(cached_log.inputs, log.inputs)
+    npz = entry.with_suffix(".npz")
+    data = dict(np.load(npz))
+    data["inputs"] = data["inputs"] + 1.0  # an edited log
+    np.savez(npz, **data)
+    [(_, again_log)] = run_all([run], workers=1, progress=False, cache=cache)
+    assert np.array_equal(again_log.inputs, log.inputs)
+
+
+@pytest.mark.parametrize("solver, field", [
+    ('method = "scpp"', "solver.method"),
+    ('method = "scp"\nbackend = "piqpp"', "solver.backend"),
+    ('method = "scp"\noptions = { max_iteratons = 5 }', "solver.options"),
+])
+def test_solver_typos_in_scenario_and_sweep_files_are_errors_before_any_sample(tmp_path, solver, field):
+    from relaxmpc.io import parse_toml
+    from relaxmpc.sim import scenario_from_dict
+
+    text = f"duration = 0.1\n[initial]\npositions = [[0, 0], [-1, 1], [-1, -1]]\n[solver]\n{solver}\n"
+    with pytest.raises(rm.InvalidInputError) as caught:
+        scenario_from_dict(parse_toml(text, "t"))
+    assert caught.value.field == field
+    sweep = tmp_path / "s.toml"
+    body = "[scenario.solver]\n" + solver + "\n"
+    sweep.write_text("duration = 0.3\n[grid]\nv_lim = [5.0]\n[scenario]\n" + body)
+    with pytest.raises(rm.InvalidInputError) as caught:
+        load_config(sweep)
+    assert caught.value.field.endswith(field)
+    # through the Python API, the loop refuses before its first sample
+    with pytest.raises(rm.InvalidInputError):
+        rm.simulate(rm.paper_scenario(duration=0.1), "distance", method="scpp")
+    with pytest.raises(rm.InvalidInputError, match="max_iteratons"):
+        rm.simulate(rm.paper_scenario(duration=0.1), "distance", solver_options={"max_iteratons": 5})
+
+
+def test_a_certificate_stage_killed_with_sigkill_resumes_with_what_it_finished(tmp_path):
+    import signal
+    import textwrap
+    import time
+
+    script = tmp_path / "stage.py"
+    script.write_text(textwrap.dedent(f"""
+        import relaxmpc as rm
+        from relaxmpc.paper import modes
+        log = rm.simulate(rm.paper_scenario(v_lim=5.0, duration=1.0), "distance")
+        modes.certify_runs({{5.0: log}}, {str(tmp_path / 'store.json')!r}, progress=False, workers=1)
+    """))
+    proc = subprocess.Popen([sys.executable, str(script)], stderr=subprocess.PIPE)
+    resume = tmp_path / ".cache" / "bounds"
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list(resume.glob("*.json"))) < 3:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    finished = len(list(resume.glob("*.json")))
+    assert finished >= 3 and not (tmp_path / "store.json").exists()
+    from relaxmpc.paper import modes
+
+    log = rm.simulate(rm.paper_scenario(v_lim=5.0, duration=1.0), "distance")
+    calls = []
+    original = modes.bound_sample
+
+    def counting(item):
+        calls.append(item)
+        return original(item)
+
+    import pytest as _pytest
+
+    with _pytest.MonkeyPatch.context() as mp:
+        mp.setattr(modes, "bound_sample", counting)
+        rows = modes.certify_runs({5.0: log}, tmp_path / "store.json", progress=False, workers=1)
+    assert len(rows) == 20 and len(calls) == 20 - finished  # only what was not finished
+    fresh = modes.certify_runs({5.0: log}, tmp_path / "other" / "store.json", progress=False, workers=1)
+    assert [r["lower_bound"] for r in rows] == [r["lower_bound"] for r in fresh]
+
+
+@pytest.mark.parametrize("value", ["max_robots=nan", "max_memory_gb=inf", "garbage", "max_robots=-3"])
+def test_a_malformed_limits_environment_is_one_line(value):
+    env = {**os.environ, "RELAXMPC_LIMITS": value}
+    done = subprocess.run([sys.executable, "-c", "import relaxmpc as rm; print(rm.limits.LIMITS.max_robots, "
+                           "rm.limits.LIMITS.max_memory_gb)"], capture_output=True, text=True, env=env, timeout=60)
+    assert done.returncode == 0 and done.stdout.split() == ["1000", "4.0"]
+    assert len(done.stderr.strip().splitlines()) == 1 and "RELAXMPC_LIMITS" in done.stderr
+    cli = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "solve", "nothing.json"], capture_output=True,
+                         text=True, env=env, timeout=60)
+    assert cli.returncode == 2 and len(cli.stderr.strip().splitlines()) == 1 and "RELAXMPC_LIMITS" in cli.stderr
+
+
+def test_no_writable_cache_or_home_still_imports_and_solves(tmp_path):
+    env = {**os.environ, "XDG_CACHE_HOME": "/proc/no-such-dir", "HOME": "/proc/no-such-home",
+           "RELAXMPC_JIT": "off"}
+    code = ("import relaxmpc as rm; from relaxmpc.paper import paper_problem; "
+            "r = rm.solve(paper_problem('distance'), method='scp-local'); print(r.status)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "optimal", done.stderr[-800:]

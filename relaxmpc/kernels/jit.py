@@ -9,6 +9,12 @@ lives where the installed package can write (``relaxmpc/kernels/__pycache__``), 
 user cache (``$XDG_CACHE_HOME/relaxmpc`` or ``~/.cache/relaxmpc``), or where
 ``RELAXMPC_CACHE_DIR`` says; pool and Dask workers on the machine share it. With no writable
 place the kernels are compiled in each process (a warning says so once).
+
+``RELAXMPC_JIT`` chooses when they compile: ``compile`` (the default: on first use, in the
+process that needs them), ``background`` (when this version is not compiled here yet, this
+process runs the kernels interpreted, the same algorithm in plain Python, while a background
+process compiles them for the next ones; what ``relaxmpc solve`` does) or ``off`` (always
+interpreted). The choice is made once per process, before the first kernel module loads.
 """
 
 from __future__ import annotations
@@ -132,9 +138,75 @@ else:
     _install_locator()
 
 
+MODES = ("compile", "background", "off")
+_MODE = os.environ.get("RELAXMPC_JIT", "compile")
+_INTERPRETED = _MODE == "off"
+
+
+def _kernels_loaded() -> bool:
+    return any(name.startswith("relaxmpc.kernels.") and name != __name__ for name in sys.modules)
+
+
+def interpreted() -> bool:
+    """Whether this process runs the kernels as plain Python."""
+    return _INTERPRETED or _njit is None
+
+
+def prefer_background_compile(marker: str = "scp") -> bool:
+    """For short commands: when ``marker``'s kernels are not compiled on this machine, run them
+    interpreted in this process and compile them in a background process (once; a second
+    command meanwhile does not start another). Returns whether this process runs interpreted.
+    Does nothing when a kernel module is already loaded or ``RELAXMPC_JIT`` is ``compile`` or
+    ``off`` by choice of the user."""
+    global _INTERPRETED
+    if _njit is None or _INTERPRETED:
+        return True
+    chosen = os.environ.get("RELAXMPC_JIT")
+    if chosen == "compile" or _kernels_loaded() or compiled(marker):
+        return False
+    root = cache_root()
+    if root is None:
+        return False
+    _INTERPRETED = True
+    busy = root / f"{marker}.compiling"
+    import subprocess
+    import time
+
+    try:
+        fd = os.open(busy, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:  # another command started it; a stale mark (over 15 min) is replaced
+        try:
+            fresh = time.time() - busy.stat().st_mtime < 900
+        except OSError:
+            fresh = False
+        if fresh:
+            _say(f"relaxmpc: the {marker.upper()} kernels are compiling in the background; this process runs "
+                 "them interpreted (the same algorithm, slower)")
+            return True
+        busy.unlink(missing_ok=True)
+        try:
+            fd = os.open(busy, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return True
+    os.close(fd)
+    env = {**os.environ, "RELAXMPC_JIT": "compile"}
+    subprocess.Popen([sys.executable, "-m", "relaxmpc.warmup", "--mark", str(busy)], env=env,
+                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                     start_new_session=True)
+    _say(f"relaxmpc: compiling the {marker.upper()} kernels in the background (once per machine, about 1-2 "
+         f"minutes of CPU; cached in {root}); this process runs them interpreted (the same algorithm, slower)")
+    _ANNOUNCED.add(marker)
+    return True
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def njit(*args, **kwargs):
-    """``numba.njit(cache=True, error_model="numpy", ...)``; the identity without Numba."""
-    if _njit is None:
+    """``numba.njit(cache=True, error_model="numpy", ...)``; the identity without Numba or when
+    this process runs the kernels interpreted (:func:`prefer_background_compile`)."""
+    if _njit is None or _INTERPRETED:
         if args and callable(args[0]):
             return args[0]
         return lambda f: f
@@ -159,7 +231,7 @@ _MARKED: set = set()
 
 def mark_compiled(marker: str) -> None:
     """Record that ``marker``'s kernels are compiled and cached (once per process)."""
-    if marker in _MARKED:
+    if marker in _MARKED or interpreted():
         return
     _MARKED.add(marker)
     root = cache_root()
@@ -175,9 +247,13 @@ _ANNOUNCED: set = set()
 
 def announce(marker: str, what: str, seconds: str) -> None:
     """Print one line the first time ``marker``'s kernels compile on this machine."""
-    if marker in _ANNOUNCED or compiled(marker):
+    if marker in _ANNOUNCED or compiled(marker) or interpreted():
         return
     _ANNOUNCED.add(marker)
     where = cache_root()
     print(f"relaxmpc: compiling {what} for this machine (once, about {seconds}; cached in "
           f"{where if where else 'no folder: every process'})", file=sys.stderr, flush=True)
+
+
+if _MODE == "background":
+    prefer_background_compile()

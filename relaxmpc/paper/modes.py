@@ -7,7 +7,10 @@ J itself, ``(J - LB) / |J|``) of that bound counted.
 Every bound counted is computed by the run that counts it (``relaxmpc reproduce``: Shor-RLT, ~0.1 s a
 sample; ``relaxmpc reproduce --certify``: also moment2, ~40 s a sample with Clarabel). They are
 recorded in ``table2_certificates.json`` beside the tables, one entry per (v_lim, sample) with the
-SHA-256 of the problem's complete data; the record is written, never read back as proof.
+SHA-256 of the problem's complete data; the record is written, never read back as proof. While a
+stage runs, each finished bound is also kept in ``.cache/bounds`` beside the record, signed with
+this user's key (:func:`relaxmpc.runs.store_signed`), so that a killed stage resumes with what it
+had finished; ``relaxmpc reproduce`` removes that folder when it is done.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from ..metrics import handedness_flips, max_input_change, orientation_flips
 from ..relaxations import bound
 from ..relaxations.along import logged_problem, sample_data
 from ..relaxations.result import CERTIFY_GAP as GAP  # relative gap certifying a sample's J
-from ..runs import Run, run_all
+from ..runs import Run, load_signed, run_all, store_signed
 
 MODES = ("warm-start", "multi-start", "certified")
 V_LIMS = (5.0, 2.3)
@@ -114,9 +117,23 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
             transient = k_conv is None or k < k_conv
             samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"])))
 
+    resume = Path(path).parent / ".cache" / "bounds"  # signed, per problem: a killed stage resumes
+
+    def cached(i, relaxation):
+        return resume / f"{samples[i][3]['problem_sha256']}-{relaxation}.json"
+
     def run_jobs(todo, relaxation, desc):
+        kept = []
+        for i in todo:
+            record = load_signed(cached(i, relaxation))
+            if record is not None and record.get("problem_sha256") == samples[i][3]["problem_sha256"]:
+                samples[i][3]["bounds"][relaxation] = record["bound"]
+            else:
+                kept.append(i)
+        todo = kept
         if not todo:
             return
+        resume.mkdir(parents=True, exist_ok=True)
         bar = None
         if progress and sys.stderr.isatty():
             from tqdm import tqdm
@@ -124,7 +141,10 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
             bar = tqdm(total=len(todo), desc=desc, unit="bound")
 
         def keep(j, out):
-            samples[todo[j]][3]["bounds"].update(out)
+            i = todo[j]
+            samples[i][3]["bounds"].update(out)
+            store_signed(cached(i, relaxation), {"problem_sha256": samples[i][3]["problem_sha256"],
+                                                 "bound": out[relaxation]})
             if bar:
                 bar.update()
         try:

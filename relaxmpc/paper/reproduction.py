@@ -159,10 +159,17 @@ def reproduce(out: Path, workers: int | None = None, progress: bool = True, cert
     Finished runs are cached in ``out/.cache`` while the command runs, so a killed reproduction
     resumes; the cache is removed when everything is written.
     """
+    from ..results import lock_folder
+
+    out = output_folder(out)
+    with lock_folder(out, "a reproduction"):
+        return _reproduce(out, workers, progress, certify)
+
+
+def _reproduce(out: Path, workers, progress: bool, certify: bool) -> dict:
     from ..studies import plotting
     from .report import write_reports
 
-    out = output_folder(out)
     cache = out / ".cache"
     rows, logs = main_runs(workers, progress, cache)
     write_csv(out / "table2.csv", rows, TABLE2_COLUMNS)

@@ -90,6 +90,37 @@ class SimulationLog:
         return table_text(rows, ["k", "t"] + pos + inp + ["formation_error_m"] + keys, digits=10)
 
 
+class _BadChoice(Exception):
+    def __init__(self, error: Exception):
+        super().__init__(str(error))
+        self.error = error
+
+
+def check_solver_choice(method, backend, options: dict, where: str = "") -> None:
+    """A closed loop's method, backend and options exist: an :class:`InvalidInputError` naming
+    ``{where}solver.method``, ``.backend`` or ``.options`` otherwise (checked before the first
+    sample, so that a typo is never a run of fallbacks). ``method`` None: only the backend."""
+    from ..qp import ROUTES
+
+    entry = METHODS.lookup(method, f"{where}solver.method") if isinstance(method, str) else None
+    if backend is not None:
+        ROUTES.lookup(backend, f"{where}solver.backend")
+    if entry is not None:
+        try:
+            entry.make_settings({k: v for k, v in options.items() if k not in ("workspace", "initial_guess")})
+        except InvalidInputError as exc:
+            raise InvalidInputError(f"{where}solver.options", exc.problem) from None
+
+
+def _check_choice(method, backend, options: dict) -> None:
+    from ..errors import RelaxmpcError
+
+    try:
+        check_solver_choice(method, backend, options)
+    except RelaxmpcError as exc:
+        raise _BadChoice(exc) from None
+
+
 def _solve_mode_options(method, options: dict, mode: str) -> None:
     """What the scenario's solve mode asks of the method: in ``"warm-start"`` mode one start from
     the warm start (``starts=1``, for methods that count starts), in ``"multi-start"`` mode the
@@ -256,6 +287,8 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
             if first_method is None:
                 first_method = method or default_method(problem)
                 _solve_mode_options(first_method, options, mode)
+                if solve_fn is solve:
+                    _check_choice(first_method, backend, options)
             result = solve_fn(problem, method=method, backend=backend, **options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
             # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent
@@ -264,6 +297,8 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
                           qp_iterations=int(result.qp_iterations), solve_time=time.perf_counter() - started,
                           qp_time=float(result.solve_time), fallback=False)
             leader_now = Rot @ problem.leader_inputs[0]
+        except _BadChoice as exc:  # a misspelled method, backend or option: no sample can run
+            raise exc.error from None
         except Exception as exc:  # a crashed solve must not stop the loop
             status, U = "solver_error", np.full((Nc, N - 1, 2), np.nan)
             message = f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:300]

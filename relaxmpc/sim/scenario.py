@@ -386,6 +386,10 @@ def scenario_from_dict(data: dict, where: str = "") -> Scenario:
         raise InvalidInputError(f"{where}strategy", "must be a string")
     if fields.get("name") is not None and not isinstance(fields.get("name"), str):
         raise InvalidInputError(f"{where}name", "must be a string")
+    if solver:
+        from .loop import check_solver_choice  # a typo is an error naming it, before any sample runs
+
+        check_solver_choice(fields.get("method"), fields.get("backend"), fields.get("solver_options", {}), where)
     try:
         return Scenario(**fields)
     except TypeError as exc:

@@ -8,7 +8,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ..errors import InvalidInputError
 from ..modelling.constraints import InputLimits
@@ -90,6 +89,8 @@ def solve_slsqp(problem, request) -> SolveResult:
             raise StopIteration
 
     t0 = time.perf_counter()
+    from scipy.optimize import minimize  # loaded on use: 0.2 s of every start-up otherwise
+
     sol = minimize(problem.objective, z0, jac=lambda z: np.asarray(problem.gradient(z)).reshape(-1), method="SLSQP",
                    bounds=bounds, constraints=constraints, callback=record,
                    options={"maxiter": settings.max_iterations, "ftol": settings.tolerance})

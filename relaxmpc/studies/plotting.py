@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -140,29 +142,41 @@ def sensitivity_figure(rows: list[dict]):
     return fig
 
 
+def _savefig(fig, path, **kwargs) -> None:
+    """``fig.savefig`` into a fresh, unpredictable temporary file of the target's folder (created
+    with O_EXCL, so a planted symlink is never followed), then renamed over the target."""
+    import os
+    import tempfile
+
+    from ..io import UMASK
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format=path.suffix.lstrip("."), **kwargs)
+        os.chmod(tmp, 0o666 & ~UMASK)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def save(fig, stem) -> list[str]:
     """Save ``stem.png`` (200 dpi) and ``stem.pdf`` (vector); returns the file names."""
-    from pathlib import Path
-
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     names = []
     for ext in ("png", "pdf"):
-        tmp = stem.with_name(f".{stem.name}.tmp.{ext}")
-        fig.savefig(tmp, metadata={"CreationDate": None} if ext == "pdf" else {"Software": None})
-        tmp.replace(stem.with_suffix(f".{ext}"))
-        names.append(stem.with_suffix(f".{ext}").name)
+        target = stem.with_suffix(f".{ext}")
+        _savefig(fig, target, metadata={"CreationDate": None} if ext == "pdf" else {"Software": None})
+        names.append(target.name)
     plt.close(fig)
     return names
 
 
 def save_png(fig, path) -> None:
-    """Save one PNG atomically (temporary file, then rename)."""
-    from pathlib import Path
-
+    """Save one PNG atomically (a fresh temporary file, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, metadata={"Software": None})
-    tmp.replace(path)
+    _savefig(fig, path, metadata={"Software": None})
     plt.close(fig)

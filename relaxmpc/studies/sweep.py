@@ -180,7 +180,14 @@ def config_from_dict(data: dict, name: str = "sweep", plugins: list[str] | tuple
     # the base scenario and the duration, checked by building the first case's scenario
     first = {**DEFAULTS, **{k: v[0] for k, v in parsed.items()}, "repetition": 0, "seed": 0,
              "duration": duration, "initial_offset": offset, "scenario": scenario}
-    scenario_for(first)
+    base = scenario_for(first)
+    from ..sim.loop import check_solver_choice
+
+    # the solver section of [scenario] with every method and backend of the grid: a typo is an
+    # error here, before any case runs
+    for m in [m for m in parsed.get("method", []) if m] or [base.method]:
+        for b in [b for b in parsed.get("backend", []) if b] or [base.backend]:
+            check_solver_choice(m, b, base.solver_options, where="scenario.")
     return config
 
 
@@ -279,13 +286,21 @@ def _matches(row: dict, case: dict, code: str) -> bool:
 
 
 def _check_folder(out: Path, config: SweepConfig) -> None:
+    """A folder is new (nothing of a sweep in it), or holds this very configuration: a folder with
+    results but no valid ``config.json`` is refused, never overwritten."""
     path = out / "config.json"
     if not path.exists():
+        if (out / "results.csv").exists():
+            raise InvalidInputError("--out", f"{str(out)!r} holds sweep results without their config.json; "
+                                             "use a new folder (nothing was changed)")
         return
     try:
         previous = parse_json(read_text(path), str(path))
-    except InvalidInputError:
-        return
+    except InvalidInputError as exc:
+        raise InvalidInputError("--out", f"{str(out)!r}: its config.json is not valid ({exc.problem[:80]}); use a "
+                                         "new folder (nothing was changed)") from None
+    if not isinstance(previous, dict):
+        raise InvalidInputError("--out", f"{str(out)!r}: its config.json is not a sweep configuration")
     if previous != json.loads(dumps(config.describe())):
         raise InvalidInputError("--out", f"{str(out)!r} holds the results of another configuration "
                                          f"({previous.get('name', '?')!r}); use a new folder")
