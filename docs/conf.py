@@ -6,6 +6,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "docs" / "_ext"))  # gallery_reset
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("RELAXMPC_EXAMPLES_QUICK", "1")  # the gallery runs the examples' short versions
 
@@ -37,6 +38,7 @@ extensions = [
     "sphinx_gallery.gen_gallery",
     "sphinxarg.ext",
     "myst_parser",
+    "spec_links",  # docs/_ext: every "SPEC §N" links to the specification page
 ]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
@@ -47,13 +49,15 @@ autosummary_generate = True
 autodoc_default_options = {"members": True, "undoc-members": False, "show-inheritance": True,
                            "ignore-module-all": True}  # each name documented where it is defined
 autodoc_member_order = "bysource"
-autodoc_typehints = "description"
+autodoc_typehints = "none"  # types are given, with units and shapes, in the docstrings
 autodoc_mock_imports = []
 napoleon_numpy_docstring = True
 napoleon_google_docstring = False
 napoleon_use_rtype = False
 napoleon_use_ivar = True  # "Attributes" sections as fields: no second description of dataclass fields
-suppress_warnings = ["autosummary.import_cycle", "ref.python", "docutils", "autodoc.duplicate_object"]
+napoleon_use_param = False  # "name (type) -- description": one entry per parameter
+napoleon_use_keyword = False
+nitpicky = True  # every cross-reference must resolve; nothing is suppressed
 
 sphinx_gallery_conf = {
     "examples_dirs": str(ROOT / "examples"),
@@ -67,6 +71,10 @@ sphinx_gallery_conf = {
     "matplotlib_animations": False,
     "image_scrapers": ("matplotlib",),
     "abort_on_example_error": True,
+    # each example runs in a fresh registry state: what an example registers (its own method,
+    # relaxation, ...) does not leak into the API reference or the next example
+    "reset_modules": ("matplotlib", "gallery_reset.restore_registries"),
+    "reset_modules_order": "both",
 }
 
 html_theme = "furo"

@@ -90,6 +90,16 @@ class Registry(Mapping[str, T], Generic[T]):
             raise InvalidInputError(field, self.missing(name))
         return self._entries[name]
 
+    def snapshot(self) -> dict[str, T]:
+        """The entries as they are now (for :meth:`restore`)."""
+        return dict(self._entries)
+
+    def restore(self, snapshot: dict[str, T]) -> None:
+        """Put the entries back as :meth:`snapshot` found them (what was registered since is
+        removed): runs of examples or tests that register parts leave no trace."""
+        self._entries.clear()
+        self._entries.update(snapshot)
+
     def names(self) -> list[str]:
         """The registered names, sorted."""
         return sorted(self._entries)

@@ -41,6 +41,7 @@ def warm_up() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``python -m relaxmpc.warmup`` command (``--mark FILE``: remove FILE when done)."""
     parser = argparse.ArgumentParser(prog="python -m relaxmpc.warmup", description=__doc__.splitlines()[0])
     parser.add_argument("--mark", default=None, help="a file to remove when done (the 'compiling' mark)")
     args = parser.parse_args(argv)

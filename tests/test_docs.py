@@ -51,18 +51,78 @@ def test_every_public_name_has_a_docstring():
     assert not missing, f"{len(missing)} public names without a docstring: {missing}"
 
 
-def python_blocks(path: Path) -> list[str]:
-    return re.findall(r"```python\n(.*?)```", path.read_text(), re.S)
+GUIDE_PAGES = ["README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").rglob("*.md")
+                                    if "_generated" not in p.parts)]
+SLOW_PAGES = {"README.md"}  # its block computes a moment2 bound (about a minute): run with -m study
+NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?%?$", re.I)
 
 
-@pytest.mark.parametrize("page", ["README.md", "docs/guide/getting-started.md", "docs/guide/extending.md"])
-def test_guide_code_runs(page):
-    """Self-contained snippets (those that import relaxmpc) run as written."""
-    blocks = [b for b in python_blocks(ROOT / page) if b.startswith("import relaxmpc as rm") or
-              b.startswith("import numpy as np\nimport relaxmpc as rm")]
-    assert blocks, page
-    namespace: dict = {}
-    exec(compile(blocks[0], page, "exec"), namespace)
+def guide_blocks(path: Path) -> list[tuple[str, str | None]]:
+    """Each ```python block of a page with the ```text block right after it (what it prints)."""
+    text = path.read_text()
+    return [(m.group(1), m.group(2)) for m in
+            re.finditer(r"```python\n(.*?)```\n(?:\s*```text\n(.*?)```)?", text, re.S)]
+
+
+def _same_token(shown: str, printed: str) -> bool:
+    """A printed token matches what the page shows: words exactly; numbers to the digits shown
+    (one unit of the last shown digit, or 1 % for numbers shown in %, e, or 3 significant digits)."""
+    if shown == printed:
+        return True
+    if not (NUMBER.match(shown) and NUMBER.match(printed)):
+        return False
+    a, b = float(shown.rstrip("%")), float(printed.rstrip("%"))
+    mantissa = shown.lower().split("e")[0].rstrip("%")
+    decimals = len(mantissa.split(".")[1]) if "." in mantissa else 0
+    if "e" in shown.lower():
+        exponent = int(shown.lower().split("e")[1])
+        return abs(a - b) <= 10.0 ** (exponent - decimals) * 1.01
+    return abs(a - b) <= 10.0 ** (-decimals) * 1.01
+
+
+def same_output(shown: str, printed: str) -> bool:
+    """Whether a block printed what its page shows (token by token, numbers to the shown digits)."""
+    want, got = shown.split(), printed.split()
+    return len(want) == len(got) and all(_same_token(w, g) for w, g in zip(want, got))
+
+
+def test_the_output_check_is_strict_where_it_should_be():
+    assert same_output("optimal J = 49.0153", "optimal J = 49.0153")
+    assert same_output("gap 7e-07", "gap 8e-07") and not same_output("gap 7e-07", "gap 3e-06")
+    assert not same_output("optimal J = 49.0153", "optimal J = 49.0161")
+    assert not same_output("optimal", "infeasible") and not same_output("1 2", "1 2 3")
+    assert same_output("100%", "100%") and same_output("(4, 2, 2)", "(4, 2, 2)")
+
+
+@pytest.mark.parametrize("page", [pytest.param(p, marks=pytest.mark.study) if p in SLOW_PAGES else p
+                                  for p in GUIDE_PAGES])
+def test_guide_pages_code_is_complete_and_shown_with_its_output(page, capsys, monkeypatch, tmp_path):
+    """Every python block of a guide page runs on its own, in a fresh namespace, and prints what
+    the ```text block after it shows; no code line is wider than 88 columns."""
+    blocks = guide_blocks(ROOT / page)
+    for code, shown in blocks:
+        assert max(map(len, code.splitlines()), default=0) <= 88, (page, code)
+        assert shown is not None, f"{page}: a python block without the ```text block of its output:\n{code}"
+        monkeypatch.chdir(tmp_path)
+        from relaxmpc.registry import Registry  # noqa: F401  (a block may register parts: restored below)
+
+        snapshots = _registry_snapshots()
+        try:
+            exec(compile(code, page, "exec"), {"__name__": "__guide__"})
+        finally:
+            for registry, snapshot in snapshots:
+                registry.restore(snapshot)
+        printed = capsys.readouterr().out
+        assert same_output(shown, printed), f"{page}: shows\n{shown}\nprints\n{printed}"
+
+
+def _registry_snapshots():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gallery_reset", ROOT / "docs" / "_ext" / "gallery_reset.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return [(r, r.snapshot()) for r in module._registries()]
 
 
 def test_the_site_checker_finds_broken_references(tmp_path):

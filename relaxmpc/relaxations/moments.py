@@ -305,7 +305,7 @@ def sos_problem(relaxation: MomentRelaxation):
     return problem, lam, [Q for Q, _ in moment], [Q for Q, _ in local], coefficients
 
 
-MOMENT_CERTIFY_TOL = 1e-5  # relative cost of making the SOS certificate exact, to call it certified
+MOMENT_ACCURATE_TOL = 1e-5  # relative cost of making the SOS certificate exact, under which the solve was accurate
 
 
 def bound_moment2(problem: DistanceMPC, relaxation: str = "moment2", solver: str = "clarabel") -> BoundResult:
@@ -334,7 +334,12 @@ def bound_moment2(problem: DistanceMPC, relaxation: str = "moment2", solver: str
     dual = float(lam.value)
     converged = prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
     correction = dual - lower
-    certified = converged and correction <= MOMENT_CERTIFY_TOL * max(1.0, abs(dual))
+    # the corrected bound is valid whatever the solver's accuracy (module docstring): it certifies
+    # whenever the SDP solve converged and gave finite dual matrices; a large correction only
+    # means a looser bound (Clarabel 0.11 needs ~4e-5 relative on the paper's t = 0 problem, where
+    # earlier releases needed ~1e-8), and the message says so
+    certified = bool(converged and np.isfinite(lower))
+    accurate = correction <= MOMENT_ACCURATE_TOL * max(1.0, abs(dual))
     candidate = cand_j = None
     y = coefficients.dual_value
     if y is not None and abs(y[0]) > 0:
@@ -349,4 +354,6 @@ def bound_moment2(problem: DistanceMPC, relaxation: str = "moment2", solver: str
     return BoundResult(max(lower, 0.0), "optimal" if certified else "inaccurate", elapsed, certified, "moment2",
                        solver, primal_objective=np.nan, dual_objective=dual, accuracy=accuracy,
                        candidate=candidate, candidate_objective=np.nan if cand_j is None else cand_j,
-                       message="" if certified else "not certified: the SOS certificate needed a large correction")
+                       message=("" if accurate else f"the SOS certificate needed a correction of {correction:.3g} "
+                                "(the bound is that much looser than the solver's)") if certified
+                       else f"not certified: the SDP solve ended {prob.status}")
