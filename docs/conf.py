@@ -39,6 +39,7 @@ extensions = [
     "sphinxarg.ext",
     "myst_parser",
     "spec_links",  # docs/_ext: every "SPEC §N" links to the specification page
+    "type_words",  # docs/_ext: type words of docstrings are text; a missing relaxmpc.* target still warns
 ]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
@@ -78,7 +79,7 @@ sphinx_gallery_conf = {
 }
 
 html_theme = "furo"
-html_title = "relaxmpc"
+html_title = f"relaxmpc {release}"
 html_static_path = ["_static"]
 
 
@@ -104,3 +105,37 @@ def _methods_table() -> str:
 GENERATED = Path(__file__).resolve().parent / "guide" / "_generated"
 GENERATED.mkdir(exist_ok=True)
 (GENERATED / "methods.md").write_text(_methods_table())
+
+
+# ---------------------------------------------------------------------------- one entry per object
+def _api_objects() -> set:
+    """(module, name) of every object the API page documents under its public name."""
+    import importlib
+    import re
+
+    out = set()
+    text = (Path(__file__).parent / "api.md").read_text()
+    for path in re.findall(r"^\.\. auto(?:class|function|data):: (relaxmpc[\w.]*)", text, re.M):
+        module, _, name = path.rpartition(".")
+        obj = getattr(importlib.import_module(module), name)
+        out.add((getattr(obj, "__module__", None), getattr(obj, "__qualname__", name)))
+    return out
+
+
+_API = None
+
+
+def _skip_reexported(app, what, name, obj, skip, options):
+    """A module page leaves out the objects the API page documents under their public name: each
+    object has one entry, which references by either path reach (autodoc records the defining
+    module's path as the entry's canonical name)."""
+    global _API
+    if _API is None:
+        _API = _api_objects()
+    if (getattr(obj, "__module__", None), getattr(obj, "__qualname__", None)) in _API:
+        return True
+    return None
+
+
+def setup(app):
+    app.connect("autodoc-skip-member", _skip_reexported)

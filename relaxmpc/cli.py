@@ -170,7 +170,7 @@ def _sizes(text: str | None):
 
 
 def cmd_compare(args) -> int:
-    from .studies.compare import compare, parse_methods, skipped, summary_table
+    from .studies.compare import compare, parse_methods, refused, skipped, summary_table
 
     entries = parse_methods(args.methods)
     _check_relaxation(args.bounds)
@@ -180,6 +180,8 @@ def cmd_compare(args) -> int:
         print(f"{t['method']:>14} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
               f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "
               f"iterations {t['median_iterations']:.0f}")
+    for r in refused(args.out):
+        print(f"left out {r['entry']}: {' '.join(r['reason'].split())[:160]}")
     print(f"wrote {args.out}/results.csv, summary.md, profile.png, convergence.png")
     bad = [s for s in skipped(args.out) if s["field"] not in {e.label for e in entries}]
     if bad:
@@ -250,66 +252,80 @@ def build_parser() -> argparse.ArgumentParser:
     _plugin_option(parser, "global_plugin")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
-    p = sub.add_parser("simulate", help="run a closed-loop scenario and print its metrics")
+    p = sub.add_parser("simulate", help="run a closed-loop scenario and print its metrics",
+                       epilog="example: relaxmpc simulate --strategy distance --v-lim 2.3 --json")
     p.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
     p.add_argument("--strategy", default=None, help="distance, centroid, absolute, or a registered strategy")
     p.add_argument("--v-lim", type=_positive_float, default=None, help="input limit (m/s)")
-    p.add_argument("--method", default=None)
-    p.add_argument("--backend", default=None)
+    p.add_argument("--method", default=None, help="the MPC's solve method (default: the strategy's, "
+                                                  "scp for distance, qp for centroid); see relaxmpc.METHODS")
+    p.add_argument("--backend", default=None, help="the QP route of SCP and qp (default: the fastest that "
+                                                   "accepts the problem); see relaxmpc.qp.ROUTES")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", default=None, help="write log.csv and metrics.json here")
     p.add_argument("--bounds", default=None, help="also bound the distance MPC every --bound-every samples")
-    p.add_argument("--bound-every", type=_positive_int, default=10)
+    p.add_argument("--bound-every", type=_positive_int, default=10, metavar="K",
+                   help="samples between two bounds with --bounds (default 10)")
     _plugin_option(p)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("solve", help="solve one relaxmpc-instance/1 file")
-    p.add_argument("file")
-    p.add_argument("--method", default=None)
-    p.add_argument("--backend", default=None)
+    p = sub.add_parser("solve", help="solve one relaxmpc-instance/1 file",
+                       epilog="example: relaxmpc solve inst/0001.json --method scp-local --json")
+    p.add_argument("file", help="a relaxmpc-instance/1 JSON file (relaxmpc instances generate writes them)")
+    p.add_argument("--method", default=None, help="a registered method (default scp for distance problems, "
+                                                  "qp for centroid problems)")
+    p.add_argument("--backend", default=None, help="the QP route (default: the fastest that accepts the problem)")
     p.add_argument("--time-limit", type=_positive_float, default=None, help="seconds (iterative methods)")
     p.add_argument("--json", action="store_true", help="print a relaxmpc-result/1 object")
     p.add_argument("--require-rigid", action="store_true", help="a non-rigid formation graph is an error")
     _plugin_option(p)
     p.set_defaults(func=cmd_solve)
 
-    p = sub.add_parser("instances", help="instance sets for solver comparisons")
-    isub = p.add_subparsers(dest="action", parser_class=_Parser, required=True)
-    g = isub.add_parser("generate", help="write seeded instance files and a manifest")
-    g.add_argument("--out", required=True)
+    p = sub.add_parser("instances", help="instance sets for solver comparisons",
+                       epilog="example: relaxmpc instances generate --out inst")
+    isub = p.add_subparsers(dest="action", parser_class=_Parser, required=True, help="what to do: generate")
+    g = isub.add_parser("generate", help="write seeded instance files and a manifest",
+                        epilog="example: relaxmpc instances generate --out inst --family transient --sizes 3,20")
+    g.add_argument("--out", required=True, help="the folder of the instance files and manifest.csv")
     g.add_argument("--family", choices=["steady", "transient"], default="steady",
                    help="closed-loop states of the paper scenarios, or hard transient states of large fleets")
     g.add_argument("--sizes", default=None, help="fleet sizes of the transient family (default 3,...,200)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="the seed of every random choice (default 0)")
     g.add_argument("--every", type=_positive_int, default=25, help="sample every k-th closed-loop step")
     g.add_argument("--random-starts", type=int, default=2, help="random initial placements per fleet size")
     g.add_argument("--cold", type=int, default=24, help="cold random problems per fleet size")
     _plugin_option(g)
     g.set_defaults(func=cmd_instances)
 
-    p = sub.add_parser("compare", help="run methods on an instance set against an IPOPT reference")
-    p.add_argument("--instances", required=True)
-    p.add_argument("--methods", default=None, help="comma list of method[:backend] (default: all)")
-    p.add_argument("--out", required=True)
+    p = sub.add_parser("compare", help="run methods on an instance set against an IPOPT reference",
+                       epilog="example: relaxmpc compare --instances inst --out cmp --methods scp,scp-local,ipopt")
+    p.add_argument("--instances", required=True, help="a folder of instance files (with a manifest.csv)")
+    p.add_argument("--methods", default=None, help="comma list of method[:backend] (default: every registered "
+                                                   "method that accepts the instances; the skipped ones are "
+                                                   "printed)")
+    p.add_argument("--out", required=True, help="the folder of results.csv, summary.md and the figures (resumed)")
     p.add_argument("--limit", type=_positive_int, default=None, help="only the first K instances")
     p.add_argument("--bounds", default=None, help="add lower bounds and certified gaps (a registered relaxation)")
     _plugin_option(p)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("bench", help="time the methods on closed-loop instances of several fleet sizes")
+    p = sub.add_parser("bench", help="time the methods on closed-loop instances of several fleet sizes",
+                       epilog="example: relaxmpc bench --family extended --sizes 3,20 --out bench-ext")
     p.add_argument("--family", choices=["steady", "transient", "extended"], default="steady",
                    help="instances: closed-loop steady states, transient fleets, or the paper problem and each "
                         "extension of examples/ on both (default steady)")
     p.add_argument("--sizes", default=None, help="fleet sizes (default: steady 3,5,10,20,50; transient 3,...,200; "
                                                  "extended 3,20,50,100)")
     p.add_argument("--methods", default=None, help="extra method[:backend] entries to time (e.g. a plug-in's)")
-    p.add_argument("--out", default="bench")
+    p.add_argument("--out", default="bench", help="the folder of bench.csv and the report (default bench)")
     _plugin_option(p)
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("sweep", help="run a Monte Carlo sweep (TOML) on a local pool or a Dask cluster")
-    p.add_argument("config")
-    p.add_argument("--out", required=True)
+    p = sub.add_parser("sweep", help="run a Monte Carlo sweep (TOML) on a local pool or a Dask cluster",
+                       epilog="example: relaxmpc sweep experiments/monte_carlo.toml --out mc --workers 2")
+    p.add_argument("config", help="a sweep TOML file (grid, repetitions, seed, [scenario]); it runs no code")
+    p.add_argument("--out", required=True, help="the folder of results.csv and config.json (resumed when the "
+                                                "configuration is the same)")
     p.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786 or tls://...")
     p.add_argument("--tls-ca-file", default=None, help="TLS: the cluster's CA certificate (with tls://)")
@@ -318,12 +334,14 @@ def build_parser() -> argparse.ArgumentParser:
     _plugin_option(p)
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("sweep-report", help="summary tables and figures of a sweep")
-    p.add_argument("dir")
+    p = sub.add_parser("sweep-report", help="summary tables and figures of a sweep",
+                       epilog="example: relaxmpc sweep-report mc")
+    p.add_argument("dir", help="a sweep's --out folder")
     p.set_defaults(func=cmd_sweep_report)
 
-    p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures")
-    p.add_argument("--out", default="paper_figs")
+    p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures",
+                       epilog="example: relaxmpc reproduce --out paper_figs --workers 2")
+    p.add_argument("--out", default="paper_figs", help="where the tables and figures go (default paper_figs)")
     p.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
     p.add_argument("--certify", action="store_true",
                    help="recompute the moment2 certificates of table2_modes (slow) instead of using the committed ones")

@@ -4,7 +4,7 @@ Every request is sized before work starts: a problem's fleet, horizons and varia
 them an estimate of the largest arrays any method builds), a file's size, a sweep's number of
 cases. What exceeds a limit raises :class:`~relaxmpc.errors.ResourceLimitError` (exit code 2 on the
 command line) naming the field and the limit. The limits are overridable: in Python with
-:func:`set_limits` (or the :func:`limits` context manager), on the command line and in worker
+:func:`~relaxmpc.set_limits` (or the :func:`limits` context manager), on the command line and in worker
 processes with the environment variable ``RELAXMPC_LIMITS``, e.g.
 ``RELAXMPC_LIMITS="max_robots=5000,max_memory_gb=16"``.
 """
@@ -86,7 +86,7 @@ def set_limits(**changes) -> Limits:
 
 @contextlib.contextmanager
 def limits(**changes):
-    """Temporarily changed limits (a context manager around :func:`set_limits`)."""
+    """Temporarily changed limits (a context manager around :func:`~relaxmpc.set_limits`)."""
     previous = set_limits(**changes)
     try:
         yield LIMITS

@@ -10,13 +10,17 @@ import numpy as np
 from .modelling.formation import Formation
 
 
-def formation_error(positions: np.ndarray, formation: Formation) -> np.ndarray:
-    """``e(t) = max_e | ||x_e(t)|| - d*_e |`` for positions of shape (..., N, 2) (metres)."""
+def formation_error(positions: np.ndarray, formation: Formation, targets: np.ndarray | None = None) -> np.ndarray:
+    """``e(t) = max_e | ||x_e(t)|| - d*_e(t) |`` for positions of shape (..., N, 2) (metres), on
+    the formation's edges; ``targets`` (..., n_edges) are the distances each sample aimed at (a
+    time-varying formation; default the formation's own). The closed loop measures the points
+    the MPC regulates (``plant.positions``: the robots, or their look-ahead points)."""
     p = np.asarray(positions, dtype=float)
     ii = [e[0] for e in formation.graph.edges]
     jj = [e[1] for e in formation.graph.edges]
     lengths = np.linalg.norm(p[..., jj, :] - p[..., ii, :], axis=-1)
-    return np.max(np.abs(lengths - formation.distances), axis=-1)
+    d = formation.distances if targets is None else np.asarray(targets, dtype=float)
+    return np.max(np.abs(lengths - d), axis=-1)
 
 
 def convergence_index(error: np.ndarray, epsilon: float = 0.05) -> int | None:

@@ -12,7 +12,7 @@ T = TypeVar("T")
 
 
 class Registry(Mapping[str, T], Generic[T]):
-    """A mapping from names to entries of one kind, filled with :meth:`register`.
+    """A mapping from names to entries of one kind, filled with ``register``.
 
     Parameters
     ----------
@@ -76,7 +76,7 @@ class Registry(Mapping[str, T], Generic[T]):
         return text
 
     def get_entry(self, name: str) -> T:
-        """The entry called ``name``; an unknown name raises :class:`SolverNotFoundError`
+        """The entry called ``name``; an unknown name raises :class:`~relaxmpc.SolverNotFoundError`
         listing the available ones."""
         try:
             return self._entries[name]
@@ -84,18 +84,18 @@ class Registry(Mapping[str, T], Generic[T]):
             raise SolverNotFoundError(self.missing(name)) from None
 
     def lookup(self, name, field: str) -> T:
-        """The entry called ``name``; an unknown name is an :class:`InvalidInputError` naming
+        """The entry called ``name``; an unknown name is an :class:`~relaxmpc.InvalidInputError` naming
         ``field`` (input from a file or the command line)."""
         if not isinstance(name, str) or name not in self._entries:
             raise InvalidInputError(field, self.missing(name))
         return self._entries[name]
 
     def snapshot(self) -> dict[str, T]:
-        """The entries as they are now (for :meth:`restore`)."""
+        """The entries as they are now (for ``restore``)."""
         return dict(self._entries)
 
     def restore(self, snapshot: dict[str, T]) -> None:
-        """Put the entries back as :meth:`snapshot` found them (what was registered since is
+        """Put the entries back as ``snapshot`` found them (what was registered since is
         removed): runs of examples or tests that register parts leave no trace."""
         self._entries.clear()
         self._entries.update(snapshot)

@@ -34,7 +34,7 @@ LOG_ARRAYS = ("times", "positions", "inputs", "commands", "headings", "error", "
 class Run:
     """One closed-loop run; ``keep_log`` returns the whole log, else metrics only; ``method``,
     ``backend``, ``solver_options`` and ``solve_fn`` (a module-level function, so that the run
-    can go to a worker process) go to :func:`relaxmpc.sim.simulate`."""
+    can go to a worker process) go to :func:`relaxmpc.simulate`."""
 
     scenario: Scenario
     strategy: str

@@ -1,5 +1,5 @@
 """A problem compiled for the structured step: its built-in parts as the tables the kernels read
-(:mod:`relaxmpc.kernels.evaluate`), every other part as a user evaluator in NumPy, and the block
+(``relaxmpc.kernels.evaluate``), every other part as a user evaluator in NumPy, and the block
 layout their couplings give.
 
 Each part of a problem finds its evaluator here, as cvxpy maps atoms to solver forms:

@@ -18,9 +18,9 @@ class Capabilities:
     Parameters
     ----------
     models : set of str, optional
-        Model names (:attr:`relaxmpc.modelling.models.Model.name`); None: any model.
+        Model names (``Model.name``); None: any model.
     costs : set of str, optional
-        Cost-term kinds (:attr:`relaxmpc.modelling.terms.CostTerm.kind`); None: any term of ``forms``.
+        Cost-term kinds (``CostTerm.kind``); None: any term of ``forms``.
     forms : set of str
         Term forms accepted (``"least-squares"``, ``"smooth"``).
     constraints : set of str, optional

@@ -1,12 +1,12 @@
 """Constraints of an MPC problem, all of the form ``g(trajectory) <= 0``.
 
-* :class:`InputLimits`: the input and rate limits of SPEC §3, as a box (per input component,
+* :class:`~relaxmpc.InputLimits`: the input and rate limits of SPEC §3, as a box (per input component,
   possibly asymmetric) or as per-robot Euclidean norms (second-order cones);
-* :class:`LinearInputConstraint`: ``lower <= A z <= upper`` on the stacked inputs;
-* :class:`LinearPositionConstraint`: linear in the predicted positions, so linear in the inputs
-  when the model is affine (e.g. :class:`BearingCone`, orientation constraints in the spirit of the
+* :class:`~relaxmpc.LinearInputConstraint`: ``lower <= A z <= upper`` on the stacked inputs;
+* :class:`~relaxmpc.LinearPositionConstraint`: linear in the predicted positions, so linear in the inputs
+  when the model is affine (e.g. :class:`~relaxmpc.BearingCone`, orientation constraints in the spirit of the
   paper's reference [6]);
-* :class:`NonlinearConstraint`: a function with its Jacobian (e.g. :class:`MinimumDistance`),
+* :class:`~relaxmpc.NonlinearConstraint`: a function with its Jacobian (e.g. :class:`~relaxmpc.MinimumDistance`),
   linearized inside the trust region at every SCP step.
 
 Constraints other than the input limits enter each SCP step with a non-negative slack and an exact
@@ -58,7 +58,7 @@ class Constraint:
         raise NotImplementedError
 
     def jacobian(self, trajectory) -> TermJacobian:
-        """The derivatives of :meth:`values` as a :class:`~relaxmpc.TermJacobian` (parts: positions,
+        """The derivatives of ``values`` as a :class:`~relaxmpc.TermJacobian` (parts: positions,
         states, inputs).
         """
         raise NotImplementedError
@@ -215,7 +215,7 @@ class InputLimits(Constraint):
                                np.hypot(inc[0::2], inc[1::2]) - self.rate[0]])
 
     def jacobian(self, trajectory) -> TermJacobian:
-        """Derivative of :meth:`values` with respect to the inputs."""
+        """Derivative of ``values`` with respect to the inputs."""
         problem = trajectory.problem
         n = problem.n_vars
         D = problem.increment_matrix
@@ -317,7 +317,7 @@ class LinearPositionConstraint(Constraint):
     """``lower <= A vec(P) <= upper`` on the predicted positions ``P`` (``(Np, N, 2)`` flattened
     ``(k, i, d)``, k = 1..Np); linear in the inputs when the model is affine.
 
-    Subclasses may build ``A`` from the problem's shape by overriding :meth:`rows`.
+    Subclasses may build ``A`` from the problem's shape by overriding ``rows``.
     """
 
     matrix: np.ndarray | None = None

@@ -384,8 +384,8 @@ class CheckReport:
 class Formation:
     """Desired distances on a graph, optionally with a realizing point set (leader at row 0).
 
-    Use :meth:`from_positions` or :meth:`from_distances`; :meth:`isosceles` is the paper's
-    triangle and :meth:`regular_polygon` the N-robot variant.
+    Use ``from_positions`` or ``from_distances``; ``isosceles`` is the paper's
+    triangle and ``regular_polygon`` the N-robot variant.
     """
 
     graph: Graph

@@ -41,7 +41,7 @@ class Model:
     Subclasses set ``name``, ``state_dim`` (nx), ``input_dim`` (nu), ``affine`` (positions affine
     in the inputs: linear cost terms then give a QP) and ``rotating_inputs`` (inputs are vectors
     of frame R, rotated with it, like velocities; False for body-frame inputs like (v, ω)), and
-    implement :meth:`step` and :meth:`jacobians`. :meth:`casadi_step` gives the IPOPT/FATROP
+    implement ``step`` and ``jacobians``. ``casadi_step`` gives the IPOPT/FATROP
     references a symbolic step; a model without one is refused by them.
     """
 
@@ -51,6 +51,9 @@ class Model:
     affine = False
     rotating_inputs = False
     input_names: tuple[str, ...] = ("u0", "u1")
+    #: How each state transforms into frame R (see :data:`STATE_KINDS`); None: not declared (a
+    #: model with more than the two position states is then refused by the closed loop).
+    state_kinds: tuple[str, ...] | None = None
 
     # ------------------------------------------------------------------ to implement
     def step(self, states: np.ndarray, inputs: np.ndarray, sample_time: float) -> np.ndarray:
@@ -58,11 +61,11 @@ class Model:
         raise NotImplementedError
 
     def jacobians(self, states: np.ndarray, inputs: np.ndarray, sample_time: float):
-        """``(A, B)`` of shapes ``(F, nx, nx)`` and ``(F, nx, nu)``: derivatives of :meth:`step`."""
+        """``(A, B)`` of shapes ``(F, nx, nx)`` and ``(F, nx, nu)``: derivatives of ``step``."""
         raise NotImplementedError
 
     def casadi_step(self, state, inputs, sample_time):  # pragma: no cover - optional
-        """A CasADi expression of :meth:`step` for one robot, or None if the model has none."""
+        """A CasADi expression of ``step`` for one robot, or None if the model has none."""
         return None
 
     # ------------------------------------------------------------------ positions and frames
@@ -88,12 +91,34 @@ class Model:
             raise InvalidInputError("follower_states", "the position part differs from positions[1:]")
         return states
 
+    def frame_kinds(self) -> tuple[str, ...]:
+        """The declared :attr:`state_kinds` (``("px", "py")`` for a position-only model); an
+        :class:`~relaxmpc.InvalidInputError` naming the model when it declares none, so that no
+        state is ever rotated wrongly."""
+        kinds = self.state_kinds
+        if kinds is None:
+            if self.state_dim == 2:
+                return ("px", "py")
+            raise InvalidInputError("model", f"model {self.describe()!r} has {self.state_dim} states per robot but "
+                                             "does not declare how they transform into frame R: give state_kinds "
+                                             "(e.g. ('px', 'py', 'vx', 'vy') for a double integrator)")
+        return check_state_kinds(kinds, self.state_dim)
+
     def states_to_frame(self, states: np.ndarray, origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
         """World-frame states ``(..., nx)`` in frame R (origin, rotation: R-row vectors times
-        ``rotation.T`` give world vectors). Positions are translated and rotated; the default
-        rotates nothing else."""
+        ``rotation.T`` give world vectors), by the declared ``frame_kinds``: the position is
+        translated and rotated, each vector pair rotated, each angle shifted by the frame's heading
+        (and wrapped), scalars kept."""
+        kinds = self.frame_kinds()
         out = np.array(states, dtype=float)
-        out[..., :2] = (out[..., :2] - origin) @ rotation
+        heading = float(np.arctan2(rotation[1, 0], rotation[0, 0]))
+        for c, kind in enumerate(kinds):
+            if kind == "px":
+                out[..., c:c + 2] = (out[..., c:c + 2] - origin) @ rotation
+            elif kind == "vx":
+                out[..., c:c + 2] = out[..., c:c + 2] @ rotation
+            elif kind == "angle":
+                out[..., c] = np.angle(np.exp(1j * (out[..., c] - heading)))
         return out
 
     def inputs_to_frame(self, inputs: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -204,24 +229,56 @@ def integrator_sensitivity(Np: int, Nc: int, F: int, sample_time: float) -> sp.c
     return G
 
 
+STATE_KINDS = {"px": "x of the position (the first state; rotated and translated with \"py\")",
+               "py": "y of the position (the second state)",
+               "vx": "x of a vector (velocity, acceleration; rotated with the \"vy\" right after it)",
+               "vy": "y of that vector", "angle": "a heading angle (minus the frame's heading, wrapped)",
+               "scalar": "unchanged by the frame (a speed, a turn rate, a mass)"}
+
+
+def check_state_kinds(kinds, state_dim: int, field_name: str = "model.state_kinds") -> tuple[str, ...]:
+    """Validate a ``state_kinds`` declaration: one known kind per state, the position first,
+    each ``vx`` followed by its ``vy``."""
+    kinds = tuple(kinds)
+    if len(kinds) != state_dim:
+        raise InvalidInputError(field_name, f"needs one kind per state ({state_dim}), got {len(kinds)}")
+    unknown = [k for k in kinds if k not in STATE_KINDS]
+    if unknown:
+        raise InvalidInputError(field_name, f"unknown kind {unknown[0]!r}; known: {', '.join(STATE_KINDS)}")
+    if kinds[:2] != ("px", "py") or "px" in kinds[2:] or "py" in kinds[2:]:
+        raise InvalidInputError(field_name, "the first two states are the position ('px', 'py'), and only they")
+    for c, kind in enumerate(kinds):
+        if kind == "vx" and (c + 1 >= len(kinds) or kinds[c + 1] != "vy"):
+            raise InvalidInputError(field_name, f"state {c} is 'vx': the next one must be its 'vy'")
+        if kind == "vy" and (c == 0 or kinds[c - 1] != "vx"):
+            raise InvalidInputError(field_name, f"state {c} is 'vy' without a 'vx' before it")
+    return kinds
+
+
 @dataclass(frozen=True, eq=False)
 class DiscreteTimeModel(Model):
     """A user model ``x(k+1) = step(x(k), u(k), Te)`` with its Jacobians.
 
     Parameters
     ----------
-    step : callable
-        ``step(states (F, nx), inputs (F, nu), Te) -> (F, nx)``, vectorized over the followers.
-    jacobians : callable
-        ``jacobians(states, inputs, Te) -> (A (F, nx, nx), B (F, nx, nu))``.
+    step_function : callable
+        ``step_function(states (F, nx), inputs (F, nu), Te) -> (F, nx)``, vectorized over the
+        followers.
+    jacobian_function : callable
+        ``jacobian_function(states, inputs, Te) -> (A (F, nx, nx), B (F, nx, nu))``.
     state_dim, input_dim : int
         nx (the first two states are the position in frame R) and nu.
-    casadi_step : callable, optional
-        ``casadi_step(x (nx,), u (nu,), Te)`` with CasADi expressions, for the IPOPT reference.
+    casadi_function : callable, optional
+        ``casadi_function(x (nx,), u (nu,), Te)`` with CasADi expressions, for the IPOPT reference.
     rotating_inputs : bool
         Whether inputs are vectors of frame R (rotated with it) or body-frame quantities.
+    state_kinds : tuple of str, optional
+        How each state transforms into frame R (:data:`STATE_KINDS`: ``"px", "py"`` first, then
+        ``"vx", "vy"`` pairs, ``"angle"``, ``"scalar"``). Required by the closed loop when nx > 2
+        (a double integrator: ``("px", "py", "vx", "vy")``).
     heading_state : int or None
-        Index of a heading angle state (rotated with the frame), if any.
+        Index of a heading angle state: shorthand for ``"angle"`` there and ``"scalar"``
+        elsewhere beyond the position, when ``state_kinds`` is not given.
     name : str
         Shown in messages.
     """
@@ -235,6 +292,7 @@ class DiscreteTimeModel(Model):
     heading_state: int | None = None
     name: str = "discrete-time"
     input_names: tuple = field(default=())
+    state_kinds: tuple | None = None
 
     def __post_init__(self) -> None:
         if not callable(self.step_function) or not callable(self.jacobian_function):
@@ -246,6 +304,14 @@ class DiscreteTimeModel(Model):
             raise InvalidInputError("model.state_dim", "the first two states are the position: need at least 2")
         if not self.input_names:
             object.__setattr__(self, "input_names", tuple(f"u{c}" for c in range(self.input_dim)))
+        kinds = self.state_kinds
+        if kinds is None and self.heading_state is not None:
+            if not isinstance(self.heading_state, int) or not 2 <= self.heading_state < self.state_dim:
+                raise InvalidInputError("model.heading_state", f"must be a state index in 2..{self.state_dim - 1}")
+            kinds = ("px", "py") + tuple("angle" if c == self.heading_state else "scalar"
+                                         for c in range(2, self.state_dim))
+        if kinds is not None:
+            object.__setattr__(self, "state_kinds", check_state_kinds(kinds, self.state_dim))
 
     def step(self, states, inputs, sample_time):
         return np.asarray(self.step_function(states, inputs, sample_time), dtype=float)
@@ -259,12 +325,6 @@ class DiscreteTimeModel(Model):
 
     def structure_key(self) -> tuple:
         return ("discrete-time", self.name, self.state_dim, self.input_dim, id(self.step_function))
-
-    def states_to_frame(self, states, origin, rotation):
-        out = super().states_to_frame(states, origin, rotation)
-        if self.heading_state is not None:
-            out[..., self.heading_state] -= np.arctan2(rotation[1, 0], rotation[0, 0])
-        return out
 
     def inputs_to_frame(self, inputs, rotation):
         return np.asarray(inputs, float) @ rotation if self.rotating_inputs else np.array(inputs, float)
@@ -300,6 +360,7 @@ class Unicycle(Model):
     affine = False
     rotating_inputs = False
     input_names = ("v", "omega")
+    state_kinds = ("px", "py", "angle")
 
     def __post_init__(self) -> None:
         for label in ("v_max", "omega_max", "a_max", "alpha_max"):
@@ -337,11 +398,6 @@ class Unicycle(Model):
     def structure_key(self) -> tuple:
         return ("unicycle",)
 
-    def states_to_frame(self, states, origin, rotation):
-        out = super().states_to_frame(states, origin, rotation)
-        out[..., 2] = np.angle(np.exp(1j * (out[..., 2] - np.arctan2(rotation[1, 0], rotation[0, 0]))))
-        return out
-
     def input_limits(self, sample_time: float):
         """The model's own limits as an :class:`~relaxmpc.modelling.constraints.InputLimits` (box)."""
         from .constraints import InputLimits
@@ -357,11 +413,16 @@ class Trajectory:
 
     Attributes
     ----------
-    inputs : (Nc, F, nu) follower inputs (the decision variables).
-    increments : (Nc, F, nu) their changes ``Δu_F(k)``, the first from the previous inputs.
-    states : (Np, F, nx) follower states at k = 1..Np.
-    positions : (Np, N, 2) positions of every robot (row 0 the leader) at k = 1..Np, frame R.
-    problem : the problem being evaluated (its data: targets, Te, horizons, ...).
+    inputs : array, shape (Nc, F, nu)
+        Follower inputs (the decision variables).
+    increments : array, shape (Nc, F, nu)
+        Their changes ``Δu_F(k)``, the first from the previous inputs.
+    states : array, shape (Np, F, nx)
+        Follower states at k = 1..Np.
+    positions : array, shape (Np, N, 2)
+        Positions of every robot (row 0 the leader) at k = 1..Np, frame R (m).
+    problem : MPCProblem
+        The problem being evaluated (its data: targets, Te, horizons, ...).
     """
 
     inputs: np.ndarray

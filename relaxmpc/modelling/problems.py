@@ -1,10 +1,11 @@
 """MPC problems built from parts: a prediction model, cost terms and constraints, in frame R over
 the follower inputs (SPEC §3).
 
-:class:`MPCProblem` holds the measured data (positions, previous inputs, the leader's predicted
+:class:`~relaxmpc.MPCProblem` holds the measured data (positions, previous inputs, the leader's predicted
 inputs), the horizons and the parts, and evaluates the objective ``J = Σ_terms`` of any input
 sequence, its gradient, the constraint violation and a feasibility repair. Every method reads the
-problem through these parts; :class:`DistanceMPC`, :class:`CentroidMPC` and :class:`AbsoluteMPC` are
+problem through these parts; :class:`~relaxmpc.DistanceMPC`, :class:`~relaxmpc.CentroidMPC` and
+:class:`~relaxmpc.AbsoluteMPC` are
 named constructors of the paper's problems (tracking term + input-rate term + input limits):
 
     J = Σ_{k=1..Np} q ||yd - y(k)||²  +  Σ_{k=0..Nc-1} r ||Δu_F(k)||²           (SPEC §3)
@@ -72,7 +73,7 @@ def _formation_report(n_robots: int, edges: tuple, distances: tuple, positions: 
 
 def check_formation(n_robots: int, edges: tuple, distances: tuple, require_rigid: bool = False,
                     positions: np.ndarray | None = None) -> None:
-    """Realizability is required; rigidity gives a :class:`RigidityWarning`, or an error when
+    """Realizability is required; rigidity gives a :class:`~relaxmpc.RigidityWarning`, or an error when
     ``require_rigid`` (results are cached per formation, so the closed loop checks once).
 
     ``positions``, a realization the caller knows (a formation built from positions), makes the
@@ -474,7 +475,7 @@ class MPCProblem:
     def repair(self, z: np.ndarray) -> np.ndarray:
         """Pull a nearly feasible point inside the input limits.
 
-        Returns ``z_c + θ (z - z_c)`` with z_c = :meth:`interior_point` and the largest θ in [0, 1]
+        Returns ``z_c + θ (z - z_c)`` with z_c = ``interior_point`` and the largest θ in [0, 1]
         that satisfies every input and rate limit (closed form per box row or cone). Solvers stop a
         little outside active constraints (conic interior points by ~1e-7 on badly scaled
         problems); this moves them inside without a projection QP and leaves feasible points
@@ -615,7 +616,7 @@ class FormationMPC(MPCProblem):
         Replaces the limits built from v_lim, a_lim and input_set (e.g. per-component limits of a
         unicycle).
     extra_costs, extra_constraints : sequences
-        Added to the paper's parts (see also :meth:`with_costs`, :meth:`with_constraints`).
+        Added to the paper's parts (see also ``with_costs``, ``with_constraints``).
     """
 
     q: float = DEFAULTS.q
@@ -868,7 +869,7 @@ def _edge_tuple(edges) -> tuple:
 
 
 def as_problem(problem) -> MPCProblem:
-    """``problem`` if it is an :class:`MPCProblem`, else an error naming what it is."""
+    """``problem`` if it is an :class:`~relaxmpc.MPCProblem`, else an error naming what it is."""
     if not isinstance(problem, MPCProblem):
         raise InvalidInputError("problem", f"expected an MPCProblem, got {type(problem).__name__}")
     return problem

@@ -2,20 +2,20 @@
 
 A term is either
 
-* **least-squares** (:class:`LeastSquaresCost`): ``weight * ||r(trajectory)||²`` with residuals r and
+* **least-squares** (:class:`~relaxmpc.LeastSquaresCost`): ``weight * ||r(trajectory)||²`` with residuals r and
   their Jacobian. Every SCP model can use it (Gauss-Newton needs nothing more; a term may add its
   residual curvature for the Newton model), and so can IPOPT (a CasADi expression, or a callback);
-* **smooth** (:class:`SmoothCost`): a value with its gradient and, optionally, its Hessian.
+* **smooth** (:class:`~relaxmpc.SmoothCost`): a value with its gradient and, optionally, its Hessian.
 
 Derivatives are given with respect to the predicted *positions* of every robot ``(Np, N, 2)``
 (flattened ``(k, i, d)``), the follower *states* ``(Np, F, nx)`` and the *inputs* z; the problem
-chains them through its prediction model (:meth:`relaxmpc.modelling.problems.MPCProblem.position_jacobian`).
+chains them through its prediction model (:meth:`relaxmpc.MPCProblem.position_jacobian`).
 
-Built in: :class:`DistanceTracking` (the paper's distance objective, SPEC §3),
-:class:`CentroidTracking` (the centroid objective), :class:`AbsoluteTracking` (Table III's
-absolute formalism: each robot at a position fixed to the leader), :class:`BearingTracking`
-(orientation of chosen edges), :class:`InputRate` and :class:`InputMagnitude`; user terms through
-:class:`LeastSquaresTerm` and :class:`SmoothTerm`, or by subclassing the two base classes.
+Built in: :class:`~relaxmpc.DistanceTracking` (the paper's distance objective, SPEC §3),
+:class:`~relaxmpc.CentroidTracking` (the centroid objective), :class:`~relaxmpc.AbsoluteTracking` (Table III's
+absolute formalism: each robot at a position fixed to the leader), :class:`~relaxmpc.BearingTracking`
+(orientation of chosen edges), :class:`~relaxmpc.InputRate` and :class:`~relaxmpc.InputMagnitude`; user terms through
+:class:`~relaxmpc.LeastSquaresTerm` and :class:`~relaxmpc.SmoothTerm`, or by subclassing the two base classes.
 """
 
 from __future__ import annotations
@@ -37,10 +37,13 @@ class TermJacobian:
 
     Attributes
     ----------
-    positions : (m, Np*N*2) array or sparse matrix, derivative w.r.t. the predicted positions of
-        every robot (the leader's columns are ignored: its motion is data).
-    states : (m, Np*F*nx), w.r.t. the follower states.
-    inputs : (m, n), w.r.t. the inputs z.
+    positions : array or sparse matrix, shape (m, Np*N*2)
+        Derivative w.r.t. the predicted positions of every robot (the leader's columns are
+        ignored: its motion is data).
+    states : array or sparse matrix, shape (m, Np*F*nx)
+        Derivative w.r.t. the follower states.
+    inputs : array or sparse matrix, shape (m, n_vars)
+        Derivative w.r.t. the inputs z.
     """
 
     positions: object = None
@@ -50,7 +53,7 @@ class TermJacobian:
 
 @dataclass
 class TermGradient:
-    """A smooth term's gradient, in the same parts as :class:`TermJacobian` (1-D arrays)."""
+    """A smooth term's gradient, in the same parts as :class:`~relaxmpc.TermJacobian` (1-D arrays)."""
 
     positions: np.ndarray | None = None
     states: np.ndarray | None = None
@@ -103,9 +106,9 @@ class CostTerm:
 
 
 class LeastSquaresCost(CostTerm):
-    """``weight * ||r(trajectory)||²``; subclasses implement :meth:`residuals` and
-    :meth:`jacobian`, and may implement :meth:`curvature` (Newton model) and
-    :meth:`casadi_residuals` (IPOPT without a callback)."""
+    """``weight * ||r(trajectory)||²``; subclasses implement ``residuals`` and
+    ``jacobian``, and may implement ``curvature`` (Newton model) and
+    ``casadi_residuals`` (IPOPT without a callback)."""
 
     form = "least-squares"
 
@@ -114,7 +117,7 @@ class LeastSquaresCost(CostTerm):
         raise NotImplementedError
 
     def jacobian(self, trajectory) -> TermJacobian:
-        """The derivatives of :meth:`residuals` as a :class:`~relaxmpc.TermJacobian`."""
+        """The derivatives of ``residuals`` as a :class:`~relaxmpc.TermJacobian`."""
         raise NotImplementedError
 
     def curvature(self, trajectory, residuals: np.ndarray, convex_only: bool):
@@ -124,7 +127,7 @@ class LeastSquaresCost(CostTerm):
 
     def casadi_residuals(self, sym, params):
         """The residuals as a CasADi expression of a :class:`~relaxmpc.solvers.nlp.SymbolicTrajectory`
-        and the parameter vector of :meth:`parameters`; None when unknown (a callback is used)."""
+        and the parameter vector of ``parameters``; None when unknown (a callback is used)."""
         return None
 
     def value(self, trajectory) -> float:
@@ -135,12 +138,12 @@ class LeastSquaresCost(CostTerm):
 
 class SmoothCost(CostTerm):
     """A term given by value, gradient and (optionally) Hessian; subclasses implement
-    :meth:`value` and :meth:`gradient`, and may implement :meth:`hessian`."""
+    ``value`` and ``gradient``, and may implement ``hessian``."""
 
     form = "smooth"
 
     def gradient(self, trajectory) -> TermGradient:
-        """The gradient of :meth:`value` as a :class:`~relaxmpc.TermGradient` (parts: positions,
+        """The gradient of ``value`` as a :class:`~relaxmpc.TermGradient` (parts: positions,
         states, inputs).
         """
         raise NotImplementedError
@@ -411,7 +414,7 @@ class AbsoluteTracking(LeastSquaresCost):
 
 @lru_cache(maxsize=128)
 def _absolute_jacobian(N: int, Np: int) -> sp.csr_matrix:
-    """d r / d positions for :class:`AbsoluteTracking`: +I on the leader, -I on the follower."""
+    """d r / d positions for :class:`~relaxmpc.AbsoluteTracking`: +I on the leader, -I on the follower."""
     block = np.zeros(((N - 1) * 2, N * 2))
     for f in range(N - 1):
         for d in range(2):

@@ -1,6 +1,6 @@
 """The paper reproduction (``relaxmpc reproduce``): Section IV's tables and figures, the studies
 built on them, and the paper's perspectives as experiments (:mod:`relaxmpc.paper.extensions`).
-:class:`Run` and :func:`run_all` run closed loops on a local process pool with a resumable
+:class:`~relaxmpc.runs.Run` and :func:`~relaxmpc.runs.run_all` run closed loops on a local process pool with a resumable
 data-only cache, for studies of one's own."""
 
 from ..runs import Run, run_all

@@ -5,7 +5,7 @@ strategy and imperfect communication. ``relaxmpc reproduce`` writes them to ``DI
 Written as a researcher extending the toolkit would, through the public API only (a test checks
 that no private name is used and nothing is patched): cost terms and constraints added to a
 :class:`relaxmpc.sim.Scenario`, plants, estimators and leader predictors from
-:mod:`relaxmpc.sim`, the unicycle model, and :class:`relaxmpc.paper.Run` on the process pool.
+:mod:`relaxmpc.sim`, the unicycle model, and :class:`relaxmpc.runs.Run` on the process pool.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """QP routes: the step QP (:mod:`relaxmpc.qp.form`), solved by DAQP, PIQP, Clarabel or OSQP
 through their own APIs, by CVXPY (the readable reference), or by the compiled methods on the
-block layout (:mod:`relaxmpc.qp.block`); one file per route, registered in :data:`ROUTES` with
+block layout (:mod:`relaxmpc.qp.block`); one file per route, registered in :data:`~relaxmpc.ROUTES` with
 what each accepts (:mod:`relaxmpc.qp.routes`)."""
 
 from __future__ import annotations

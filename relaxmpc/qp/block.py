@@ -1,5 +1,5 @@
 """The compiled QP routes on the block layout: ``block-activeset``, ``block-dual``, ``block-ipm``
-and their chain ``block`` (:mod:`relaxmpc.kernels.chain`), exact or polished to exactness, on the
+and their chain ``block`` (``relaxmpc.kernels.chain``), exact or polished to exactness, on the
 step QP's block Hessian.
 
 They take soft rows "hard first": the rows' hard solution is the penalty QP's solution exactly when

@@ -1,5 +1,5 @@
 """The QP in CVXPY, parametrized (DPP) so that it is compiled once per QP shape: the readable
-reference every native route is tested against.
+reference every native route is tested against::
 
     minimize    ||F x + f||²                    (a least-squares QP: the Gauss-Newton step, the
                 or ½ ||W x||² + qᵀx              centroid QP), else with P = WᵀW factored here

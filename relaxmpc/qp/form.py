@@ -1,5 +1,5 @@
 """The one QP form every route takes: the SCP step QP (and the exact QP of a convex problem) with
-its Hessian in block storage on the follower layout (:mod:`relaxmpc.evaluation.layout`)::
+its Hessian in block storage on the follower layout (``relaxmpc.evaluation.layout``)::
 
     minimize    ½ δᵀHδ + gᵀδ  [+ Σ_r (μ s_r + ½ ε s_r²)]
     subject to  lo <= δ <= hi                     (input limits ∩ trust region)
@@ -10,7 +10,8 @@ its Hessian in block storage on the follower layout (:mod:`relaxmpc.evaluation.l
 Soft rows are the linearized constraints of an SCP step with the exact (l1) penalty μ of
 :mod:`relaxmpc.solvers.step` and a slack curvature ``ε = 1e-8 max(1, μ)`` that keeps the
 problem strictly convex (every route solves this same QP). Library routes read it through
-:meth:`StepQP.dense_form` or :meth:`StepQP.sparse_form` (with the slack columns); the block routes
+:meth:`~relaxmpc.qp.StepQP.library_form` or :meth:`~relaxmpc.qp.StepQP.sparse_form` (with the slack
+columns); the block routes
 use the blocks directly. Infinite bounds are allowed.
 """
 
@@ -28,7 +29,7 @@ SLACK_CURVATURE = 1e-8
 @dataclass
 class BlockMatrix:
     """A symmetric matrix in block storage (``diag (F, b, b)``, ``off (n_off, b, b)``) on a
-    :class:`~relaxmpc.evaluation.layout.BlockLayout`."""
+    ``relaxmpc.evaluation.layout.BlockLayout``."""
 
     layout: object
     diag: np.ndarray

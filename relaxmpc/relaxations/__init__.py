@@ -1,5 +1,5 @@
-"""Convex relaxations that bound the distance MPC from below: the registry :data:`RELAXATIONS`,
-:func:`register_relaxation` and :func:`bound`.
+"""Convex relaxations that bound the distance MPC from below: the registry :data:`~relaxmpc.RELAXATIONS`,
+:func:`~relaxmpc.register_relaxation` and :func:`~relaxmpc.bound`.
 
 Built in (all on the paper's distance problem, :func:`~relaxmpc.relaxations.parts.distance_parts`):
 ``"shor"`` and ``"shor-rlt"`` (:mod:`~relaxmpc.relaxations.shor`) and ``"moment2"``, the sparse
@@ -55,7 +55,7 @@ RELAXATIONS: Registry[Relaxation] = Registry("relaxation")
 
 def register_relaxation(name: str, function: Callable, capabilities: Capabilities = PAPER_DISTANCE,
                         description: str = "", solvers: tuple = SDP_SOLVERS, replace: bool = False) -> Relaxation:
-    """Register a relaxation; it becomes available to :func:`bound`, ``relaxmpc compare --bounds``,
+    """Register a relaxation; it becomes available to :func:`~relaxmpc.bound`, ``relaxmpc compare --bounds``,
     ``simulate --bounds`` and ``scp-relaxed``."""
     entry = Relaxation(name, function, capabilities, description, tuple(solvers))
     RELAXATIONS.register(name, entry, replace=replace)
@@ -80,6 +80,8 @@ def check_relaxation(name: str, problem=None, solver: str = "clarabel") -> Relax
     """The relaxation called ``name``, after checking it accepts ``problem`` (if given) and
     ``solver``."""
     entry = RELAXATIONS[name]
+    if solver == "clarabel" and solver not in entry.solvers:  # the default: the relaxation's own solver
+        solver = entry.solvers[0]
     if solver not in entry.solvers:
         raise SolverNotFoundError(f"relaxation {name!r} uses the SDP solvers {', '.join(entry.solvers)}, "
                                   f"not {solver!r}")
@@ -98,7 +100,7 @@ def bound(problem, relaxation: str = "shor-rlt", solver: str = "clarabel") -> Bo
     problem : MPCProblem
         The paper's distance MPC for the built-in relaxations (others may accept more).
     relaxation : str
-        A name in :data:`RELAXATIONS` (built in: ``"shor"``, ``"shor-rlt"``, ``"moment2"``).
+        A name in :data:`~relaxmpc.RELAXATIONS` (built in: ``"shor"``, ``"shor-rlt"``, ``"moment2"``).
     solver : {"clarabel", "scs"}
         The SDP solver (only Clarabel's answers can be certified).
 
@@ -108,6 +110,8 @@ def bound(problem, relaxation: str = "shor-rlt", solver: str = "clarabel") -> Bo
     """
     problem = as_problem(problem)
     entry = check_relaxation(relaxation, problem, solver)
+    if solver not in entry.solvers:
+        solver = entry.solvers[0]
     try:
         result = entry.function(problem, solver)
     except RelaxmpcError:
@@ -140,6 +144,30 @@ register_relaxation("shor-rlt", _shor("shor-rlt"), PAPER_DISTANCE_BOX,
                     "Shor plus reformulation-linearization cuts of every pair of box and rate rows")
 register_relaxation("moment2", _moment2, PAPER_DISTANCE_BOX,
                     "sparse order-2 moment relaxation, exact SOS certificate")
+
+def _global(method: str):
+    def function(problem, solver):
+        from ..solvers.global_ import bound_with
+
+        return bound_with(method)(problem, solver)
+
+    return function
+
+
+def _register_global() -> None:
+    """The dual bounds of the global solvers, when their (optional) packages are installed."""
+    import importlib.util
+
+    # what relaxmpc.solvers.global_ builds its QCQP from (not imported here: no import cycle)
+    capabilities = Capabilities(models={"single-integrator"}, costs={"distance", "input-rate", "input-magnitude"},
+                                forms={"least-squares"}, constraints={"input-limits"}, input_sets={"box"})
+    for method, package, text in (("gurobi", "gurobipy", "Gurobi's dual bound (spatial branch and bound, NonConvex=2)"),
+                                  ("scip", "pyscipopt", "SCIP's dual bound (spatial branch and bound)")):
+        if importlib.util.find_spec(package) is not None:
+            register_relaxation(method, _global(method), capabilities, text, solvers=(method,))
+
+
+_register_global()
 
 __all__ = ["BoundResult", "InvalidInputError", "RELAXATIONS", "Relaxation", "bound", "check_relaxation",
            "register_relaxation"]

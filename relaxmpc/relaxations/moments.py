@@ -310,7 +310,7 @@ MOMENT_ACCURATE_TOL = 1e-5  # relative cost of making the SOS certificate exact,
 
 def bound_moment2(problem: DistanceMPC, relaxation: str = "moment2", solver: str = "clarabel") -> BoundResult:
     """The sparse order-2 moment bound: solve the SOS dual, then make its certificate exact
-    (:func:`relaxmpc.moments.rigorous_bound`). The bound is valid whatever the solver's accuracy;
+    (:func:`relaxmpc.relaxations.moments.rigorous_bound`). The bound is valid whatever the solver's accuracy;
     it is called certified when the solver converged and exactness cost little."""
     import cvxpy as cp
 

@@ -26,7 +26,7 @@ def relative_gap(objective: float, lower_bound: float) -> float:
 
 def certifies(objective: float, lower_bound: float, gap: float = CERTIFY_GAP) -> bool:
     """Whether a valid lower bound proves an answer of objective J optimal to the relative
-    ``gap`` (:func:`relative_gap`; a bound above J proves nothing)."""
+    ``gap`` (:func:`~relaxmpc.relaxations.result.relative_gap`; a bound above J proves nothing)."""
     value = relative_gap(objective, lower_bound)
     return bool(np.isfinite(value) and value <= gap)
 
@@ -69,8 +69,9 @@ class BoundResult:
     message: str = ""
 
     def certified_gap(self, objective: float) -> float:
-        """The relative gap :func:`relative_gap` of an answer with objective J to this bound
-        (``inf`` when the bound is not certified; ``nan`` when it is above J)."""
+        """The relative gap (:func:`~relaxmpc.relaxations.result.relative_gap`) of an answer with
+        objective J to this bound (``inf`` when the bound is not certified; ``nan`` when it is
+        above J)."""
         if not self.certified:
             return float("inf")
         return relative_gap(objective, self.lower_bound)

@@ -10,6 +10,7 @@ from .plant import (
     ConstantDrift,
     LookaheadUnicyclePlant,
     LossyChannel,
+    ModelPlant,
     Plant,
     SingleIntegratorPlant,
     UnicyclePlant,
@@ -20,7 +21,8 @@ from .strategies import STRATEGIES, MPCContext
 
 __all__ = ["BiasedLeaderPredictor", "CirclePath", "ConstantDrift", "DelayedMeasurement", "DriftEstimator",
            "ESTIMATORS", "Estimate", "Estimator", "LeaderTracker", "LookaheadUnicyclePlant", "LossyChannel",
-           "MPCContext", "PATHS", "PLANTS", "Path", "PerfectMeasurement", "Plant", "PolylinePath", "STRATEGIES",
+           "MPCContext", "ModelPlant", "PATHS", "PLANTS", "Path", "PerfectMeasurement", "Plant", "PolylinePath",
+           "STRATEGIES",
            "Scenario", "SimulationLog", "SingleIntegratorPlant", "SinePath", "StraightPath", "UnicyclePlant",
            "initial_problem", "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate",
            "scenario_from_dict", "simulate"]

@@ -26,10 +26,14 @@ class Estimate:
 
     Attributes
     ----------
-    positions : (N, 2) world-frame positions the MPC starts from.
-    states : (N, nx) full states (e.g. headings), when the plant has more than positions.
-    drift : (N, 2) estimated constant velocity disturbance (world frame), or None.
-    info : dict, anything else an estimator wants to pass on (kept in the log).
+    positions : array, shape (N, 2)
+        World-frame positions the MPC starts from (m).
+    states : array, shape (N, nx), or None
+        Full states (headings, velocities) when the plant has more than positions.
+    drift : array, shape (N, 2), or None
+        Estimated constant velocity disturbance (world frame, m/s).
+    info : dict
+        Anything else an estimator wants to pass on (kept in the log).
     """
 
     positions: np.ndarray

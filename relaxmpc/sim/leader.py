@@ -13,7 +13,7 @@ from .plant import saturate_row
 @dataclass(frozen=True)
 class LeaderTracker:
     """``u_L = v_ref(t) + k_p (r(t) - p_0)``, then the plant saturation (SPEC §4); its
-    :meth:`predict` rolls the law forward and is the default leader predictor."""
+    ``predict`` rolls the law forward and is the default leader predictor."""
 
     path: Path
     gain: float = 2.0
@@ -43,7 +43,7 @@ class LeaderTracker:
 @dataclass(frozen=True)
 class BiasedLeaderPredictor:
     """A leader predictor that is wrong: the MPC is told ``scale`` times the tracking law's inputs
-    plus ``offset`` (world frame, m/s), while the leader itself applies the law (:meth:`actual`):
+    plus ``offset`` (world frame, m/s), while the leader itself applies the law (``actual``):
     a constant mismatch in the leader's predicted inputs."""
 
     tracker: LeaderTracker

@@ -97,7 +97,7 @@ class _BadChoice(Exception):
 
 
 def check_solver_choice(method, backend, options: dict, where: str = "") -> None:
-    """A closed loop's method, backend and options exist: an :class:`InvalidInputError` naming
+    """A closed loop's method, backend and options exist: an :class:`~relaxmpc.InvalidInputError` naming
     ``{where}solver.method``, ``.backend`` or ``.options`` otherwise (checked before the first
     sample, so that a typo is never a run of fallbacks). ``method`` None: only the backend."""
     from ..qp import ROUTES
@@ -239,12 +239,16 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     estimator.reset(sc)
     predictor = leader_predictor or _predictor(sc)
     model = sc.model or SingleIntegrator()
+    model.frame_kinds()  # a model that does not declare how its states enter frame R is refused here
     if model.input_dim != 2:
         raise InvalidInputError("model", f"the closed loop handles planar inputs per robot; model {model.name!r} "
                                          f"has {model.input_dim}")
     N, K, Te, Nc = sc.n_robots, sc.steps, sc.sample_time, sc.control_horizon
     state = plant.initial_state(sc)
     positions = np.empty((K + 1, N, 2))
+    controlled = np.empty((K + 1, N, 2))  # the points the MPC regulates (plant.positions)
+    targets = np.tile(np.asarray(sc.formation.distances, dtype=float), (K + 1, 1))  # what each sample aimed at
+    edges = tuple(tuple(e) for e in sc.formation.graph.edges)
     states = np.empty((K + 1,) + state.shape) if state.shape[1] > 2 else None
     inputs = np.zeros((K, N, 2))
     commands = np.zeros((K, N, 2))
@@ -270,6 +274,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
         if states is not None:
             states[k] = state
         measured = plant.positions(state)
+        controlled[k] = measured
         measured_full = np.column_stack([measured, state[:, 2:]]) if state.shape[1] > 2 else measured
         estimate = estimator.update(t, k, measured_full, {"sample_time": Te, "predicted_positions": predicted_positions,
                                                           "previous_inputs": previous})
@@ -284,6 +289,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
         started = time.perf_counter()
         try:
             problem = builder(context)
+            targets[k] = _targeted(problem, edges, targets[k])
             if first_method is None:
                 first_method = method or default_method(problem)
                 _solve_mode_options(first_method, options, mode)
@@ -334,14 +340,31 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
         previous = applied
 
     positions[K] = plant.body_positions(state)
+    controlled[K] = plant.positions(state)
+    targets[K] = targets[K - 1] if K else targets[K]
     if states is not None:
         states[K] = state
     from ..metrics import formation_error
 
-    error = formation_error(positions, sc.formation)
+    # the error of the points the MPC regulates against the formation each sample targeted
+    error = formation_error(controlled, sc.formation, targets)
     times = Te * np.arange(K + 1)
     return SimulationLog(sc, name if isinstance(name, str) else "custom", times, positions, inputs, commands,
                          headings, error, records, plans, effort, states, estimates, failures, first_failure)
+
+
+def _targeted(problem, edges: tuple, default: np.ndarray) -> np.ndarray:
+    """The distances a sample's problem aimed at on the scenario's edges (a time-varying formation
+    changes them), else ``default``."""
+    d = getattr(problem, "desired_distances", None)
+    mine = getattr(problem, "edges", None)
+    if d is None or mine is None:
+        return default
+    d = np.asarray(d, dtype=float)
+    if tuple(tuple(e) for e in mine) == edges and d.shape == default.shape:
+        return d
+    lookup = {tuple(e): float(v) for e, v in zip(mine, d)}
+    return np.array([lookup.get(e, default[i]) for i, e in enumerate(edges)])
 
 
 def _one_step(model, estimate, applied, leader_predicted, Te) -> np.ndarray:

@@ -3,7 +3,7 @@
 A path provides ``point(s)`` and ``tangent(s)`` for arc lengths s (arrays allowed) and a
 ``speed``; :class:`Path` derives the reference ``r(t)`` at arc length ``speed * t``, its velocity and
 the heading of frame R. Shipped: :class:`SinePath` (SPEC §4), :class:`StraightPath`,
-:class:`CirclePath` and :class:`PolylinePath` (waypoints); more through :data:`PATHS`.
+:class:`CirclePath` and :class:`PolylinePath` (waypoints); more through :data:`~relaxmpc.PATHS`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def _positive(name: str, value) -> float:
 
 
 class Path:
-    """Base of a reference path: subclasses implement :meth:`point` and :meth:`tangent`, and
+    """Base of a reference path: subclasses implement ``point`` and ``tangent``, and
     carry ``speed`` (m/s along the path)."""
 
     speed: float = 2.0

@@ -7,6 +7,7 @@ A plant has a state per robot (world frame) and implements ``initial_state(scena
 returning the next state and the inputs actually applied, and ``effort(applied)`` (the per-robot
 quantity summed by the energy metric). Shipped: :class:`SingleIntegratorPlant` (SPEC §1, with an
 optional :class:`ConstantDrift`), :class:`UnicyclePlant`, :class:`LookaheadUnicyclePlant` and the
+:class:`ModelPlant` (followers moved by a prediction model's own step) and the
 :class:`LossyChannel` wrapper (packet loss).
 """
 
@@ -165,6 +166,40 @@ class UnicyclePlant(Plant):
 
 
 @dataclass(frozen=True)
+class ModelPlant(Plant):
+    """Followers that evolve by a prediction model's own step (a :class:`~relaxmpc.DiscreteTimeModel`,
+    a double integrator, ...): state ``(x, y, ...)`` per robot, the extra states starting at zero;
+    the commands saturated as in SPEC §1 (the change to ``a_lim Te``, then the input to ``v_lim``,
+    Euclidean norms) and rotated into the world frame when the model's inputs are vectors. The
+    leader stays a saturated single integrator (its extra states stay zero)."""
+
+    model: object = None
+
+    def __post_init__(self) -> None:
+        if self.model is None or not hasattr(self.model, "step") or not hasattr(self.model, "state_dim"):
+            raise InvalidInputError("plant.model", "a model plant needs the followers' model")
+        if self.model.input_dim != 2:
+            raise InvalidInputError("plant.model", "the closed loop handles planar inputs per robot")
+
+    @property
+    def state_dim(self) -> int:  # type: ignore[override]
+        """The model's nx."""
+        return self.model.state_dim
+
+    def initial_state(self, scenario) -> np.ndarray:
+        p = np.array(scenario.initial_positions, dtype=float)
+        return np.column_stack([p, np.zeros((len(p), self.model.state_dim - 2))])
+
+    def apply(self, t, k, state, command, previous, scenario):
+        Te = scenario.sample_time
+        applied = saturate(command, previous, scenario.v_lim, scenario.rate_limit)
+        nxt = np.array(state)
+        nxt[0, :2] = state[0, :2] + Te * applied[0]
+        nxt[1:] = self.model.step(state[1:], applied[1:], Te)
+        return nxt, applied
+
+
+@dataclass(frozen=True)
 class LookaheadUnicyclePlant(UnicyclePlant):
     """Unicycle followers driven through a look-ahead point ``p + ℓ (cos θ, sin θ)``: the leader
     measures the look-ahead points and commands their velocity u (holonomic), converted here to
@@ -255,3 +290,4 @@ PLANTS.register("single-integrator", SingleIntegratorPlant)
 PLANTS.register("unicycle", UnicyclePlant)
 PLANTS.register("lookahead-unicycle", LookaheadUnicyclePlant)
 PLANTS.register("lossy-channel", LossyChannel)
+PLANTS.register("model", ModelPlant)

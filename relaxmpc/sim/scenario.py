@@ -1,4 +1,4 @@
-"""Closed-loop scenarios: the :class:`Scenario` dataclass and its TOML schema
+"""Closed-loop scenarios: the :class:`~relaxmpc.Scenario` dataclass and its TOML schema
 (``relaxmpc simulate --scenario FILE``; sweep configurations use the same schema).
 
 Schema (every key optional unless marked; unknown keys are refused)::
@@ -97,7 +97,7 @@ class Scenario:
         The inputs applied just before t = 0 (m/s, world frame; default all zero, robots at rest):
         the first sample's rate limits and Δu are counted from them.
     method, backend : str, optional; solver_options : dict
-        The solver the loop uses (arguments of :func:`~relaxmpc.sim.simulate` override them);
+        The solver the loop uses (arguments of :func:`~relaxmpc.simulate` override them);
         the loop adds nothing to these options.
     solve_mode : str
         ``"multi-start"`` (default: the method's default starts at every sample, the best kept) or
@@ -327,7 +327,7 @@ def _plant(spec: dict, where: str = "plant"):
 
 
 def scenario_from_dict(data: dict, where: str = "") -> Scenario:
-    """A :class:`Scenario` from the TOML schema of the module docstring."""
+    """A :class:`~relaxmpc.Scenario` from the TOML schema of the module docstring."""
     if not isinstance(data, dict):
         raise InvalidInputError(where or "scenario", "must be a table")
     unknown = set(data) - TOP_KEYS

@@ -1,7 +1,7 @@
 """Strategies: how the leader builds its MPC problem at each sample, from an :class:`MPCContext`
 (everything in frame R). Shipped: ``"distance"`` (SPEC §3), ``"centroid"`` and ``"absolute"``
 (Table III's absolute-position formalism); a strategy is any function ``build(context) ->
-MPCProblem`` registered in :data:`STRATEGIES`."""
+MPCProblem`` registered in :data:`~relaxmpc.STRATEGIES`."""
 
 from __future__ import annotations
 
@@ -20,17 +20,27 @@ class MPCContext:
     Attributes
     ----------
     scenario : Scenario
-    t : float, k : int
-        Time and sample index.
-    positions : (N, 2) positions (the estimate), leader at the origin.
-    previous_inputs : (N, nu) inputs applied at the previous sample.
-    leader_inputs : (Np, 2) the leader's predicted inputs.
-    initial_guess : (Nc, F, nu) or None: the warm start (previous plan shifted).
-    follower_states : (F, nx) or None: full follower states (e.g. headings) for models with more
-        than positions.
-    drift : (N, 2) or None: estimated disturbance velocities.
-    estimate : the estimator's :class:`~relaxmpc.sim.estimators.Estimate` (world frame).
-    rotation : (2, 2): frame R to world (``u_world = u_R @ rotation.T``).
+        The run's scenario.
+    t : float
+        Time of the sample (s).
+    k : int
+        Sample index.
+    positions : array, shape (N, 2)
+        Positions (the estimate, m), the leader at the origin.
+    previous_inputs : array, shape (N, nu)
+        Inputs applied at the previous sample.
+    leader_inputs : array, shape (Np, 2)
+        The leader's predicted inputs (m/s).
+    initial_guess : array, shape (Nc, F, nu), or None
+        The warm start (the previous plan shifted by one step).
+    follower_states : array, shape (F, nx), or None
+        Full follower states (headings, velocities) for models with more than positions.
+    drift : array, shape (N, 2), or None
+        Estimated disturbance velocities (m/s).
+    estimate : Estimate
+        The estimator's :class:`~relaxmpc.sim.estimators.Estimate` (world frame).
+    rotation : array, shape (2, 2)
+        Frame R to world (``u_world = u_R @ rotation.T``).
     """
 
     scenario: object

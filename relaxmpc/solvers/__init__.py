@@ -1,9 +1,9 @@
-"""Solution methods: the registry :data:`METHODS` and :func:`solve`, which checks that the method
+"""Solution methods: the registry :data:`~relaxmpc.METHODS` and :func:`~relaxmpc.solve`, which checks that the method
 can honour the problem, runs it and makes its result the truth about that problem.
 
 A method is a function ``function(problem, request) -> SolveResult`` (``request`` a
-:class:`SolveRequest`: validated settings, start, QP route, workspace, deadline), registered
-with :func:`register_method` together with its settings dataclass and its
+:class:`~relaxmpc.SolveRequest`: validated settings, start, QP route, workspace, deadline), registered
+with :func:`~relaxmpc.register_method` together with its settings dataclass and its
 :class:`~relaxmpc.modelling.capabilities.Capabilities`. Methods whose optional packages are missing are not
 registered.
 """
@@ -39,7 +39,7 @@ class Method:
     settings : type or None
         A dataclass whose fields are the method's options (validated in its ``__post_init__``).
     capabilities : Capabilities
-        What it can honour; :func:`solve` refuses the rest.
+        What it can honour; :func:`~relaxmpc.solve` refuses the rest.
     description : str
     preset : dict
         Defaults that override the settings class's own (e.g. ``scp-gn`` is ``scp`` with
@@ -97,18 +97,24 @@ _SUPPORTED: dict = {}  # capability checks by (capabilities, problem class, prob
 
 @dataclass
 class SolveRequest:
-    """What :func:`solve` hands a method besides the problem.
+    """What :func:`~relaxmpc.solve` hands a method besides the problem.
 
     Attributes
     ----------
-    settings : the method's settings dataclass instance (None if it has none).
-    initial_guess : (n,) validated start (the problem's default guess unless given).
-    backend : QP route name, or None for the method's default.
-    workspace : dict or None: where the method keeps solvers set up for this caller (the
-        closed loop gives each run its own, so that runs are reproducible).
-    deadline : float: ``time.perf_counter()`` value past which the method should stop
-        (status ``time_limit``); ``inf`` when there is no limit.
+    settings : dataclass or None
+        The method's settings (None if it has none).
+    initial_guess : array, shape (n_vars,)
+        The validated start (the problem's default guess unless given).
+    backend : str or None
+        The QP route name, or None for the method's default.
+    workspace : dict or None
+        Where the method keeps solvers set up for this caller (the closed loop gives each run
+        its own, so that runs are reproducible).
+    deadline : float
+        The ``time.perf_counter()`` value past which the method should stop (status
+        ``time_limit``); ``inf`` when there is no limit.
     method : str
+        The registered name the method was called by.
     """
 
     settings: Any
@@ -126,7 +132,7 @@ METHODS: Registry[Method] = Registry("method")
 def register_method(name: str, function: Callable, settings: type | None = None,
                     capabilities: Capabilities = ANY, description: str = "", preset: dict | None = None,
                     uses_backend: bool = False, replace: bool = False) -> Method:
-    """Register a method (see the module docstring); returns its :class:`Method` entry.
+    """Register a method (see the module docstring); returns its :class:`~relaxmpc.Method` entry.
 
     Examples
     --------
@@ -142,7 +148,7 @@ def register_method(name: str, function: Callable, settings: type | None = None,
 
 
 def register(method: Method, replace: bool = False) -> Method:
-    """Register a prepared :class:`Method` entry."""
+    """Register a prepared :class:`~relaxmpc.Method` entry."""
     METHODS.register(method.name, method, replace=replace)
     return method
 
@@ -153,7 +159,7 @@ def default_method(problem: MPCProblem) -> str:
 
 
 def resolve(method: str | Callable | None, problem: MPCProblem) -> Method:
-    """The :class:`Method` for a name, a callable or None (the default for the problem)."""
+    """The :class:`~relaxmpc.Method` for a name, a callable or None (the default for the problem)."""
     if method is None:
         return METHODS[default_method(problem)]
     if callable(method) and not isinstance(method, str):
@@ -192,7 +198,7 @@ def solve(problem: MPCProblem, method: str | Callable | None = None, backend: st
         Any problem built from terms (:class:`~relaxmpc.modelling.problems.DistanceMPC`,
         :class:`~relaxmpc.modelling.problems.CentroidMPC`, ...).
     method : str or callable, optional
-        A registered method name (:data:`METHODS`) or a function ``(problem, request) ->
+        A registered method name (:data:`~relaxmpc.METHODS`) or a function ``(problem, request) ->
         SolveResult``; default ``"qp"`` for convex problems, ``"scp"`` otherwise.
     backend : str, optional
         The QP route (``relaxmpc.qp.ROUTES``), for methods that use one; default the fastest
@@ -309,6 +315,19 @@ def _register_builtins() -> None:
                         "the best-known mode")
         register_method("fatrop", solve_fatrop, FatropSettings, FATROP_CAPABILITIES,
                         "CasADi + FATROP on the staged (multiple-shooting) formulation")
+    import importlib.util
+
+    from .global_ import CAPABILITIES as GLOBAL_CAPABILITIES
+    from .global_ import GlobalSettings, solve_gurobi, solve_scip
+
+    if importlib.util.find_spec("gurobipy") is not None:  # optional: the "gurobi" extra
+        register_method("gurobi", solve_gurobi, GlobalSettings, GLOBAL_CAPABILITIES,
+                        "Gurobi (NonConvex=2) on the distance MPC as a QCQP: proven global optimum or time_limit "
+                        "(reference; size-limited licence from pip)")
+    if importlib.util.find_spec("pyscipopt") is not None:  # optional: the "scip" extra
+        register_method("scip", solve_scip, GlobalSettings, GLOBAL_CAPABILITIES,
+                        "SCIP (spatial branch and bound) on the distance MPC as a QCQP: proven global optimum or "
+                        "time_limit (reference)")
     from .relaxed import RELAXED_CAPABILITIES, RelaxedSCPSettings, solve_scp_relaxed
 
     register_method("scp-relaxed", solve_scp_relaxed, RelaxedSCPSettings, RELAXED_CAPABILITIES,

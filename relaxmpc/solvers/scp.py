@@ -9,7 +9,7 @@ radius shrinks below rho1 and grows above rho2 (:mod:`relaxmpc.solvers.trust_reg
 
 One loop over one step model (:mod:`~relaxmpc.solvers.step`) for every problem and every QP route:
 the paper's problem and its extensions alike, the whole iteration compiled when every part of
-the problem is (:mod:`relaxmpc.kernels.loop`). A start outside the input limits is first projected
+the problem is (``relaxmpc.kernels.loop``). A start outside the input limits is first projected
 onto them, so that every iterate satisfies them.
 """
 

@@ -1,5 +1,5 @@
 """The one SCP step model: the structured evaluation of any problem
-(:mod:`relaxmpc.evaluation.program`) and one QP route (:mod:`relaxmpc.qp`), behind the
+(``relaxmpc.evaluation.program``) and one QP route (:mod:`relaxmpc.qp`), behind the
 trust-region protocol of :mod:`relaxmpc.solvers.trust_region`.
 
 At the current point z, the model of the merit ``J + μ Σ max(g, 0)`` is
@@ -12,7 +12,7 @@ the tight input limits or damped until it is positive definite. The step QP mini
 the input limits (bounds and rate rows, or cones for the norm set) and the trust region
 ``|δ| <= Δ``, the constraint rows soft (slack variables, exact penalty μ), rows that cannot come
 near active within the trust region left out. When every part is compiled and the route is a
-block route, the whole iteration runs compiled (:mod:`relaxmpc.kernels.loop`); otherwise this
+block route, the whole iteration runs compiled (``relaxmpc.kernels.loop``); otherwise this
 class drives it from Python with the same rules.
 """
 
@@ -238,7 +238,7 @@ class StructuredStep:
         return self.program.compiled and self.route_entry.compiled and not self.program.cones
 
     def run_compiled(self, z0, settings, radius: float, max_radius: float, incumbent=None):
-        """The iteration in one compiled call (:func:`relaxmpc.kernels.loop.run_loop`) from z0
+        """The iteration in one compiled call (``relaxmpc.kernels.loop.run_loop``) from z0
         (within the input limits); where it hands over, :func:`~relaxmpc.solvers.trust_region.run`
         continues from that point with this step model."""
         prog = self.program

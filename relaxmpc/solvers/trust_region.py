@@ -14,7 +14,7 @@ A step model holds the current point and offers
 * ``restart() -> J``: move to a strictly feasible point (after a failed QP from an infeasible start).
 
 The implementation is :class:`relaxmpc.solvers.step.StructuredStep` (any problem built from terms,
-on any QP route); :func:`relaxmpc.kernels.loop.run_loop` is the same iteration compiled, and these
+on any QP route); ``relaxmpc.kernels.loop.run_loop`` is the same iteration compiled, and these
 rules are the functions it calls.
 """
 
@@ -66,7 +66,7 @@ def ratio_test(settings, feasible: bool, predicted: float, actual: float, radius
                max_radius: float) -> tuple[bool, float]:
     """``(accepted, new radius)`` from the ratio of actual to predicted decrease: reject below
     rho0, shrink below rho1, grow above rho2. From an infeasible start the step is accepted and
-    the radius kept (:func:`relaxmpc.kernels.loop.ratio_rule`, the compiled loop's rule)."""
+    the radius kept (``relaxmpc.kernels.loop.ratio_rule``, the compiled loop's rule)."""
     accepted, radius = ratio_rule(settings.rho0, settings.rho1, settings.rho2, settings.shrink, settings.grow,
                                   feasible, predicted, actual, radius, step, max_radius)
     return bool(accepted), float(radius)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InvalidInputError, RelaxmpcError
+from ..errors import InvalidInputError, RelaxmpcError, UnsupportedProblemError
 from ..instances import load_instance
 from ..io import atomic_write_text, output_folder, parse_json, read_text
 from ..optimality import stationarity_residual
@@ -54,13 +54,21 @@ DEFAULT_ENTRIES = [Entry("scp"),
                    Entry("fatrop")]
 
 
+def default_entries() -> list[Entry]:
+    """:data:`DEFAULT_ENTRIES` (the registered ones), then every other registered method (plug-ins
+    included), so that the default comparison leaves no method out without saying so."""
+    entries = [e for e in DEFAULT_ENTRIES if e.method in METHODS]
+    listed = {e.method for e in entries}
+    return entries + [Entry(name) for name in METHODS.names() if name not in listed]
+
+
 def parse_methods(text: str | None) -> list[Entry]:
     """``"scp:piqp,ipopt"`` -> entries (methods and backends checked now, before any work);
     None -> every registered default entry."""
     from ..qp import ROUTES
 
     if not text:
-        return [e for e in DEFAULT_ENTRIES if e.method in METHODS]
+        return default_entries()
     entries = []
     for item in text.split(","):
         method, _, backend = item.strip().partition(":")
@@ -120,6 +128,7 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
     if not instances.is_dir():
         raise InvalidInputError("--instances", f"{str(instances)!r} is not a directory")
     out = output_folder(out)
+    chosen = bool(entries)
     entries = entries or parse_methods(None)
     if bounds:
         from ..relaxations import check_relaxation
@@ -129,10 +138,10 @@ def compare(instances: Path, out: Path, entries: list[Entry] | None = None, prog
     if not manifest:
         raise InvalidInputError("--instances", f"no instance files in {str(instances)!r}")
     with lock_folder(out, "comparison results"):
-        return _compare(instances, out, entries, progress, manifest, bounds)
+        return _compare(instances, out, entries, progress, manifest, bounds, chosen)
 
 
-def _compare(instances, out, entries, progress, manifest, bounds):
+def _compare(instances, out, entries, progress, manifest, bounds, chosen=True):
     results = ResultsTable(out / "results.csv", RUN_COLUMNS, ("instance", "entry"),
                            numeric("objective", "violation", "iterations", "solve_time_s")).load()
     best_table = ResultsTable(out / "best_known.csv", ["instance", "best_known"], ("instance",),
@@ -154,6 +163,7 @@ def _compare(instances, out, entries, progress, manifest, bounds):
             histories = {}
     representative = _representatives(manifest)
     skipped: list[dict] = []
+    refusals: dict[str, str] = {}
     iterator = manifest
     if progress:
         from tqdm import tqdm
@@ -191,14 +201,23 @@ def _compare(instances, out, entries, progress, manifest, bounds):
                 continue
             try:
                 row, history = run_entry(problem, entry)
-            except RelaxmpcError as exc:  # the method refuses this problem: a row says so
+            except UnsupportedProblemError as exc:
+                if chosen:  # a method the user asked for refuses this problem: a row says so
+                    row = _refused_row(entry)
+                    history = []
+                    skipped.append({"instance": name, "file": item.get("file", ""), "field": entry.label,
+                                    "error": str(exc)})
+                else:  # the default set: every method that accepts the problem; the others are listed
+                    refusals.setdefault(entry.label, str(exc))
+                    continue
+            except RelaxmpcError as exc:  # the method failed on this problem: a row says so
                 row = {"entry": entry.label, "method": entry.method, "backend": entry.backend or "",
                        "status": "invalid_input", "objective": math.nan, "violation": math.inf,
                        "stationarity": math.inf, "iterations": 0, "qp_iterations": 0, "solve_time_s": 0.0}
                 history = []
                 skipped.append({"instance": name, "file": item.get("file", ""), "field": entry.label,
                                 "error": str(exc)})
-            row.update(instance=name, source=item.get("source", ""), n_robots=item.get("n_robots", ""))
+            row.update(instance=name, source=item.get("source", ""), n_robots=item.get("n_robots") or problem.n_robots)
             if name in representative:
                 histories.setdefault(name, {})[entry.label] = history
             results.add(row, write=False)
@@ -210,13 +229,30 @@ def _compare(instances, out, entries, progress, manifest, bounds):
     columns = RESULT_COLUMNS + (["lower_bound", "certified_gap"] if bounds else [])
     write_table(out / "results.csv", final, columns)
     write_table(out / "skipped.csv", skipped, ["instance", "file", "field", "error"])
+    write_table(out / "refused.csv", [{"entry": k, "reason": v} for k, v in refusals.items()], ["entry", "reason"])
     text = summary_markdown(final, entries, skipped)
+    if refusals:
+        text += "\n## Left out of the default method set\n\nThese registered methods refuse (some of) the " \
+                "instances, so they have no rows for them:\n\n" + \
+                "".join(f"- `{k}`: {' '.join(v.split())[:200]}\n" for k, v in refusals.items())
     if bounds:
         text += bounds_markdown(final, lower, bounds)
     atomic_write_text(out / "summary.md", text)
     plot_profile(final, out / "profile.png")
     plot_convergence(histories, best, out / "convergence.png")
     return final
+
+
+def _refused_row(entry: Entry) -> dict:
+    return {"entry": entry.label, "method": entry.method, "backend": entry.backend or "",
+            "status": "invalid_input", "objective": math.nan, "violation": math.inf,
+            "stationarity": math.inf, "iterations": 0, "qp_iterations": 0, "solve_time_s": 0.0}
+
+
+def refused(out: Path) -> list[dict]:
+    """The default methods left out because they refuse the instances (``refused.csv``: entry and
+    the first reason)."""
+    return read_table(Path(out) / "refused.csv")
 
 
 def skipped(out: Path) -> list[dict]:

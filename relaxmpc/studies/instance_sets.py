@@ -101,7 +101,7 @@ def generate(out: Path, seed: int = 0, every: int = 25, random_starts: int = 2, 
 
 
 def read_manifest(directory: Path) -> list[dict]:
-    """The manifest rows of an instance directory (or every *.json file if there is none)."""
+    """The manifest rows of an instance directory (or every ``*.json`` file if there is none)."""
     directory = Path(directory)
     path = directory / "manifest.csv"
     if path.exists():

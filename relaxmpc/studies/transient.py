@@ -1,7 +1,7 @@
 """The transient-state family: the hard MPC problems a closed loop meets on the way into formation,
 for large fleets, and the benchmark on them.
 
-Formations: grids (rows of robots 1.5 m apart, :meth:`~relaxmpc.modelling.formation.Graph.grid_rigid`) and
+Formations: grids (rows of robots 1.5 m apart, :meth:`~relaxmpc.Graph.grid_rigid`) and
 random rigid ones (robots at least 1.2 m apart in a disc, each joined to its two nearest earlier
 robots: a Henneberg construction). States: positions perturbed by 0.15-0.5 m (random directions),
 previous inputs the leader's velocity perturbed by up to 0.2 m/s, and a turning leader whose heading

@@ -1,0 +1,103 @@
+"""The edges of extension: models declare how their states enter frame R; a double-integrator
+loop converges; a model that declares nothing is refused; comparisons cover every method."""
+import numpy as np
+import pytest
+
+import relaxmpc as rm
+
+
+def _double_integrator(kinds=("px", "py", "vx", "vy")):
+    def step(x, u, dt):
+        return np.column_stack([x[:, :2] + dt * x[:, 2:], x[:, 2:] + dt * u])
+
+    def jac(x, u, dt):
+        F = len(x)
+        A = np.broadcast_to(np.eye(4), (F, 4, 4)).copy()
+        A[:, 0, 2] = A[:, 1, 3] = dt
+        B = np.zeros((F, 4, 2))
+        B[:, 2, 0] = B[:, 3, 1] = dt
+        return A, B
+
+    return rm.DiscreteTimeModel(step, jac, state_dim=4, input_dim=2, rotating_inputs=True, state_kinds=kinds,
+                                name="double-integrator")
+
+
+def test_states_enter_frame_r_by_their_declared_kinds():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-np.pi, np.pi)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])  # frame R's axes in the world
+    origin = rng.normal(size=2)
+    model = rm.DiscreteTimeModel(lambda x, u, dt: x, lambda x, u, dt: (None, None), state_dim=6, input_dim=2,
+                                 state_kinds=("px", "py", "vx", "vy", "angle", "scalar"))
+    world = rng.normal(size=(5, 6))
+    out = model.states_to_frame(world, origin, R)
+    # by hand: coordinates along the frame's axes, the angle relative to its heading
+    ex, ey = R[:, 0], R[:, 1]
+    d = world[:, :2] - origin
+    assert np.allclose(out[:, 0], d @ ex) and np.allclose(out[:, 1], d @ ey)
+    assert np.allclose(out[:, 2], world[:, 2:4] @ ex) and np.allclose(out[:, 3], world[:, 2:4] @ ey)
+    assert np.allclose(np.exp(1j * out[:, 4]), np.exp(1j * (world[:, 4] - a)))
+    assert np.array_equal(out[:, 5], world[:, 5])
+    assert rm.Unicycle().frame_kinds() == ("px", "py", "angle")
+
+
+@pytest.mark.parametrize("kinds, match", [(("px", "py", "scalar", "vx"), "'vx'"), (("px", "py", "vy", "vx"), "'vy'"),
+                                          (("py", "px", "vx", "vy"), "position"), (("px", "py", "v", "w"), "unknown"),
+                                          (("px", "py", "vx"), "one kind per state")])
+def test_bad_state_kinds_are_refused(kinds, match):
+    with pytest.raises(rm.InvalidInputError, match=match):
+        _double_integrator(kinds)
+
+
+def test_a_double_integrator_loop_converges_and_an_undeclared_model_is_refused():
+    model = _double_integrator()
+    sc = rm.paper_scenario(model=model, plant=rm.sim.ModelPlant(model), v_lim=20.0, a_lim=400.0, duration=3.0)
+    log = rm.simulate(sc, "distance")
+    m = log.metrics()
+    assert log.failures == 0 and m["converged"] and m["final_error_m"] < 0.01
+    # the plant integrates the model: the logged positions follow the applied accelerations
+    Te = sc.sample_time
+    v = np.zeros((len(log.inputs) + 1, sc.n_robots - 1, 2))
+    for k in range(len(log.inputs)):
+        v[k + 1] = v[k] + Te * log.inputs[k, 1:]
+    expected = log.positions[0, 1:] + Te * np.cumsum(v[:-1], axis=0)
+    assert np.allclose(log.positions[1:, 1:], expected, atol=1e-9)
+    undeclared = _double_integrator(kinds=None)
+    with pytest.raises(rm.InvalidInputError, match="does not declare how they transform"):
+        rm.simulate(sc.with_(model=undeclared, plant=rm.sim.ModelPlant(undeclared)), "distance")
+
+
+def test_the_default_comparison_covers_every_registered_method():
+    from relaxmpc.studies.compare import default_entries
+
+    methods = {e.method for e in default_entries()}
+    assert methods == set(rm.METHODS.names())
+
+
+def test_metrics_read_the_formation_each_sample_targeted():
+    distance = rm.STRATEGIES["distance"]
+
+    def growing(context):
+        problem = distance(context)
+        return problem.replace(desired_distances=problem.desired_distances * (1.0 if context.t < 1.0 else 4 / 3))
+
+    sc = rm.paper_scenario(duration=4.0)
+    log = rm.simulate(sc, builder=growing)
+    # independent: the largest edge-length error against the schedule, sample by sample
+    f = sc.formation
+    lengths = np.array([[np.linalg.norm(p[j] - p[i]) for i, j in f.graph.edges] for p in log.positions])
+    scale = np.where(log.times < 1.0 - 1e-9, 1.0, 4 / 3)
+    expected = np.max(np.abs(lengths - scale[:, None] * f.distances), axis=1)
+    assert np.allclose(log.error, expected, atol=1e-12)
+    m = log.metrics()
+    assert m["converged"] and 1.0 < m["conv_time_s"] < 4.0  # converged again after the switch
+
+
+def test_metrics_measure_the_points_the_mpc_regulates():
+    model = rm.Unicycle(v_max=5.0, omega_max=2.0)
+    plant = rm.sim.LookaheadUnicyclePlant(model)
+    sc = rm.paper_scenario(plant=plant, duration=3.0, initial_headings=(0.0, 0.3, -0.3))
+    log = rm.simulate(sc, "distance")
+    m = log.metrics()
+    assert m["converged"]  # the look-ahead points converge (the bodies trail them)
+    assert log.error[-1] < sc.epsilon
