@@ -275,8 +275,9 @@ def _representatives(manifest: list[dict], per_source: int = 2) -> set[str]:
 
 
 def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None) -> list[dict]:
-    """Best known J* = min(IPOPT best-known, every feasible answer); gap = (J - J*) / max(1, J*);
-    with bounds, the relative certified_gap = (J - LB) / |J| (empty when the bound is not certified)."""
+    """Best known ``J* = min(IPOPT best-known, every feasible answer)``; ``gap = (J - J*) / max(1, J*)``;
+    with bounds, the relative ``certified_gap = (J - LB) / |J|`` (empty when the bound is not
+    certified)."""
     star = dict(best)
     for r in rows:
         if float(r["violation"]) <= 1e-6 and r["status"] not in ("solver_error", "invalid_input") \

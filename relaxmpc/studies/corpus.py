@@ -142,8 +142,11 @@ def _unicycle(seed: int):
 
 
 def standard_corpus(scale: str = "full") -> list[CorpusQP]:
-    """The corpus of the module docstring: ``"full"`` (N up to 200, more states; 500+ QPs) or
-    ``"small"`` (N up to 20: what the default test suite solves with every route)."""
+    """The corpus of the module docstring: ``"full"`` (N up to 200, more states; 500+ QPs),
+    ``"small"`` (N up to 20) or ``"tiny"`` (N up to 5, the extensions on the paper's problem:
+    what the default test suite solves with every route)."""
+    if scale not in ("full", "small", "tiny"):
+        raise ValueError(f"unknown corpus scale {scale!r}")
     from ..paper import paper_problem
     from .transient import transient_instances
 
@@ -151,19 +154,19 @@ def standard_corpus(scale: str = "full") -> list[CorpusQP]:
     paper = paper_problem("distance")
     for method in ("scp-local", "scp"):
         out += record(paper, "paper", f"t=0 {method}", method=method)
-    sizes = (3, 5, 10, 20, 50, 100, 200) if scale == "full" else (3, 5, 10, 20)
-    per = 4 if scale == "full" else 2
+    sizes = {"full": (3, 5, 10, 20, 50, 100, 200), "small": (3, 5, 10, 20), "tiny": (3, 5)}[scale]
+    per = {"full": 4, "small": 2, "tiny": 1}[scale]
     for meta, problem in transient_instances(sizes, per_size=per):
         if problem.n_robots >= 100 and meta["sample"] >= 2:
             continue
         out += record(problem, f"transient-N{problem.n_robots}", f"{meta['scenario']} {meta['sample']}")
-    extra_sizes = (5, 20, 50) if scale == "full" else (5, 20)
+    extra_sizes = {"full": (5, 20, 50), "small": (5, 20), "tiny": ()}[scale]
     bases = [("paper", paper)] + [(f"transient N{p.n_robots}", p) for _, p in
                                   transient_instances(extra_sizes, per_size=1)]
     for tag, base in bases:
         for name, problem in _examples(base).items():
             out += record(problem, f"extension-{name}", tag)
-    for seed in range(2 if scale == "small" else 4):
+    for seed in range({"full": 4, "small": 2, "tiny": 1}[scale]):
         out += record(_unicycle(seed), "extension-unicycle", f"seed {seed}")
     out += hard_cases(out)
     return out
