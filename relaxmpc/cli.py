@@ -91,8 +91,11 @@ def cmd_simulate(args) -> int:
         if args.v_lim:
             scenario = scenario.with_(v_lim=args.v_lim)
     strategy = args.strategy or scenario.strategy
-    log = simulate(scenario, strategy, method=args.method, backend=args.backend,
-                   progress=not args.json and sys.stderr.isatty())
+    from .interrupt import hard_interrupt
+
+    with hard_interrupt():  # Ctrl-C ends the run at once (exit 130); its files are written after it
+        log = simulate(scenario, strategy, method=args.method, backend=args.backend,
+                       progress=not args.json and sys.stderr.isatty())
     metrics = log.metrics()
     if out is not None:
         atomic_write_text(out / "log.csv", log.to_csv())
@@ -125,7 +128,10 @@ def cmd_solve(args) -> int:
     _check_backend(args.backend)
     problem = load_instance(args.file, require_rigid=args.require_rigid)
     options = {} if args.time_limit is None else {"time_limit": args.time_limit}
-    result = solve(problem, method=args.method, backend=args.backend, **options)
+    from .interrupt import hard_interrupt
+
+    with hard_interrupt():  # Ctrl-C ends a compiled or native solve at once (exit 130)
+        result = solve(problem, method=args.method, backend=args.backend, **options)
     data = result_to_dict(result)
     if args.json:
         _print_json(data)

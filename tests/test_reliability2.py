@@ -232,3 +232,22 @@ def test_no_writable_cache_or_home_still_imports_and_solves(tmp_path):
             "r = rm.solve(paper_problem('distance'), method='scp-local'); print(r.status)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "optimal", done.stderr[-800:]
+
+
+def test_ctrl_c_during_a_large_compiled_solve_exits_130_at_once(tmp_path):
+    import signal
+    import time
+
+    from relaxmpc.studies.transient import transient_instances
+
+    _, problem = next(iter(transient_instances((200,), per_size=1, prediction_horizon=60, control_horizon=12)))
+    path = tmp_path / "big.json"
+    rm.save_instance(problem, path)
+    proc = subprocess.Popen([sys.executable, "-m", "relaxmpc.cli", "solve", str(path), "--method", "scp"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "RELAXMPC_JIT": "compile"})
+    time.sleep(8.0)  # well inside the solve (it takes minutes)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=20)  # at once, not at the end of the solve
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err, err

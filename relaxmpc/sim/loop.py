@@ -61,8 +61,26 @@ class SimulationLog:
     first_failure: str = ""
 
     def metrics(self) -> dict:
-        """The run's metrics (SPEC §5): convergence time (s, inf if never), energy, final error (m),
-        max leader distance (m), solve-time statistics (s), iterations, failures.
+        """The run's metrics (SPEC §5), a flat JSON-friendly dict.
+
+        The formation error ``e(k)`` is measured on the points the MPC regulates (the plant's
+        ``positions``: the robots, or their look-ahead points) against the distances the sample's
+        problem targeted (a time-varying formation is followed as it changes).
+
+        Returns
+        -------
+        dict
+            - ``strategy`` (str), ``v_lim`` (m/s), ``steps`` (samples);
+            - ``conv_time_s`` (s): the first time after which ``e < epsilon`` for good, ``inf``
+              if never; ``converged`` (bool);
+            - ``energy``: ``Σ_{k < k_conv} Σ_{i >= 1} ||u_i(k)||``, the applied follower inputs
+              summed until convergence, no Te factor (SPEC §5);
+            - ``final_error_m``, ``max_error_after_conv_m``, ``max_leader_distance_m`` (m);
+            - ``mean_solve_time_s``, ``median_solve_time_s``, ``p95_solve_time_s`` (s, the whole
+              solve call of each sample);
+            - ``mean_iterations``, ``mean_qp_iterations``;
+            - ``optimal_fraction`` (of the samples), ``fallbacks`` (samples that applied the
+              shifted previous plan), ``solver_exceptions``, ``first_solver_error`` (str).
         """
         from ..metrics import summarize
 
