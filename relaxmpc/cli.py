@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -371,7 +370,9 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command is None:
             raise UsageError("relaxmpc: a command is required (simulate, solve, reproduce, ...)")
-        os.environ["RELAXMPC_CLI"] = "1"  # the environment's limits are checked here: exit 2, one line
+        import relaxmpc
+
+        relaxmpc._command_line = True  # the environment's limits are reported here: exit 2, one line
         from .limits import apply_environment
         from .plugins import load_plugins
 

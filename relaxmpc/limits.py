@@ -141,7 +141,7 @@ def check_steps(steps: int, field: str = "duration") -> None:
 try:
     apply_environment()
 except InvalidInputError as _exc:  # at import: one line, the defaults kept (the command line exits 2 on it)
-    if os.environ.get("RELAXMPC_CLI") != "1":
-        import sys
+    import sys
 
+    if not getattr(sys.modules.get("relaxmpc"), "_command_line", False):  # the CLI says it itself (exit 2)
         print(f"relaxmpc: warning: {_exc}; the default limits apply", file=sys.stderr)

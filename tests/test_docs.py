@@ -137,3 +137,31 @@ def test_the_site_checker_finds_broken_references(tmp_path):
     (tmp_path / "img" / "ok.png").write_bytes(b"png")
     problems = check.broken(tmp_path)
     assert len(problems) == 2 and any("no.png" in p for p in problems) and any("gone.html" in p for p in problems)
+
+
+def test_every_public_name_is_documented_where_users_import_it():
+    """The API page documents each ``rm.X`` as ``relaxmpc.X``: cross-references to the top-level
+    names resolve."""
+    text = (ROOT / "docs" / "api.md").read_text()
+    documented = set(re.findall(r"^\.\. auto(?:class|function|data):: relaxmpc\.(\w+)$", text, re.M))
+    assert documented == set(relaxmpc._WHERE), set(relaxmpc._WHERE) ^ documented
+
+
+def test_every_cli_argument_has_help_and_every_command_an_example():
+    import argparse
+
+    from relaxmpc.cli import build_parser
+
+    def walk(parser, name):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub, p in action.choices.items():
+                    yield from walk(p, f"{name} {sub}")
+            elif action.dest != "help":
+                yield name, action
+
+    parser = build_parser()
+    missing = [(n, a.dest) for n, a in walk(parser, "relaxmpc") if not a.help]
+    assert not missing
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    assert all(p.epilog and p.epilog.startswith("example: relaxmpc ") for p in commands.values())

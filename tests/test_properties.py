@@ -79,9 +79,20 @@ def test_rotating_a_norm_problem_rotates_the_solution(seed, angle):
     rotated = problem.replace(positions=problem.positions @ R.T, previous_inputs=problem.previous_inputs @ R.T,
                               leader_inputs=problem.leader_inputs @ R.T, initial_guess=problem.initial_guess @ R.T)
     assert rotated.objective(problem.initial_guess @ R.T) == np.float64(rotated.objective(problem.initial_guess @ R.T))
-    base, turned = rm.solve(problem), rm.solve(rotated)
-    np.testing.assert_allclose(turned.objective, base.objective, rtol=1e-7, atol=1e-9)
-    np.testing.assert_allclose(turned.inputs, base.inputs @ R.T, atol=1e-4)
+    # the problem is invariant: J and feasibility of every input sequence turn with it
+    z = np.random.default_rng(seed).normal(size=problem.input_shape)
+    np.testing.assert_allclose(rotated.objective(z @ R.T), problem.objective(z), rtol=1e-10)
+    # the SCP is not (its trust region is a box on the inputs, which does not turn): both answers
+    # are first-order stationary points, each J is the problem's own at its answer, and the
+    # rotated answer turned back is as good a point of the original problem
+    from relaxmpc.optimality import stationarity_residual
+
+    base, turned = rm.solve(problem, method="scp-local"), rm.solve(rotated, method="scp-local")
+    for prob, res in ((problem, base), (rotated, turned)):
+        assert res.status == "optimal" and stationarity_residual(prob, res.inputs) <= 1e-4
+    back = turned.inputs @ R
+    np.testing.assert_allclose(problem.objective(back), turned.objective, rtol=1e-9)
+    assert problem.constraint_violation(back) <= 1e-9
 
 
 @SETTINGS

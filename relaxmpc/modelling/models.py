@@ -266,8 +266,10 @@ class DiscreteTimeModel(Model):
         followers.
     jacobian_function : callable
         ``jacobian_function(states, inputs, Te) -> (A (F, nx, nx), B (F, nx, nu))``.
-    state_dim, input_dim : int
-        nx (the first two states are the position in frame R) and nu.
+    state_dim : int
+        nx, the number of states per follower (the first two are the position in frame R).
+    input_dim : int
+        nu, the number of inputs per follower.
     casadi_function : callable, optional
         ``casadi_function(x (nx,), u (nu,), Te)`` with CasADi expressions, for the IPOPT reference.
     rotating_inputs : bool
@@ -342,10 +344,16 @@ class Unicycle(Model):
 
     Parameters
     ----------
-    v_max, omega_max : float
-        Limits of the forward speed (m/s) and turn rate (rad/s); ``v_min`` defaults to ``-v_max``.
-    a_max, alpha_max : float
-        Limits of their rates of change (m/s², rad/s²), per step ``a_max Te`` and ``alpha_max Te``.
+    v_max : float
+        Limit of the forward speed (m/s); ``v_min`` defaults to ``-v_max``.
+    omega_max : float
+        Limit of the turn rate (rad/s).
+    a_max : float
+        Limit of the forward acceleration (m/s²), per step ``a_max Te``.
+    alpha_max : float
+        Limit of the turn-rate change (rad/s²), per step ``alpha_max Te``.
+    v_min : float, optional
+        Lowest forward speed (m/s, default ``-v_max``).
     """
 
     v_max: float = 5.0

@@ -124,8 +124,10 @@ class MPCProblem:
         Inputs applied at t - 1 (the leader's row is not used).
     leader_inputs : array (Np, 2)
         The leader's predicted velocity inputs over the horizon (m/s, frame R).
-    prediction_horizon, control_horizon : int
-        Np and Nc (Nc <= Np); inputs are held beyond Nc.
+    prediction_horizon : int
+        Np, the prediction horizon (steps).
+    control_horizon : int
+        Nc <= Np, the control horizon (steps); inputs are held beyond Nc.
     sample_time : float
         Te in seconds.
     costs : sequence of CostTerm
@@ -607,16 +609,22 @@ class FormationMPC(MPCProblem):
 
     Parameters
     ----------
-    q, r : float
-        Tracking and input-rate weights (Q = q I, R = r I), both positive.
-    v_lim, a_lim : float
-        Input magnitude (m/s) and rate (m/s²) limits; per step ``a_lim * Te``.
+    q : float
+        Tracking weight (Q = q I), positive.
+    r : float
+        Input-rate weight (R = r I), positive.
+    v_lim : float
+        Input magnitude limit (m/s).
+    a_lim : float
+        Input rate limit (m/s²); per step ``a_lim * Te``.
     input_set : {"box", "norm"}
     input_limits : InputLimits, optional
         Replaces the limits built from v_lim, a_lim and input_set (e.g. per-component limits of a
         unicycle).
-    extra_costs, extra_constraints : sequences
-        Added to the paper's parts (see also ``with_costs``, ``with_constraints``).
+    extra_costs : sequence of CostTerm
+        Added to the paper's terms (see also ``with_costs``).
+    extra_constraints : sequence of Constraint
+        Added to the paper's constraints (see also ``with_constraints``).
     """
 
     q: float = DEFAULTS.q

@@ -19,12 +19,16 @@ class ProblemTemplate:
 
     Attributes
     ----------
-    prediction_horizon, control_horizon : int
-        Np and Nc (steps; Nc <= Np, inputs held beyond Nc).
+    prediction_horizon : int
+        Np, the prediction horizon (steps).
+    control_horizon : int
+        Nc <= Np, the control horizon (steps; inputs held beyond Nc).
     sample_time : float
         Te (s).
-    q, r : float
-        Tracking and input-rate weights (SPEC §3).
+    q : float
+        Tracking weight (SPEC §3).
+    r : float
+        Input-rate weight (SPEC §3).
     v_lim : float
         Input magnitude limit (m/s).
     a_lim : float
@@ -36,8 +40,10 @@ class ProblemTemplate:
     input_limits : InputLimits, optional
         Replaces the limits built from v_lim, a_lim and input_set (per-component or per-robot
         limits, a unicycle's).
-    extra_costs, extra_constraints : tuples
-        Parts added to every problem built from the template.
+    extra_costs : tuple of CostTerm
+        Terms added to every problem built from the template.
+    extra_constraints : tuple of Constraint
+        Constraints added to every problem built from the template.
     """
 
     prediction_horizon: int = 20

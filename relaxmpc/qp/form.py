@@ -100,8 +100,14 @@ class StepQP:
     ----------
     H : BlockMatrix
     g : (n,) gradient.
-    lo, hi : (n,) bounds of δ.
-    dlo, dhi : (n,) bounds of the rate rows ``Dδ``, or None (no rate rows).
+    lo : array, shape (n,)
+        Lower bounds of δ.
+    hi : array, shape (n,)
+        Upper bounds of δ.
+    dlo : array, shape (n,), or None
+        Lower bounds of the rate rows ``Dδ`` (None: no rate rows).
+    dhi : array, shape (n,), or None
+        Upper bounds of the rate rows ``Dδ``.
     width : the stride of D (``F nu``: each input's previous step is ``width`` entries back).
     rows : CSR (m, n) or None; upper : (m,).
     soft : whether the rows carry slacks with the penalty ``penalty`` (else hard rows).

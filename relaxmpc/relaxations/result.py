@@ -45,8 +45,14 @@ class BoundResult:
     solve_time : float
         Seconds.
     certified : bool
-    relaxation, solver : str
-    primal_objective, dual_objective : float
+    relaxation : str
+        The relaxation's registered name.
+    solver : str
+        The SDP (or global) solver that computed it.
+    primal_objective : float
+        The solver's primal value, when it reports one.
+    dual_objective : float
+        The solver's dual value (before the exact correction, for moment2).
     accuracy : dict
         Residuals, gap, solver status and relaxation-specific details.
     candidate : array (Nc, F, 2) or None

@@ -223,9 +223,12 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
         Show a progress bar.
     solve_fn : callable, optional
         Replaces :func:`relaxmpc.solve` (fault injection in tests).
-    plant, estimator, leader_predictor : optional
-        Override the scenario's (see :mod:`relaxmpc.sim.plant`, :mod:`~relaxmpc.sim.estimators`,
-        :mod:`~relaxmpc.sim.leader`).
+    plant : Plant, optional
+        Overrides the scenario's (see :mod:`relaxmpc.sim.plant`).
+    estimator : Estimator, optional
+        Overrides the scenario's (see :mod:`relaxmpc.sim.estimators`).
+    leader_predictor : optional
+        Overrides the scenario's (see :mod:`relaxmpc.sim.leader`).
     builder : callable, optional
         ``builder(context) -> MPCProblem``, replacing the strategy's builder.
 

@@ -80,10 +80,15 @@ class Scenario:
     epsilon : float
         Convergence threshold of the formation error (m).
     name : str
+        The scenario's name (shown in logs and tables).
     strategy : str
         A registered strategy (the problem builder).
     problem : ProblemTemplate
-        The MPC problem less the measured data (SPEC §3 defaults).
+        The MPC problem less the measured data (SPEC §3 defaults). Its fields read as the
+        scenario's own: ``sample_time`` (s), ``prediction_horizon`` and ``control_horizon``
+        (steps), ``q`` and ``r`` (weights), ``v_lim`` (m/s), ``a_lim`` (m/s²), ``input_set``,
+        ``input_limits``, ``model``, ``extra_costs``, ``extra_constraints`` (see
+        :class:`~relaxmpc.ProblemTemplate`); ``rate_limit = a_lim * sample_time`` (m/s per step).
     plant : Plant, optional
         Default :class:`~relaxmpc.sim.plant.SingleIntegratorPlant` (SPEC §1).
     estimator : Estimator, optional
@@ -96,9 +101,12 @@ class Scenario:
     initial_inputs : array (N, 2), optional
         The inputs applied just before t = 0 (m/s, world frame; default all zero, robots at rest):
         the first sample's rate limits and Δu are counted from them.
-    method, backend : str, optional; solver_options : dict
-        The solver the loop uses (arguments of :func:`~relaxmpc.simulate` override them);
-        the loop adds nothing to these options.
+    method : str, optional
+        The solve method the loop uses (an argument of :func:`~relaxmpc.simulate` overrides it).
+    backend : str, optional
+        The QP route the loop uses.
+    solver_options : dict
+        Options of the method; the loop adds nothing to them.
     solve_mode : str
         ``"multi-start"`` (default: the method's default starts at every sample, the best kept) or
         ``"warm-start"`` (the shifted previous plan alone, ``starts=1``). See

@@ -75,8 +75,10 @@ class QCQP:
 
     Attributes
     ----------
-    lower, upper : array, shape (n,)
-        Input bounds.
+    lower : array, shape (n,)
+        Input lower bounds.
+    upper : array, shape (n,)
+        Input upper bounds.
     D : array, shape (n, n); d0 : array, shape (n,); rate : array, shape (n,)
         Rate rows: ``-rate <= D z - d0 <= rate``.
     head : list of tuple
@@ -84,7 +86,10 @@ class QCQP:
     tails : list of tuple
         ``(A (2, n), B (2, n), [(t, c (2,)), ...], d², weight)`` per edge: the tail residuals
         ``||c + A z + t B z||² - d²``.
-    rate_weight, magnitude_weight : float
+    rate_weight : float
+        Weight of ``||Δu||²``.
+    magnitude_weight : float
+        Weight of ``||u||²``.
     """
 
     lower: np.ndarray

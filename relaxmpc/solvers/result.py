@@ -26,12 +26,20 @@ class SolveResult:
         that values compare across methods.
     inputs : array (Nc, F, nu)
         The follower inputs (frame R).
-    iterations, qp_iterations : int
-        Outer iterations and inner QP solver iterations.
-    solve_time, wall_time : float
-        Seconds spent in solvers, and the whole call.
-    method, solver : str
-        The method and the route or package that solved it.
+    iterations : int
+        Outer iterations (SCP steps, NLP iterations, branch-and-bound nodes).
+    qp_iterations : int
+        Inner QP solver iterations, summed.
+    solve_time : float
+        Seconds the method spent solving (the whole compiled loop included; not its set-up
+        outside the method).
+    wall_time : float
+        Seconds of the whole :func:`~relaxmpc.solve` call.
+    method : str
+        The registered method name.
+    solver : str
+        The QP route or package that solved the last step (SCP: the route that actually solved
+        it, a fallback included; ``stats["route_steps"]`` counts the steps of each).
     message : str
         Why the method stopped, in words.
     history : list of dict

@@ -69,21 +69,31 @@ class SCPSettings:
         Every model gives a convex QP and the ratio test is on the true J.
     max_iterations : int
         Iteration limit per start (status ``max_iterations``).
-    initial_radius, max_radius : float, optional
-        Trust radius (m/s, infinity norm on the inputs) at the start and its cap. Default
-        radius: ``0.1 v_lim`` for a single start (``starts=1``, the closed loop's warm start and
-        ``scp-local``), which keeps the method in that start's basin (on the transient family the
-        whole box, ``v_lim``, cost 35 % more time and jumped basins more often), and ``v_lim``
-        for every start of a multi-start call, whose purpose is to explore (on the steady
-        comparison set a small first radius lowered the three-start reach from 99.6 % to
-        99.2 %). Default cap ``2 v_lim``.
+    initial_radius : float, optional
+        Trust radius at the start (m/s, infinity norm on the inputs). Default: ``0.1 v_lim`` for
+        a single start (``starts=1``, the closed loop's warm start and ``scp-local``), which keeps
+        the method in that start's basin (on the transient family the whole box, ``v_lim``, cost
+        35 % more time and jumped basins more often), and ``v_lim`` for every start of a
+        multi-start call, whose purpose is to explore (on the steady comparison set a small first
+        radius lowered the three-start reach from 99.6 % to 99.2 %).
+    max_radius : float, optional
+        The radius's cap (m/s, default ``2 v_lim``).
     min_radius : float
         The method stops (optimal: no decrease possible) when the radius falls below it.
-    rho0, rho1, rho2, shrink, grow : float
-        Ratio-test thresholds (reject, shrink, grow) and radius factors.
-    tol_decrease, tol_step : float
-        Stop when the predicted decrease is below ``tol_decrease * max(1, J)`` and the step below
-        ``tol_step`` (m/s).
+    rho0 : float
+        Ratio test: a step whose actual-to-predicted decrease ratio is below it is rejected.
+    rho1 : float
+        Below it the radius shrinks.
+    rho2 : float
+        Above it (at the radius) the radius grows.
+    shrink : float
+        Factor of a shrinking radius.
+    grow : float
+        Factor of a growing radius.
+    tol_decrease : float
+        Stop when the predicted decrease is below ``tol_decrease * max(1, J)`` ...
+    tol_step : float
+        ... and the step below ``tol_step`` (m/s).
     starts : int
         SCP runs from ``starts`` distinct points of :func:`start_points` (the given start, zero,
         the previous inputs held, then seeded random points of the input box) and keeps the best.
