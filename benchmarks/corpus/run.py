@@ -17,7 +17,8 @@ from relaxmpc.studies.corpus import solve_all, standard_corpus
 
 HERE = Path(__file__).parent
 COMPILED = ("block", "block-activeset", "block-dual", "block-ipm")
-SLOW = {"cvxpy-clarabel": 64, "cvxpy-piqp": 64, "cvxpy-osqp": 64, "block-dual": 64}
+SLOW = {"cvxpy-clarabel": 64, "cvxpy-piqp": 64, "cvxpy-osqp": 64, "block-dual": 64, "daqp": 200, "osqp": 400}
+SLOW_ROWS = {"daqp": 400, "osqp": 500, "cvxpy-clarabel": 400, "cvxpy-piqp": 400, "cvxpy-osqp": 400}
 KKT_TARGET = 1e-8
 
 
@@ -26,7 +27,13 @@ def main(scale: str = "full") -> None:
     corpus = standard_corpus(scale)
     recorded = time.perf_counter() - started
     routes = [name for name in ROUTES.names() if name != "corpus-recorder"]
-    rows = solve_all(corpus, routes, max_vars=SLOW)
+    print(f"{len(corpus)} QPs recorded in {recorded:.0f} s", flush=True)
+
+    def progress(i, n):
+        if i % 50 == 0:
+            print(f"  QP {i}/{n}, {time.perf_counter() - started:.0f} s", flush=True)
+
+    rows = solve_all(corpus, routes, max_vars=SLOW, progress=progress, max_rows=SLOW_ROWS)
     columns = ["qp", "family", "n", "rows", "route", "status", "solved_by", "objective_gap", "step_error",
                "violation", "kkt", "same_active_set", "time_s"]
     write_table(HERE / "corpus.csv", rows, columns, digits=6)
@@ -37,11 +44,14 @@ def main(scale: str = "full") -> None:
     sizes = sorted({item.qp.n for item in corpus})
     lines = [f"# Step-QP corpus ({scale})", "",
              f"{len(corpus)} QPs ({recorded:.0f} s to record) from real SCP runs, n = {sizes[0]} … {sizes[-1]} "
-             "variables; every route against Clarabel (tight tolerance). KKT residual: the largest of the "
+             "variables; every route against Clarabel (tight tolerance). KKT residual (up to 800 variables): "
+             "the largest of the "
              "violation and the stationarity residual for the best non-negative multipliers on the active "
              "constraints, relative to max(1, ‖q‖∞), computed from the answer alone. Slow routes only get "
              f"QPs of at most {SLOW['cvxpy-clarabel']} variables; the norm-set (cone) QPs have no KKT "
-             "residual here.", "", "| family | QPs |", "|---|---|"]
+             "residual here; DAQP (dense) gets QPs of at most 200 variables and 400 constraint rows, OSQP "
+             "400 variables and 500 rows.", "", "| family | QPs |",
+             "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in sorted(families.items())]
     lines += ["", "| route | given | solved | by itself | fell back | failed | refused | KKT ≤ 1e-8 | "
               "max KKT | max objective gap | same active set |", "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -51,8 +51,11 @@ def solve_quietly(problem, what: str, consequence: str, **options):
     """``problem.solve(**options)`` with CVXPY's "Solution may be inaccurate. Try another solver…"
     replaced by one line of relaxmpc's own (once per kind of problem and process): what was
     inaccurate and what that means for the result."""
-    with warnings.catch_warnings():
+    from .form import quiet_native_output
+
+    with warnings.catch_warnings(), quiet_native_output():
         warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+        warnings.filterwarnings("ignore", message="The default value of raise_error")
         value = problem.solve(**options)
     if problem.status == cp.OPTIMAL_INACCURATE and what not in _SAID:
         _SAID.add(what)

@@ -325,3 +325,35 @@ def as_library_qp(qp, dense_form: bool = False) -> tuple[QP, int]:
     if isinstance(qp, StepQP):
         return qp.library_form(dense=dense_form), qp.n
     return qp, qp.n
+
+
+class quiet_native_output:
+    """Silence what a native library prints to the process's stdout and stderr file descriptors
+    (OSQP 1.x prints "Polishing not needed ..." even when not verbose), for the duration of a
+    call; Python's own streams are flushed first and restored after."""
+
+    def __enter__(self):
+        import os
+        import sys
+
+        self._saved = []
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            null = os.open(os.devnull, os.O_WRONLY)
+            for fd in (1, 2):
+                self._saved.append((fd, os.dup(fd)))
+                os.dup2(null, fd)
+            os.close(null)
+        except OSError:  # no real file descriptors (an embedded interpreter): nothing to silence
+            self.__exit__(None, None, None)
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        for fd, saved in self._saved:
+            os.dup2(saved, fd)
+            os.close(saved)
+        self._saved = []
+        return False

@@ -10,7 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import UnsupportedProblemError
-from .form import QPResult, as_library_qp
+from .form import QPResult, as_library_qp, quiet_native_output
 
 STATUS = {1: "optimal", 2: "optimal_inaccurate", 3: "infeasible", 4: "infeasible", 5: "solver_error",
           6: "solver_error", 7: "max_iterations", 8: "time_limit", 9: "solver_error", 10: "solver_error",
@@ -55,7 +55,8 @@ class OsqpRoute:
             self.key = key
         else:
             self.solver.update(q=np.asarray(qp.q, dtype=float), l=lower, u=upper, Px=P.data, Ax=A.data)
-        res = self.solver.solve(raise_error=False)
+        with quiet_native_output():
+            res = self.solver.solve(raise_error=False)
         wall = time.perf_counter() - start
         status = STATUS.get(int(res.info.status_val), "solver_error")
         z = np.array(res.x[:n_out]) if status in ("optimal", "optimal_inaccurate", "max_iterations") else None

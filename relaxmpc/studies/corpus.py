@@ -226,7 +226,8 @@ def full_point(qp: StepQP, delta: np.ndarray) -> np.ndarray:
 def kkt_residual(qp: StepQP, delta: np.ndarray) -> float:
     """The KKT residual of an answer, from the answer alone: the largest of its constraint
     violation and of the stationarity residual ``||Px + q - Gᵀλ||∞`` for the best multipliers
-    ``λ >= 0`` on the constraints active at it (non-negative least squares), relative to
+    ``λ >= 0`` on the constraints active at it (non-negative least squares; beyond 200 active
+    constraints a sparse bounded least squares, whose λ still bounds the residual from above), relative to
     ``max(1, ||q||∞)``. Zero for the exact solution; cones (the norm set) are not covered."""
     from scipy.optimize import nnls
 
@@ -237,10 +238,16 @@ def kkt_residual(qp: StepQP, delta: np.ndarray) -> float:
     violation = float(np.max(-value, initial=0.0))
     active = np.flatnonzero(value <= ACTIVE_TOL * np.maximum(1.0, np.abs(h)))
     grad = P @ x + q
-    if active.size:
+    if active.size and active.size <= 200:
         A = G[active].toarray().T
         lam, _ = nnls(A, grad, maxiter=50 * max(1, active.size))
         grad = grad - A @ lam
+    elif active.size:  # many active rows: any λ >= 0 bounds the residual from above; a sparse solve
+        from scipy.optimize import lsq_linear
+
+        A = sp.csr_matrix(G[active].T)
+        fit = lsq_linear(A, grad, bounds=(0.0, np.inf), method="trf", lsmr_tol="auto", max_iter=500)
+        grad = grad - A @ fit.x
     return max(violation, float(np.max(np.abs(grad), initial=0.0))) / scale
 
 
@@ -252,13 +259,19 @@ def active_set(qp: StepQP, delta: np.ndarray) -> frozenset:
 
 
 def solve_all(corpus: list[CorpusQP], routes: list[str], reference: str = "clarabel",
-              max_vars: dict | None = None) -> list[dict]:
+              max_vars: dict | None = None, kkt_max_vars: int = 800, progress=None,
+              max_rows: dict | None = None) -> list[dict]:
     """One row per QP and route: status, the route that solved it, objective and step against the
     reference, violation, KKT residual, whether the active set matches, solve time (s).
-    ``max_vars``: per route, the largest QP it is given (slow reference routes)."""
+    ``max_vars`` and ``max_rows``: per route, the largest QP it is given (slow dense or reference
+    routes); the KKT residual
+    (a dense non-negative least squares) is computed up to ``kkt_max_vars`` variables (NaN
+    beyond); ``progress(i, n)`` is called after each QP."""
     rows = []
     store: dict = {}
     for index, item in enumerate(corpus):
+        if progress is not None:
+            progress(index, len(corpus))
         qp = item.qp
         ref = _solve(reference, qp, store, index)
         ref_x = ref.z if ref.success else None
@@ -266,6 +279,8 @@ def solve_all(corpus: list[CorpusQP], routes: list[str], reference: str = "clara
         ref_active = active_set(qp, ref_x) if ref_x is not None else None
         for route in routes:
             if max_vars and qp.n > max_vars.get(route, math.inf):
+                continue
+            if max_rows and qp.n_rows > max_rows.get(route, math.inf):
                 continue
             entry = ROUTES[route]
             refused = entry.unsupported(qp.cones is not None, qp.n, qp.n_rows > 0)
@@ -284,7 +299,8 @@ def solve_all(corpus: list[CorpusQP], routes: list[str], reference: str = "clara
                 rows.append({**row, "status": out.status, "solved_by": out.route,
                              "objective_gap": (obj - ref_obj) / max(1.0, abs(ref_obj)),
                              "step_error": float(np.max(np.abs(x - ref_x))) if ref_x is not None else math.nan,
-                             "violation": qp.violation(x), "kkt": kkt_residual(qp, x) if qp.cones is None else math.nan,
+                             "violation": qp.violation(x),
+                             "kkt": kkt_residual(qp, x) if qp.cones is None and qp.n <= kkt_max_vars else math.nan,
                              "same_active_set": float(active_set(qp, x) == ref_active) if ref_active is not None
                              else math.nan, "time_s": elapsed})
             else:
