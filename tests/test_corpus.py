@@ -15,7 +15,7 @@ MEMBERS = ("block-activeset", "block-dual", "block-ipm")
 
 
 def check(corpus, max_vars=None, max_rows=None):
-    rows = solve_all(corpus, ROUTES, max_vars=max_vars, max_rows=max_rows)
+    rows = solve_all(corpus, ROUTES, max_vars=max_vars, max_rows=max_rows, kkt_max_vars=200)
     real = {i for i, c in enumerate(corpus) if not c.family.startswith("hard-")}
     assert len(real) >= 0.5 * len(corpus)
     for r in rows:
@@ -55,4 +55,4 @@ def test_the_kkt_residual_is_zero_at_the_solution_and_not_elsewhere():
 def test_every_compiled_route_agrees_with_clarabel_on_the_full_corpus():
     corpus = standard_corpus("full")
     assert len(corpus) >= 500
-    check(corpus, max_vars={"daqp": 200}, max_rows={"daqp": 400})  # DAQP is dense: the large QPs go to the others
+    check(corpus, max_vars={"daqp": 200}, max_rows={"daqp": 400})  # DAQP is dense: large QPs go to the others

@@ -33,7 +33,7 @@ def main(scale: str = "full") -> None:
         if i % 50 == 0:
             print(f"  QP {i}/{n}, {time.perf_counter() - started:.0f} s", flush=True)
 
-    rows = solve_all(corpus, routes, max_vars=SLOW, progress=progress, max_rows=SLOW_ROWS)
+    rows = solve_all(corpus, routes, max_vars=SLOW, progress=progress, max_rows=SLOW_ROWS, kkt_max_vars=200)
     columns = ["qp", "family", "n", "rows", "route", "status", "solved_by", "objective_gap", "step_error",
                "violation", "kkt", "same_active_set", "time_s"]
     write_table(HERE / "corpus.csv", rows, columns, digits=6)
@@ -44,7 +44,7 @@ def main(scale: str = "full") -> None:
     sizes = sorted({item.qp.n for item in corpus})
     lines = [f"# Step-QP corpus ({scale})", "",
              f"{len(corpus)} QPs ({recorded:.0f} s to record) from real SCP runs, n = {sizes[0]} … {sizes[-1]} "
-             "variables; every route against Clarabel (tight tolerance). KKT residual (up to 800 variables): "
+             "variables; every route against Clarabel (tight tolerance). KKT residual (up to 200 variables): "
              "the largest of the "
              "violation and the stationarity residual for the best non-negative multipliers on the active "
              "constraints, relative to max(1, ‖q‖∞), computed from the answer alone. Slow routes only get "
