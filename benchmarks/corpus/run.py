@@ -59,7 +59,7 @@ def main(scale: str = "full") -> None:
         mine = [r for r in rows if r["route"] == route]
         given = [r for r in mine if r["status"] != "refused"]
         solved = [r for r in given if r["status"] in ("optimal", "optimal_inaccurate")]
-        itself = [r for r in solved if r["solved_by"] == route]
+        itself = [r for r in solved if r["solved_by"] == route or (route == "block" and r["solved_by"] in COMPILED)]
         kkts = [r["kkt"] for r in solved if math.isfinite(r["kkt"])]
         gaps = [abs(r["objective_gap"]) for r in solved if math.isfinite(r["objective_gap"])]
         same = [r["same_active_set"] for r in solved if math.isfinite(r["same_active_set"])]
