@@ -125,27 +125,6 @@ def _api_objects() -> set:
 _API = None
 
 
-def _dataclass_fields(app, what, name, obj, skip, options):
-    """A dataclass's fields are documented once, in its Attributes section: not again as bare
-    members."""
-    import dataclasses
-    import inspect
-
-    if what != "class":
-        return None
-    frame = inspect.currentframe()
-    for _ in range(8):  # the documenter that asks is a few frames up (autodoc passes no parent)
-        frame = frame.f_back if frame is not None else None
-        if frame is None:
-            return None
-        for value in frame.f_locals.values():
-            parent = getattr(value, "object", None)
-            if isinstance(parent, type) and dataclasses.is_dataclass(parent) and \
-                    getattr(value, "objtype", "") == "class":
-                return True if name in {f.name for f in dataclasses.fields(parent)} else None
-    return None
-
-
 def _skip_reexported(app, what, name, obj, skip, options):
     """A module page leaves out the objects the API page documents under their public name: each
     object has one entry, which references by either path reach (autodoc records the defining
@@ -158,10 +137,7 @@ def _skip_reexported(app, what, name, obj, skip, options):
     return None
 
 
-def _skip(app, what, name, obj, skip, options):
-    return _skip_reexported(app, what, name, obj, skip, options) or _dataclass_fields(app, what, name, obj, skip,
-                                                                                        options)
-
-
 def setup(app):
-    app.connect("autodoc-skip-member", _skip)
+    # (a dataclass's fields are documented once, in its Attributes section: api.md lists them in
+    # :exclude-members:, so that they are not documented again as bare members)
+    app.connect("autodoc-skip-member", _skip_reexported)
