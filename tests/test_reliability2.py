@@ -251,3 +251,20 @@ def test_ctrl_c_during_a_large_compiled_solve_exits_130_at_once(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=20)  # at once, not at the end of the solve
     assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("build, field", [
+    (lambda: rm.Formation.isosceles(leg=-1.0), "formation.leg"),
+    (lambda: rm.Formation.isosceles(apex_deg=180.0), "formation.apex_deg"),
+    (lambda: rm.Formation.isosceles(apex_deg=float("nan")), "formation.apex_deg"),
+    (lambda: rm.Formation.regular_polygon(3.5, 1.0), "n_robots"),
+    (lambda: rm.Formation.regular_polygon(4, -1.0), "formation.side"),
+    (lambda: rm.Graph(3, [(True, 2)]), "edges[0]"),
+])
+def test_formations_and_graphs_refuse_bad_values_by_name(build, field):
+    with pytest.raises(rm.InvalidInputError) as caught:
+        build()
+    assert caught.value.field == field
+    # the good ones still build, with the distances a hand computation gives
+    f = rm.Formation.isosceles(leg=2.0, apex_deg=60.0)
+    assert np.allclose(sorted(f.distances), [2.0, 2.0, 2.0])

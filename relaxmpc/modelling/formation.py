@@ -49,6 +49,9 @@ class Graph:
                 raise InvalidInputError("edges", "the graph has no edges")
         if not len(edges):
             raise InvalidInputError("edges", "the graph has no edges")
+        for index, edge in enumerate(edges):  # numpy turns True into 1: a bool is not an index
+            if any(type(v) is bool or type(v) is np.bool_ for v in edge):
+                raise InvalidInputError(f"edges[{index}]", f"indices must be integers, got {tuple(edge)!r}"[:100])
         i, j = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)
         bad = np.flatnonzero(i == j)
         if bad.size:
@@ -442,6 +445,11 @@ class Formation:
     def isosceles(cls, leg: float = 1.5, apex_deg: float = 90.0, ahead: bool = True) -> Formation:
         """The paper's triangle (SPEC §4): leader at the apex, legs ``leg`` metres, apex angle
         ``apex_deg``; followers ahead of the leader (+x in frame R) unless ``ahead`` is false."""
+        for name, value, low, high in (("formation.leg", leg, 0.0, np.inf),
+                                       ("formation.apex_deg", apex_deg, 0.0, 180.0)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) or \
+                    not (low < float(value) < high):
+                raise InvalidInputError(name, f"must be in ({low:g}, {high:g}), got {value!r}"[:100])
         half = np.deg2rad(apex_deg) / 2.0
         sign = 1.0 if ahead else -1.0
         p = np.array(
@@ -457,8 +465,11 @@ class Formation:
     def regular_polygon(cls, n_robots: int, side: float = 1.5, edges=None) -> Formation:
         """All robots on the vertices of a regular polygon with the given side length; the
         leader is the rear vertex and the polygon lies ahead of it (+x in frame R)."""
-        if n_robots < 3:
-            raise InvalidInputError("n_robots", "a polygon needs at least 3 robots")
+        if isinstance(n_robots, bool) or not isinstance(n_robots, (int, np.integer)) or n_robots < 3:
+            raise InvalidInputError("n_robots", f"a polygon needs an integer number >= 3 of robots, got {n_robots!r}")
+        if isinstance(side, bool) or not isinstance(side, (int, float, np.floating, np.integer)) or \
+                not 0 < float(side) < np.inf:
+            raise InvalidInputError("formation.side", f"must be positive and finite, got {side!r}"[:100])
         radius = side / (2.0 * np.sin(np.pi / n_robots))
         angles = np.pi + 2.0 * np.pi * np.arange(n_robots) / n_robots
         p = radius * np.column_stack([np.cos(angles), np.sin(angles)])
