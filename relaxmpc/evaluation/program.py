@@ -410,6 +410,17 @@ def _follower_pairs(layout, Jz: sp.csr_matrix) -> set:
     return out
 
 
+_PAIRS_SEEN: dict = {}  # (term structure, problem shape) -> the follower pairs a user term couples
+
+
+def _pairs_key(term, problem) -> tuple:
+    """What fixes which followers a least-squares term that declares ``fixed_sparsity`` couples:
+    its structure key and the problem's shape and model (a later evaluation that couples more
+    still grows the layout)."""
+    return (type(term), term.structure_key(), problem.n_followers, problem.n_inputs, problem.control_horizon,
+            problem.prediction_horizon, problem.model.structure_key())
+
+
 class LeastSquaresPart:
     """A user least-squares term, assembled sparsely: ``J_z = ∂r/∂z`` chained through the
     prediction, its Gauss-Newton model ``2w J_zᵀJ_z`` scattered into the blocks."""
@@ -417,12 +428,21 @@ class LeastSquaresPart:
     def __init__(self, program: Program, term):
         self.program, self.term = program, term
         self._pairs = None
+        self._model = None  # an affine input term's constant (J_zᵀ, Gauss-Newton block)
 
     def pairs(self) -> set:
         """The follower pairs the term couples, from its Jacobian at the default start and at a
         perturbed point (a later evaluation that couples more grows the layout)."""
         if self._pairs is None:
             p = self.program.problem
+            if p.n_followers < 2:  # one follower: nothing to couple
+                self._pairs = set()
+                return self._pairs
+            key = _pairs_key(self.term, p) if getattr(self.term, "fixed_sparsity", False) else None
+            # a term with fixed_sparsity: its structure key fixes its pattern (CostTerm.structure_key)
+            if key is not None and key in _PAIRS_SEEN:
+                self._pairs = set(_PAIRS_SEEN[key])
+                return self._pairs
             out = set()
             rng = np.random.default_rng(0)
             from .layout import block_layout as _bl
@@ -433,6 +453,10 @@ class LeastSquaresPart:
                 t = p.predict(z)
                 out |= _follower_pairs(lay, p.chain(t, self.term.jacobian(t)))
             self._pairs = out
+            if key is not None:
+                if len(_PAIRS_SEEN) > 4096:
+                    _PAIRS_SEEN.clear()
+                _PAIRS_SEEN[key] = frozenset(out)
         return self._pairs
 
     def value(self, point: Point) -> float:
@@ -443,9 +467,15 @@ class LeastSquaresPart:
         """Add the part's model (gradient and Hessian blocks) to H and g."""
         p, t, w = self.program.problem, point.trajectory, self.term.weight
         r = self.term.residuals(t)
-        Jz = sp.csr_matrix(p.chain(t, self.term.jacobian(t)))
-        g += 2.0 * w * (Jz.T @ r)
-        GN = (2.0 * w * (Jz.T @ Jz)).tocoo()
+        constant = self.term.affine and self.term.needs <= {"inputs"}  # J_z is the same at every point
+        if constant and self._model is not None:
+            JzT, GN = self._model
+        else:
+            Jz = sp.csr_matrix(p.chain(t, self.term.jacobian(t)))
+            JzT, GN = Jz.T.tocsr(), (2.0 * w * (Jz.T @ Jz)).tocoo()
+            if constant:
+                self._model = (JzT, GN)
+        g += 2.0 * w * (JzT @ r)
         _block_scatter(H.layout, GN.row, GN.col, GN.data, H)
 
 

@@ -75,13 +75,16 @@ class CostTerm:
 
     Attributes a term declares (class attributes): ``kind`` (its registry name), ``form``
     (``"least-squares"`` or ``"smooth"``), ``affine`` (residuals affine in positions, states and
-    inputs: with an affine model the whole problem is then a QP) and ``needs`` (which parts of the
-    trajectory it reads).
+    inputs: with an affine model the whole problem is then a QP), ``needs`` (which parts of the
+    trajectory it reads) and ``fixed_sparsity`` (its :meth:`structure_key` fixes which followers
+    its Jacobian couples, so the structured evaluation probes that pattern once per key, not once
+    per problem).
     """
 
     kind = "term"
     form = "least-squares"
     affine = False
+    fixed_sparsity = False
     needs: frozenset = frozenset({"positions"})
     weight: float = 1.0
 
