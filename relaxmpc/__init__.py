@@ -18,6 +18,7 @@ _NAMES = {
                                        "NonlinearConstraint"),
     "relaxmpc.errors": ("InvalidInputError", "RelaxmpcError", "ResourceLimitError", "SolverError",
                         "SolverNotFoundError", "UnsupportedProblemError"),
+    "relaxmpc.distributed": ("DistributedController", "DistributedSettings"),
     "relaxmpc.modelling.formation": ("Formation", "Graph"),
     "relaxmpc.instances": ("load_instance", "save_instance"),
     "relaxmpc.limits": ("set_limits",),
@@ -37,7 +38,7 @@ _NAMES = {
                                  "LeastSquaresTerm", "PairTerm", "SmoothCost", "SmoothTerm", "TermGradient",
                                  "TermJacobian"),
 }
-_MODULES = ("limits", "sim", "metrics", "plotting", "paper", "qp", "solvers", "relaxations", "modelling",
+_MODULES = ("limits", "sim", "distributed", "metrics", "plotting", "paper", "qp", "solvers", "relaxations", "modelling",
             "studies", "kernels", "results", "io")
 _SUBMODULE_HOME = {"plotting": "relaxmpc.studies.plotting"}
 _WHERE = {name: module for module, names in _NAMES.items() for name in names}

@@ -205,7 +205,8 @@ def _context(sc, t, k, estimate, previous, plan_world, drift, predictor):
 
 def simulate(scenario: Scenario, strategy: str | None = None, method=None, backend: str | None = None,
              solver_options: dict | None = None, progress: bool = False, solve_fn=None, plant=None,
-             estimator=None, leader_predictor=None, builder=None, solve_mode: str | None = None) -> SimulationLog:
+             estimator=None, leader_predictor=None, builder=None, solve_mode: str | None = None,
+             controller=None) -> SimulationLog:
     """Run the closed loop with one MPC solve per sample.
 
     Parameters
@@ -231,6 +232,11 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
         Overrides the scenario's (see :mod:`relaxmpc.sim.leader`).
     builder : callable, optional
         ``builder(context) -> MPCProblem``, replacing the strategy's builder.
+    controller : callable, optional
+        ``controller(problem, context) -> SolveResult`` in place of :func:`relaxmpc.solve` (e.g. a
+        :class:`~relaxmpc.DistributedController`); the strategy ``"distributed-distance"`` makes
+        one from the scenario's ``distributed`` settings. It is reset before the run and closed
+        after it.
 
     Returns
     -------
@@ -255,6 +261,12 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     options.update(solver_options or {})
     options.setdefault("workspace", {})  # this run's own QPs: reproducible runs
     solve_fn = solve_fn or solve
+    if controller is None and name == "distributed-distance":
+        from ..distributed.controller import controller_for
+
+        controller = controller_for(sc.distributed)
+    if controller is not None:
+        controller.reset(sc)
     plant = plant or sc.plant or SingleIntegratorPlant()
     estimator = copy.deepcopy(estimator or sc.estimator or PerfectMeasurement())
     estimator.reset(sc)
@@ -264,6 +276,17 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     if model.input_dim != 2:
         raise InvalidInputError("model", f"the closed loop handles planar inputs per robot; model {model.name!r} "
                                          f"has {model.input_dim}")
+    try:
+        log = _run(sc, name, builder, method, mode, backend, options, solve_fn, plant, estimator, predictor, model,
+                   progress, controller)
+    finally:
+        if controller is not None and hasattr(controller, "close"):
+            controller.close()
+    return log
+
+
+def _run(sc, name, builder, method, mode, backend, options, solve_fn, plant, estimator, predictor, model, progress,
+         controller) -> SimulationLog:
     N, K, Te, Nc = sc.n_robots, sc.steps, sc.sample_time, sc.control_horizon
     state = plant.initial_state(sc)
     positions = np.empty((K + 1, N, 2))
@@ -311,18 +334,25 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
         try:
             problem = builder(context)
             targets[k] = _targeted(problem, edges, targets[k])
+            if controller is not None:
+                first_method = "controller"
             if first_method is None:
                 first_method = method or default_method(problem)
                 _solve_mode_options(first_method, options, mode)
                 if solve_fn is solve:
                     _check_choice(first_method, backend, options)
-            result = solve_fn(problem, method=method, backend=backend, **options)
+            if controller is not None:
+                result = controller(problem, context)
+            else:
+                result = solve_fn(problem, method=method, backend=backend, **options)
             status, U = result.status, np.asarray(result.inputs, dtype=float)
             # SPEC §5: the wall time of the solve alone (the whole solve call); the time spent
             # inside the QP solver is kept beside it
             record = dict(status=status, objective=float(result.objective), iterations=int(result.iterations),
                           qp_iterations=int(result.qp_iterations), solve_time=time.perf_counter() - started,
                           qp_time=float(result.solve_time), fallback=False)
+            if "distributed" in result.stats:
+                record["distributed"] = result.stats["distributed"]
             leader_now = Rot @ problem.leader_inputs[0]
         except _BadChoice as exc:  # a misspelled method, backend or option: no sample can run
             raise exc.error from None
@@ -335,7 +365,7 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
             if failures == 1:
                 first_failure = message
                 warnings.warn(f"simulate: the MPC solve raised at t = {t:g} s ({message}); falling back to the "
-                              "previous plan (counted in the metrics)", RuntimeWarning, stacklevel=2)
+                              "previous plan (counted in the metrics)", RuntimeWarning, stacklevel=3)
             leader_now = leader_world[0]
             problem = None
         unusable = status in FAILED or U.shape != (Nc, N - 1, 2) or not np.all(np.isfinite(U))

@@ -24,6 +24,8 @@ Schema (every key optional unless marked; unknown keys are refused)::
     [[costs]]     extra cost terms: kind = "bearing" | ... and the term's fields
     [[constraints]] extra constraints: kind = "bearing-cone" | "minimum-distance" | ...
     [solver]      method, backend, options = { ... }
+    [distributed] strategy "distributed-distance": coordination, rounds, tolerance, damping, penalty,
+                  transport, delay_samples, loss_probability, ... (relaxmpc.DistributedSettings)
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from pathlib import Path as FilePath
 import numpy as np
 
 from ..checks import array, positive
+from ..distributed.settings import DistributedSettings
 from ..errors import InvalidInputError
 from ..modelling.constraints import CONSTRAINTS
 from ..modelling.formation import Formation, Graph
@@ -52,7 +55,7 @@ SOLVE_MODES = ("multi-start", "warm-start")
 
 _RUN_FIELDS = ("formation", "initial_positions", "path", "duration", "leader_gain", "epsilon", "name", "strategy",
                "plant", "estimator", "leader_predictor", "initial_headings", "initial_inputs", "method", "backend",
-               "solver_options", "solve_mode", "problem")
+               "solver_options", "solve_mode", "problem", "distributed")
 
 
 @dataclass(frozen=True, init=False)
@@ -131,11 +134,12 @@ class Scenario:
     solver_options: dict = field(default_factory=dict)
     solve_mode: str = "multi-start"
     problem: ProblemTemplate = DEFAULTS
+    distributed: DistributedSettings | None = None
 
     def __init__(self, formation, initial_positions, path=None, duration=10.0, leader_gain=2.0, epsilon=0.05,
                  name="paper", strategy="distance", plant=None, estimator=None, leader_predictor=None,
                  initial_headings=None, initial_inputs=None, method=None, backend=None, solver_options=None,
-                 solve_mode="multi-start", problem=None, **template):
+                 solve_mode="multi-start", problem=None, distributed=None, **template):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         unknown = set(template) - set(TEMPLATE_FIELDS)
         if unknown:
@@ -153,7 +157,7 @@ class Scenario:
                            ("initial_headings", initial_headings), ("initial_inputs", initial_inputs),
                            ("method", method), ("backend", backend),
                            ("solver_options", {} if solver_options is None else solver_options),
-                           ("solve_mode", solve_mode), ("problem", problem)):
+                           ("solve_mode", solve_mode), ("problem", problem), ("distributed", distributed)):
             set_(key, value)
         self.__post_init__()
 
@@ -181,6 +185,11 @@ class Scenario:
             raise InvalidInputError("solver.mode", f"must be one of {', '.join(SOLVE_MODES)}, got {self.solve_mode!r}")
         if not isinstance(self.solver_options, dict):
             raise InvalidInputError("solver.options", "must be a table of option names and values")
+        if isinstance(self.distributed, dict):
+            object.__setattr__(self, "distributed", DistributedSettings.from_dict(self.distributed))
+        elif self.distributed is not None and not isinstance(self.distributed, DistributedSettings):
+            raise InvalidInputError("distributed", "must be DistributedSettings or a table, got "
+                                                   f"{type(self.distributed).__name__}")
         from ..limits import check_problem_size, check_steps
 
         check_problem_size(len(p), self.prediction_horizon, self.control_horizon)
@@ -244,7 +253,8 @@ def paper_scenario(v_lim: float | None = None, **changes) -> Scenario:
 
 # ---------------------------------------------------------------------------- the TOML schema
 TOP_KEYS = {"name", "strategy", "duration", "sample_time", "epsilon", "horizon", "weights", "limits", "formation",
-            "initial", "path", "leader", "model", "plant", "estimator", "costs", "constraints", "solver"}
+            "initial", "path", "leader", "model", "plant", "estimator", "costs", "constraints", "solver",
+            "distributed"}
 
 
 def _table(data: dict, key: str, keys: set, where: str = "") -> dict:
@@ -375,6 +385,8 @@ def scenario_from_dict(data: dict, where: str = "") -> Scenario:
         fields["extra_costs"] = _parts(data["costs"], COSTS, f"{where}costs")
     if "constraints" in data:
         fields["extra_constraints"] = _parts(data["constraints"], CONSTRAINTS, f"{where}constraints")
+    if "distributed" in data:
+        fields["distributed"] = DistributedSettings.from_dict(data["distributed"], f"{where}distributed")
     if "mode" in solver:
         fields["solve_mode"] = solver["mode"]
     for key in ("method", "backend"):

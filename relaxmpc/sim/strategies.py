@@ -1,6 +1,7 @@
 """Strategies: how the leader builds its MPC problem at each sample, from an :class:`MPCContext`
 (everything in frame R). Shipped: ``"distance"`` (SPEC §3), ``"centroid"`` and ``"absolute"``
-(Table III's absolute-position formalism); a strategy is any function ``build(context) ->
+(Table III's absolute-position formalism), ``"distributed-distance"`` (the distance MPC solved by the
+followers themselves, docs: distributed.md); a strategy is any function ``build(context) ->
 MPCProblem`` registered in :data:`~relaxmpc.STRATEGIES`."""
 
 from __future__ import annotations
@@ -83,3 +84,6 @@ STRATEGIES: Registry = Registry("strategy")
 STRATEGIES.register("distance", distance_problem)
 STRATEGIES.register("centroid", centroid_problem)
 STRATEGIES.register("absolute", absolute_problem)
+STRATEGIES.register("distributed-distance", distance_problem)
+"""(``"distributed-distance"`` builds the same problem; :func:`relaxmpc.simulate` then solves it with a
+:class:`~relaxmpc.DistributedController` from the scenario's ``distributed`` settings.)"""
