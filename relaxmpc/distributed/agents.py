@@ -51,18 +51,23 @@ class SampleData:
 
     @property
     def rotation(self) -> np.ndarray:
+        """Frame R's rotation (frame R to world)."""
         return rotation(self.heading)
 
     def path_to_world(self, path: np.ndarray) -> np.ndarray:
+        """Positions (..., 2) from frame R to the world."""
         return np.asarray(path) @ self.rotation.T + self.leader_world
 
     def path_from_world(self, path: np.ndarray) -> np.ndarray:
+        """World positions (..., 2) in this sample's frame R."""
         return (np.asarray(path) - self.leader_world) @ self.rotation
 
     def inputs_to_world(self, inputs: np.ndarray) -> np.ndarray:
+        """Inputs from frame R to the world (the model says how its inputs rotate)."""
         return self.problem.model.inputs_from_frame(inputs, self.rotation)
 
     def inputs_from_world(self, inputs: np.ndarray) -> np.ndarray:
+        """World inputs in this sample's frame R."""
         return self.problem.model.inputs_to_frame(inputs, self.rotation)
 
 

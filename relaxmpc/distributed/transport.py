@@ -33,6 +33,7 @@ class Link:
     seed: int = 0
 
     def lost(self, k: int, round_: int, phase: str, sender: int, recipient: int) -> bool:
+        """Whether the message of ``sender`` to ``recipient`` in this sample, round and phase is lost."""
         if self.loss_probability <= 0:
             return False
         draw = np.random.default_rng([self.seed, k, round_, PHASE_CODES[phase], sender, recipient]).random()
@@ -98,11 +99,13 @@ class InProcessFleet:
         self.traffic = Traffic()
 
     def begin(self, data: SampleData) -> None:
+        """Start the sample on every agent."""
         self.traffic = Traffic()
         for agent in self.agents.values():
             agent.begin(data)
 
     def phase(self, phase: str, robots: tuple, round_: int, penalty: float | None = None) -> dict:
+        """The robots act, then their messages are delivered through the link."""
         sent = [self.agents[i].act(phase, round_, penalty) for i in robots]
         for message in sent:
             i = message.sender
@@ -112,6 +115,7 @@ class InProcessFleet:
         return {m.sender: report(self.agents[m.sender]) for m in sent}
 
     def finish(self) -> dict:
+        """Every agent's plan; the sample's solve times and events join the traffic."""
         plans = {i: agent.finish() for i, agent in self.agents.items()}
         for agent in self.agents.values():
             self.traffic.solve_times.extend(agent.solve_times)
@@ -119,4 +123,5 @@ class InProcessFleet:
         return plans
 
     def close(self) -> None:
-        pass
+        """Nothing to stop in-process."""
+
