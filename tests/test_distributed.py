@@ -171,8 +171,8 @@ def test_closed_loop_with_delay_and_loss_logs_what_each_robot_missed():
     events = [e for r in records for e in r["events"]]
     assert any("missed robot" in e and "(lost)" in e for e in events)
     assert np.all(np.isfinite(log.positions))
-    # each lost message is one not sent: 3 followers x 2 neighbours x 3 rounds at most
-    assert all(r["messages"] < 18 for r in records)
+    # every message is sent or logged lost: 2 followers x 1 follower neighbour x 3 rounds
+    assert all(r["messages"] + sum("(lost)" in e for e in r["events"]) == 6 for r in records)
 
 
 def test_converged_closed_loop_tracks_the_centralized_one():

@@ -15,7 +15,11 @@ pytest.importorskip("zenoh")
 
 
 def scenario(duration: float):
-    return rm.paper_scenario(5.0).with_(duration=duration, strategy="distributed-distance")  # 3 followers
+    """A square of four robots (three followers, each seeing the two others), the paper's path."""
+    return rm.paper_scenario(5.0).with_(
+        formation=rm.Formation.regular_polygon(4, side=1.5), name="square",
+        initial_positions=np.array([[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0], [-3.0, 1.0]]),
+        duration=duration, strategy="distributed-distance")
 
 
 def test_three_robot_processes_give_the_in_process_closed_loop():
@@ -28,6 +32,7 @@ def test_three_robot_processes_give_the_in_process_closed_loop():
     assert [(x["messages"], x["bytes"], x["rounds"]) for x in a] == [(x["messages"], x["bytes"], x["rounds"])
                                                                      for x in b]
     assert all(not x["robots_out"] and not x["events"] for x in b)
+    assert len(remote.scenario.initial_positions) - 1 == 3  # three follower processes
 
 
 class KillOnce:
