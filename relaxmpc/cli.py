@@ -35,6 +35,54 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _rounds(text: str):
+    if text == "converged":
+        return text
+    try:
+        return _positive_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer or 'converged', got {text!r}") from None
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {text!r}")
+    return value
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text!r}")
+    return value
+
+
+DISTRIBUTED_FLAGS = {"coordination": "--coordination", "transport": "--transport", "rounds": "--rounds",
+                     "delay_samples": "--delay-samples", "loss_probability": "--loss-probability"}
+
+
+def _distributed(args, scenario, strategy):
+    """The scenario with the distributed flags applied (they need the distributed strategy)."""
+    import dataclasses
+
+    from .distributed import DistributedSettings
+
+    given = {k: getattr(args, k) for k in DISTRIBUTED_FLAGS if getattr(args, k) is not None}
+    if not given:
+        return scenario
+    if strategy != "distributed-distance":
+        flag = DISTRIBUTED_FLAGS[next(iter(given))]
+        raise InvalidInputError(flag, "needs --strategy distributed-distance")
+    return scenario.with_(distributed=dataclasses.replace(scenario.distributed or DistributedSettings(), **given))
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -90,6 +138,7 @@ def cmd_simulate(args) -> int:
         if args.v_lim:
             scenario = scenario.with_(v_lim=args.v_lim)
     strategy = args.strategy or scenario.strategy
+    scenario = _distributed(args, scenario, strategy)
     from .interrupt import hard_interrupt
 
     with hard_interrupt():  # Ctrl-C ends the run at once (exit 130); its files are written after it
@@ -271,6 +320,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bounds", default=None, help="also bound the distance MPC every --bound-every samples")
     p.add_argument("--bound-every", type=_positive_int, default=10, metavar="K",
                    help="samples between two bounds with --bounds (default 10)")
+    from .distributed.settings import COORDINATIONS, TRANSPORTS
+
+    g = p.add_argument_group("distributed MPC (--strategy distributed-distance; defaults: the scenario's "
+                             "[distributed] table, else admm, inproc, rounds until converged)")
+    g.add_argument("--coordination", choices=COORDINATIONS, default=None, help="how the followers coordinate")
+    g.add_argument("--transport", choices=TRANSPORTS, default=None,
+                   help="inproc, or zenoh: one OS process per follower")
+    g.add_argument("--rounds", type=_rounds, default=None, help="rounds per sample: a count or 'converged'")
+    g.add_argument("--delay-samples", type=_count, default=None, help="robot-to-robot messages this many samples late")
+    g.add_argument("--loss-probability", type=_probability, default=None,
+                   help="each robot-to-robot message lost with this probability (seeded)")
     _plugin_option(p)
     p.set_defaults(func=cmd_simulate)
 

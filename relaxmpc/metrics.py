@@ -145,7 +145,7 @@ def summarize(log) -> dict:
     solve_times = np.array([r["solve_time"] for r in log.solver])
     statuses = [r["status"] for r in log.solver]
     effort = log.effort if log.effort is not None else log.inputs
-    return {
+    out = {
         "strategy": log.strategy,
         "v_lim": log.scenario.v_lim,
         "steps": len(log.inputs),
@@ -164,4 +164,29 @@ def summarize(log) -> dict:
         "fallbacks": int(sum(r["fallback"] for r in log.solver)),
         "solver_exceptions": int(getattr(log, "failures", 0)),
         "first_solver_error": getattr(log, "first_failure", ""),
+        "closed_loop_cost": float(sum(r["objective"] for r in log.solver)),
     }
+    out.update(distributed_summary(log.solver))
+    return out
+
+
+def distributed_summary(records: list) -> dict:
+    """A distributed run's per-sample coordination, summarized (empty for a centralized run):
+    mean rounds, messages and bytes per sample, the largest local solve time after the first
+    sample (which loads the compiled kernels), and the J gap to the centralized SCP (median, 95th
+    percentile, share within 1e-4) when it was measured."""
+    d = [r["distributed"] for r in records if "distributed" in r]
+    if not d:
+        return {}
+    gaps = np.array([x["j_gap"] for x in d if "j_gap" in x], dtype=float)
+    steady = [x["max_local_solve_s"] for x in d[1:]] or [x["max_local_solve_s"] for x in d]
+    out = {"distributed_mean_rounds": float(np.mean([x["rounds"] for x in d])),
+           "distributed_messages_per_sample": float(np.mean([x["messages"] for x in d])),
+           "distributed_bytes_per_sample": float(np.mean([x["bytes"] for x in d])),
+           "distributed_max_local_solve_ms": 1e3 * float(max(steady)),
+           "distributed_samples_with_robots_out": int(sum(bool(x["robots_out"]) for x in d))}
+    if gaps.size:
+        out.update(distributed_j_gap_median=float(np.median(gaps)),
+                   distributed_j_gap_p95=float(np.percentile(gaps, 95)),
+                   distributed_j_gap_within_1e_4=float(np.mean(np.abs(gaps) <= 1e-4)))
+    return out

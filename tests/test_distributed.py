@@ -184,3 +184,46 @@ def test_converged_closed_loop_tracks_the_centralized_one():
     gaps = np.array([r["distributed"]["j_gap"] for r in log.solver])
     assert np.all(np.abs(gaps) < 1e-4)
     assert log.metrics()["energy"] == pytest.approx(central["energy"], rel=1e-3)
+
+
+# ---------------------------------------------------------------------------- CLI and TOML
+def test_cli_runs_a_toml_scenario_with_flags_over_its_distributed_table(tmp_path, capsys):
+    import json
+
+    from relaxmpc.cli import main
+
+    path = tmp_path / "d.toml"
+    path.write_text('strategy = "distributed-distance"\nduration = 0.2\n'
+                    '[initial]\npositions = [[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0]]\n'
+                    '[distributed]\ncoordination = "jacobi"\nrounds = 5\nloss_probability = 0.1\n')
+    sc = rm.load_scenario(path)
+    assert sc.distributed == DistributedSettings(coordination="jacobi", rounds=5, loss_probability=0.1)
+    assert main(["simulate", "--scenario", str(path), "--coordination", "gauss-seidel", "--rounds", "2",
+                 "--json", "--out", str(tmp_path / "out")]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["distributed_mean_rounds"] == 2.0
+    log = rm.simulate(sc.with_(distributed=DistributedSettings(coordination="gauss-seidel", rounds=2,
+                                                               loss_probability=0.1)))
+    assert data["energy"] == pytest.approx(log.metrics()["energy"], rel=1e-12)  # flags over the table
+    header = (tmp_path / "out" / "log.csv").read_text().splitlines()[0].split(",")
+    assert {"rounds", "messages", "bytes", "j_gap"} <= set(header)
+
+
+@pytest.mark.parametrize("args, flag", [(["--coordination", "admm"], "--coordination"),
+                                        (["--strategy", "distributed-distance", "--rounds", "0"], "--rounds"),
+                                        (["--strategy", "distributed-distance", "--loss-probability", "1"],
+                                         "--loss-probability"),
+                                        (["--strategy", "distributed-distance", "--transport", "dds"], "--transport")])
+def test_cli_bad_distributed_flags_exit_2_naming_the_flag(args, flag):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "simulate", *args], capture_output=True, text=True)
+    assert proc.returncode == 2 and flag in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_toml_distributed_table_refuses_unknown_keys(tmp_path):
+    path = tmp_path / "d.toml"
+    path.write_text('[initial]\npositions = [[0.0, 1.0], [-1.5, 1.0], [1.5, 1.0]]\n[distributed]\nrouns = 3\n')
+    with pytest.raises(rm.InvalidInputError, match="distributed.rouns"):
+        rm.load_scenario(path)

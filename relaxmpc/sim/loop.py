@@ -80,7 +80,10 @@ class SimulationLog:
               solve call of each sample);
             - ``mean_iterations``, ``mean_qp_iterations``;
             - ``optimal_fraction`` (of the samples), ``fallbacks`` (samples that applied the
-              shifted previous plan), ``solver_exceptions``, ``first_solver_error`` (str).
+              shifted previous plan), ``solver_exceptions``, ``first_solver_error`` (str);
+            - ``closed_loop_cost``: ``Σ_k J_k``, the sum of the samples' objectives;
+            - a distributed run (strategy ``distributed-distance``) adds the ``distributed_*``
+              summary of :func:`relaxmpc.metrics.distributed_summary`.
         """
         from ..metrics import summarize
 
@@ -94,6 +97,9 @@ class SimulationLog:
         pos = [f"{c}{i}" for i in range(N) for c in ("px", "py")]
         inp = [f"{c}{i}" for i in range(N) for c in ("ux", "uy")]
         keys = ["status", "objective", "iterations", "qp_iterations", "solve_time_s", "fallback"]
+        distributed = any("distributed" in r for r in self.solver)
+        if distributed:
+            keys += ["rounds", "messages", "bytes", "max_local_solve_s", "j_gap", "robots_out"]
         rows = []
         for k, t in enumerate(self.times):
             row = {"k": k, "t": f"{t:.4f}", "formation_error_m": float(self.error[k])}
@@ -104,6 +110,11 @@ class SimulationLog:
                 row.update(status=rec["status"], objective=float(rec["objective"]), iterations=rec["iterations"],
                            qp_iterations=rec["qp_iterations"], solve_time_s=f"{rec['solve_time']:.6f}",
                            fallback=int(rec["fallback"]))
+                if distributed and "distributed" in rec:
+                    d = rec["distributed"]
+                    row.update(rounds=d["rounds"], messages=d["messages"], bytes=d["bytes"],
+                               max_local_solve_s=f"{d['max_local_solve_s']:.6f}", j_gap=d.get("j_gap", float("nan")),
+                               robots_out=" ".join(map(str, d["robots_out"])))
             rows.append(row)
         return table_text(rows, ["k", "t"] + pos + inp + ["formation_error_m"] + keys, digits=10)
 
