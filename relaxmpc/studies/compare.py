@@ -20,6 +20,7 @@ from ..errors import InvalidInputError, RelaxmpcError, UnsupportedProblemError
 from ..instances import load_instance
 from ..io import atomic_write_text, output_folder, parse_json, read_text
 from ..optimality import stationarity_residual
+from ..relaxations.result import relative_gap
 from ..results import ResultsTable, lock_folder, numeric, read_table, write_table
 from ..solvers import METHODS, solve
 from .instance_sets import read_manifest
@@ -211,9 +212,7 @@ def _compare(instances, out, entries, progress, manifest, bounds, chosen=True):
                     refusals.setdefault(entry.label, str(exc))
                     continue
             except RelaxmpcError as exc:  # the method failed on this problem: a row says so
-                row = {"entry": entry.label, "method": entry.method, "backend": entry.backend or "",
-                       "status": "invalid_input", "objective": math.nan, "violation": math.inf,
-                       "stationarity": math.inf, "iterations": 0, "qp_iterations": 0, "solve_time_s": 0.0}
+                row = _refused_row(entry)
                 history = []
                 skipped.append({"instance": name, "file": item.get("file", ""), "field": entry.label,
                                 "error": str(exc)})
@@ -297,13 +296,6 @@ def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None
                                         if b["certified"] == "True" and math.isfinite(J) else "")
         out.append(row)
     return out
-
-
-def relative_gap(objective: float, lower_bound: float) -> float:
-    """:func:`relaxmpc.relaxations.result.relative_gap`."""
-    from ..relaxations.result import relative_gap as gap
-
-    return gap(objective, lower_bound)
 
 
 def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
