@@ -38,8 +38,8 @@ class ProblemTemplate:
     model : Model, optional
         The followers' prediction model (default: the single integrator).
     input_limits : InputLimits, optional
-        Replaces the limits built from v_lim, a_lim and input_set (per-component or per-robot
-        limits, a unicycle's).
+        Replaces the limits built from v_lim, a_lim and input_set: other bounds per input
+        component (the same for every follower), e.g. a unicycle's speed and turn rate.
     extra_costs : tuple of CostTerm
         Terms added to every problem built from the template.
     extra_constraints : tuple of Constraint
