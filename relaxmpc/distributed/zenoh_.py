@@ -73,12 +73,29 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
 
 class ZenohFleet:
     """The followers as OS processes reached over Zenoh (the :class:`~relaxmpc.distributed.transport.Fleet`
-    protocol)."""
+    protocol).
 
-    def __init__(self, settings: DistributedSettings, parts: Decomposition, endpoint: str | None = None):
+    Parameters
+    ----------
+    settings : DistributedSettings
+    parts : Decomposition
+    endpoint : str, optional
+        Where the leader's session listens (default: a free loopback TCP port);
+        ``tcp/0.0.0.0:7447`` accepts robots on other machines.
+    run : str, optional
+        The run's name in the key expressions (default: random).
+    spawn : bool
+        Start the robot processes on this machine (and again when one dies); with False the robots
+        are started elsewhere (``python -m relaxmpc.distributed.robot --run RUN --connect ENDPOINT
+        --config ...``, see :meth:`robot_config`) and the fleet waits for their hellos.
+    """
+
+    def __init__(self, settings: DistributedSettings, parts: Decomposition, endpoint: str | None = None,
+                 run: str | None = None, spawn: bool = True):
         self.settings, self.parts = settings, parts
         self.link = Link(settings.loss_probability, settings.seed)
-        self.run = uuid.uuid4().hex[:12]
+        self.run = run or uuid.uuid4().hex[:12]
+        self.spawn = spawn
         self.endpoint = endpoint or free_endpoint()
         self.session = open_session(listen=self.endpoint)
         self.reports: queue.Queue = queue.Queue()
@@ -111,10 +128,14 @@ class ZenohFleet:
         except (ValueError, KeyError, TypeError):
             pass
 
+    def robot_config(self) -> str:
+        """The ``--config`` JSON a robot process of this fleet is started with."""
+        return json.dumps({"settings": self.settings.to_dict(),
+                           "graph": {"n_robots": self.parts.n_robots, "edges": [list(e) for e in self.parts.edges],
+                                     "distances": list(self.parts.distances)}})
+
     def _spawn(self, i: int) -> None:
-        config = json.dumps({"settings": self.settings.to_dict(),
-                             "graph": {"n_robots": self.parts.n_robots, "edges": [list(e) for e in self.parts.edges],
-                                       "distances": list(self.parts.distances)}})
+        config = self.robot_config()
         log = open(self.logs / f"robot{i}.log", "ab")
         self.processes[i] = subprocess.Popen(
             [sys.executable, "-m", "relaxmpc.distributed.robot", "--robot", str(i), "--run", self.run,
@@ -140,7 +161,8 @@ class ZenohFleet:
         for phase, _ in ((("plan", ()),) if self.settings.coordination != "admm" else (("share", ()),)):
             warm.act(phase, 0)
         for i in range(1, self.parts.n_robots):
-            self._spawn(i)
+            if self.spawn:
+                self._spawn(i)
         everyone = set(range(1, self.parts.n_robots))
         self._collect_hellos(everyone, START_TIMEOUT_S)
         missing = everyone - self.ready
@@ -149,6 +171,8 @@ class ZenohFleet:
             raise RuntimeError(f"robot processes {sorted(missing)} did not start within {START_TIMEOUT_S:.0f} s "
                                f"(their logs: {self.logs})")
         self.started = True
+        if not self.spawn:  # robots started elsewhere: known by their hellos
+            self.processes = {}
 
     def kill(self, robot: int) -> None:
         """Kill robot ``robot``'s process (an outage, for tests and studies)."""
@@ -212,7 +236,7 @@ class ZenohFleet:
         self.undelivered = {i: [] for i in self.undelivered}
         self.active = set()
         candidates = sorted(self.ready)
-        for i in sorted(set(self.processes) - self.ready):
+        for i in sorted(set(self.undelivered) - self.ready):
             self._out(i, "not running")
         seq = self._command(candidates, {"op": "begin", "k": data.k, "heading": data.heading,
                                          "leader_world": np.asarray(data.leader_world).tolist(), "problem": problem})
