@@ -29,6 +29,15 @@ from .terms import TermJacobian, _check_edges, _edge_columns, _edge_vectors
 INPUT_SETS = ("box", "norm")
 
 
+def input_increments(problem, z: np.ndarray) -> np.ndarray:
+    """The flat increments Δu of the flat inputs ``z`` (the first from the previous inputs)."""
+    width = problem.n_followers * problem.n_inputs
+    inc = np.empty_like(z)
+    inc[:width] = z[:width] - problem.previous_inputs[1:].reshape(-1)
+    inc[width:] = z[width:] - z[:-width]
+    return inc
+
+
 class Constraint:
     """Base of every constraint: ``values(trajectory) <= 0`` with ``jacobian(trajectory)``.
 
@@ -52,23 +61,6 @@ class Constraint:
     def describe(self) -> str:
         """A short human-readable name, used in error messages and refusals."""
         return f"constraint {self.kind!r}"
-
-    def within(self, problem, z: np.ndarray, rtol: float = 1e-6, atol: float = 1e-12) -> bool:
-        """Whether z meets these limits to a tolerance relative to each limit: an entry may exceed
-        its bound ``b`` by ``atol + rtol |b|`` (so that limits of 1e-12 are judged at their own
-        scale, and the usual ones at 1e-6 relative)."""
-        z = np.asarray(z, dtype=float).reshape(-1)
-        width = problem.n_followers * problem.n_inputs
-        inc = np.empty_like(z)
-        inc[:width] = z[:width] - problem.previous_inputs[1:].reshape(-1)
-        inc[width:] = z[width:] - z[:-width]
-        if self.set == "box":
-            lo, hi, rho = self.tiled(problem)
-            return bool(np.all(z - hi <= atol + rtol * np.abs(hi)) and np.all(lo - z <= atol + rtol * np.abs(lo))
-                        and np.all(np.abs(inc) - rho <= atol + rtol * rho))
-        v, rho = float(self.upper[0]), float(self.rate[0])
-        return bool(np.all(np.hypot(z[0::2], z[1::2]) - v <= atol + rtol * v)
-                    and np.all(np.hypot(inc[0::2], inc[1::2]) - rho <= atol + rtol * rho))
 
     def values(self, trajectory) -> np.ndarray:
         """The constraint values ``g`` (1-D) at a trajectory; feasible where ``g <= 0``."""
@@ -204,13 +196,24 @@ class InputLimits(Constraint):
         reps = problem.n_vars // self.upper.size
         return np.tile(self.lower, reps), np.tile(self.upper, reps), np.tile(self.rate, reps)
 
+    def within(self, problem, z: np.ndarray, rtol: float = 1e-6, atol: float = 1e-12) -> bool:
+        """Whether z meets these limits to a tolerance relative to each limit: an entry may exceed
+        its bound ``b`` by ``atol + rtol |b|`` (so that limits of 1e-12 are judged at their own
+        scale, and the usual ones at 1e-6 relative)."""
+        z = np.asarray(z, dtype=float).reshape(-1)
+        inc = input_increments(problem, z)
+        if self.set == "box":
+            lo, hi, rho = self.tiled(problem)
+            return bool(np.all(z - hi <= atol + rtol * np.abs(hi)) and np.all(lo - z <= atol + rtol * np.abs(lo))
+                        and np.all(np.abs(inc) - rho <= atol + rtol * rho))
+        v, rho = float(self.upper[0]), float(self.rate[0])
+        return bool(np.all(np.hypot(z[0::2], z[1::2]) - v <= atol + rtol * v)
+                    and np.all(np.hypot(inc[0::2], inc[1::2]) - rho <= atol + rtol * rho))
+
     def violation(self, problem, z: np.ndarray, increments: np.ndarray | None = None) -> float:
         """Largest violation (0 when feasible); ``increments`` (Δu, flat) are computed when not given."""
         if increments is None:
-            width = problem.n_followers * problem.n_inputs
-            increments = np.empty_like(z)
-            increments[:width] = z[:width] - problem.previous_inputs[1:].reshape(-1)
-            increments[width:] = z[width:] - z[:-width]
+            increments = input_increments(problem, z)
         if self.set == "box":
             if self._uniform:
                 return float(max(0.0, np.abs(z).max() - self._v, np.abs(increments).max() - self._rho))
