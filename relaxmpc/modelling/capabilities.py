@@ -97,3 +97,8 @@ def _has_casadi_step(model) -> bool:
 
 ANY = Capabilities()
 """Accepts every problem built from terms (the default for user methods)."""
+
+GLOBAL_QCQP = Capabilities(models={"single-integrator"}, costs={"distance", "input-rate", "input-magnitude"},
+                           forms={"least-squares"}, constraints={"input-limits"}, input_sets={"box"})
+"""What the global solvers' QCQP (:mod:`relaxmpc.solvers.global_`) is built from: the methods
+``gurobi`` and ``scip`` and their dual bounds."""

@@ -158,9 +158,7 @@ def _register_global() -> None:
     """The dual bounds of the global solvers, when their (optional) packages are installed."""
     import importlib.util
 
-    # what relaxmpc.solvers.global_ builds its QCQP from (not imported here: no import cycle)
-    capabilities = Capabilities(models={"single-integrator"}, costs={"distance", "input-rate", "input-magnitude"},
-                                forms={"least-squares"}, constraints={"input-limits"}, input_sets={"box"})
+    from ..modelling.capabilities import GLOBAL_QCQP as capabilities
     for method, package, text in (("gurobi", "gurobipy", "Gurobi's dual bound (spatial branch and bound, NonConvex=2)"),
                                   ("scip", "pyscipopt", "SCIP's dual bound (spatial branch and bound)")):
         if importlib.util.find_spec(package) is not None:

@@ -34,12 +34,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UnsupportedProblemError
-from ..modelling.capabilities import Capabilities
+from ..modelling.capabilities import GLOBAL_QCQP
 from ..relaxations.result import relative_gap
 from .result import SolveResult
 
-CAPABILITIES = Capabilities(models={"single-integrator"}, costs={"distance", "input-rate", "input-magnitude"},
-                            forms={"least-squares"}, constraints={"input-limits"}, input_sets={"box"})
+CAPABILITIES = GLOBAL_QCQP
 GUROBI_SIZE_LIMIT = 2000  # variables and constraints of the pip-installed (size-limited) licence
 
 
