@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from relaxmpc import CentroidMPC, DistanceMPC, Formation
+from relaxmpc import CentroidMPC, DiscreteTimeModel, DistanceMPC, Formation
 
 
 def random_problem(kind: str, seed: int, n_robots: int = 3, input_set: str = "box",
@@ -51,3 +51,22 @@ def same_cell(value: str, expected: str) -> bool:
     if math.isnan(a) or math.isnan(b):
         return math.isnan(a) and math.isnan(b)
     return (math.isinf(a) and math.isinf(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+
+
+def double_integrator(kinds=None) -> DiscreteTimeModel:
+    """A double integrator as a user model (states: position, velocity; inputs: acceleration);
+    ``kinds`` declares how its states enter frame R (default: undeclared)."""
+
+    def step(x, u, dt):
+        return np.column_stack([x[:, :2] + dt * x[:, 2:], x[:, 2:] + dt * u])
+
+    def jac(x, u, dt):
+        F = len(x)
+        A = np.broadcast_to(np.eye(4), (F, 4, 4)).copy()
+        A[:, 0, 2] = A[:, 1, 3] = dt
+        B = np.zeros((F, 4, 2))
+        B[:, 2, 0] = B[:, 3, 1] = dt
+        return A, B
+
+    extra = {} if kinds is None else {"rotating_inputs": True, "state_kinds": kinds}
+    return DiscreteTimeModel(step, jac, state_dim=4, input_dim=2, name="double-integrator", **extra)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import reference as ref
 import scipy.sparse as sp
-from conftest import random_problem
+from conftest import double_integrator, random_problem
 
 import relaxmpc as rm
 from relaxmpc.evaluation.layout import block_layout
@@ -121,19 +121,7 @@ def _unicycle_problem():
 def _discrete_time_problem():
     """A double integrator as a user model (states: position, velocity; inputs: acceleration)."""
     Te = 0.05
-
-    def step(x, u, dt):
-        return np.column_stack([x[:, :2] + dt * x[:, 2:], x[:, 2:] + dt * u])
-
-    def jac(x, u, dt):
-        F = len(x)
-        A = np.broadcast_to(np.eye(4), (F, 4, 4)).copy()
-        A[:, 0, 2] = A[:, 1, 3] = dt
-        B = np.zeros((F, 4, 2))
-        B[:, 2, 0] = B[:, 3, 1] = dt
-        return A, B
-
-    model = rm.DiscreteTimeModel(step, jac, state_dim=4, input_dim=2, name="double-integrator")
+    model = double_integrator()
     rng = np.random.default_rng(6)
     formation = Formation.isosceles()
     p = formation.positions + rng.normal(scale=0.4, size=(3, 2))

@@ -2,24 +2,13 @@
 loop converges; a model that declares nothing is refused; comparisons cover every method."""
 import numpy as np
 import pytest
+from conftest import double_integrator
 
 import relaxmpc as rm
 
 
 def _double_integrator(kinds=("px", "py", "vx", "vy")):
-    def step(x, u, dt):
-        return np.column_stack([x[:, :2] + dt * x[:, 2:], x[:, 2:] + dt * u])
-
-    def jac(x, u, dt):
-        F = len(x)
-        A = np.broadcast_to(np.eye(4), (F, 4, 4)).copy()
-        A[:, 0, 2] = A[:, 1, 3] = dt
-        B = np.zeros((F, 4, 2))
-        B[:, 2, 0] = B[:, 3, 1] = dt
-        return A, B
-
-    return rm.DiscreteTimeModel(step, jac, state_dim=4, input_dim=2, rotating_inputs=True, state_kinds=kinds,
-                                name="double-integrator")
+    return double_integrator(kinds)
 
 
 def test_states_enter_frame_r_by_their_declared_kinds():
