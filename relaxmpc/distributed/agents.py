@@ -136,6 +136,8 @@ class FollowerAgent:
         if self.settings.coordination == "admm":
             self.copies = np.stack([self.plan] + [self._neighbour_inputs(j) for j in self.mates], axis=1)
             self.x = np.array(self.copies)
+            self.x_hat = np.array(self.copies)
+            self.round = -1
             duals = np.zeros_like(self.copies)
             if self.settings.warm_start and self.duals is not None and self._duals_frame is not None:
                 old = self._duals_frame
@@ -170,10 +172,14 @@ class FollowerAgent:
                            f"({why}); holds its last message")
 
     def finish(self) -> np.ndarray:
-        """End of the sample: the plan to apply (Nc, nu), frame R; ADMM keeps its duals."""
-        if self.settings.coordination == "admm":
-            self._refresh_copies()
-            self.duals = self.duals + self.rho_used * (self.x - self.copies)
+        """End of the sample: the plan to apply (Nc, nu), frame R; ADMM keeps its duals.
+
+        Under ADMM the robot applies its own local solution ``x_ii``, which meets its limits;
+        the consensus value z (the average of the copies plus duals) equals it once the rounds
+        have converged, but may leave the limits before."""
+        if self.settings.coordination == "admm" and self.round >= 0:
+            self._dual_step(self.round)
+            return np.array(self.x[:, 0])
         return self.plan
 
     # ------------------------------------------------------------------ helpers
@@ -223,23 +229,38 @@ class FollowerAgent:
         return Message(self.robot, data.k, round_, "plan", self.residual,
                        {"path": data.path_to_world(path), "inputs": data.inputs_to_world(new)})
 
-    def _refresh_copies(self) -> None:
+    def _refresh_copies(self, round_: int | None = None) -> np.ndarray:
+        """The copies' consensus values from the owners' latest messages; which are fresh (the
+        owner's consensus of round ``round_`` of this sample; the robot's own always is)."""
         self.copies[:, 0] = self.plan
+        fresh = np.ones(1 + len(self.mates), dtype=bool)
         for a, j in enumerate(self.mates):
             self.copies[:, a + 1] = self._neighbour_inputs(j)
+            m = self.latest.get(j)
+            fresh[a + 1] = (m is not None and m.phase == "consensus" and m.sample == self.data.k
+                            and m.round == round_)
+        return fresh
+
+    def _dual_step(self, round_: int) -> None:
+        """``y += ρ (x̂ - z)`` on the copies whose owner's consensus of ``round_`` arrived; a copy
+        whose owner was not heard keeps its dual (a stale z must not drive it)."""
+        fresh = self._refresh_copies(round_)
+        step = self.rho_used * (self.x_hat - self.copies)
+        self.duals[:, fresh] += step[:, fresh]
 
     def _admm_local(self, round_: int) -> Message:
         data, rho = self.data, self.rho
         if round_ > 0:  # the dual step of the previous round (with its ρ), now that its consensus is known
-            self._refresh_copies()
-            self.duals = self.duals + self.rho_used * (self.x - self.copies)
-        self.rho_used = rho
+            self._dual_step(round_ - 1)
+        self.rho_used, self.round = rho, round_
         reference = self.copies - self.duals / rho
         local = admm_problem(data.problem, self.parts, self.robot, reference, rho)
         answer = self._solve(local, self.x)
         if answer is not None:
             self.x = answer
-        self.contribution = self.x + self.duals / rho
+        alpha = self.settings.relaxation
+        self.x_hat = alpha * self.x + (1 - alpha) * self.copies  # over-relaxation (α = 1: plain ADMM)
+        self.contribution = self.x_hat + self.duals / rho
         self.shares = {}
         return Message(self.robot, data.k, round_, "share", 0.0,
                        {f"to{j}": data.inputs_to_world(self.contribution[:, a + 1]) for a, j in enumerate(self.mates)})
@@ -252,7 +273,7 @@ class FollowerAgent:
             if m is not None and m.round == round_ and f"to{self.robot}" in m.arrays:
                 values.append(data.inputs_from_world(m.arrays[f"to{self.robot}"]))
         new = np.mean(values, axis=0)
-        self.primal = float(np.max(np.abs(self.x[:, 0] - new)))
+        self.primal = float(np.max(np.abs(self.x_hat[:, 0] - new)))
         self.dual = float(self.rho_used * np.max(np.abs(new - self.plan)))
         self.residual = max(self.primal, self.dual / self.rho_used)
         self.plan = new

@@ -37,6 +37,11 @@ class DistributedSettings:
     adaptive_penalty : bool
         ADMM: balance ρ between rounds from the fleet's largest primal and dual residuals
         (Boyd et al. 2011, §3.4.1; the leader broadcasts it with each round).
+    relaxation : float
+        ADMM's over-relaxation α in (0, 2): the copies enter the consensus and the dual step as
+        ``α x + (1 - α) z̄``. 1, the default, is plain ADMM; Boyd et al. (2011, §3.4.3)
+        recommend 1.5-1.8 for convex problems, but on this nonconvex one α = 1.6 can diverge
+        where α = 1 converges.
     warm_start : bool
         Start each sample from the previous plans shifted by one step (and, for ADMM, the
         previous duals shifted); otherwise from the previous inputs held and zero duals.
@@ -65,6 +70,7 @@ class DistributedSettings:
     damping: float | None = None
     penalty: float = 2.0
     adaptive_penalty: bool = True
+    relaxation: float = 1.0
     warm_start: bool = True
     local_method: str = "scp-local"
     transport: str = "inproc"
@@ -96,6 +102,9 @@ class DistributedSettings:
             theta = _real(f"{where}damping", self.damping, positive=True)
             if theta > 1:
                 raise InvalidInputError(f"{where}damping", f"must be in (0, 1], got {self.damping!r}")
+        alpha = _real(f"{where}relaxation", self.relaxation, positive=True)
+        if alpha >= 2:
+            raise InvalidInputError(f"{where}relaxation", f"must be in (0, 2), got {self.relaxation!r}")
         p = _real(f"{where}loss_probability", self.loss_probability)
         if not 0 <= p < 1:
             raise InvalidInputError(f"{where}loss_probability", f"must be in [0, 1), got {self.loss_probability!r}")

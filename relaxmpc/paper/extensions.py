@@ -1,6 +1,7 @@
 """The paper's perspectives (Section V) and its unsimulated Table III formalism as experiments:
 orientation regulation, offset-free MPC under drifts, unicycle followers, the absolute-position
-strategy and imperfect communication. ``relaxmpc reproduce`` writes them to ``DIR/extensions/``.
+strategy and imperfect communication, and the distributed MPC (:mod:`relaxmpc.paper.distributed`).
+``relaxmpc reproduce`` writes them to ``DIR/extensions/``.
 
 Written as a researcher extending the toolkit would, through the public API only (a test checks
 that no private name is used and nothing is patched): cost terms and constraints added to a
@@ -417,7 +418,11 @@ def run_extensions(out: Path, workers: int | None = None, progress: bool = True,
     figures(out, runs, outs)
     verdict = claims(tables)
     text = readme(tables, verdict)
-    skipped = skipped_rows()
+    from .distributed import run_distributed
+
+    distributed = run_distributed(out, workers, progress, cache)
+    text += "\n" + distributed["readme"]
+    skipped = "; ".join(s for s in (skipped_rows(), distributed["skipped"]) if s)
     if skipped:
         import sys
 
@@ -426,7 +431,7 @@ def run_extensions(out: Path, workers: int | None = None, progress: bool = True,
     from ..io import atomic_write_text
 
     atomic_write_text(out / "README.md", text)
-    return {"tables": tables, "claims": verdict, "skipped": skipped}
+    return {"tables": tables, "claims": verdict, "skipped": skipped, "distributed": distributed}
 
 
 def skipped_rows() -> str:
