@@ -192,7 +192,55 @@ def readme(table: list[dict], verdict: dict) -> str:
                      f"{_fmt(r['j_gap_within_1e-4'], 3)} | {_fmt(r['j_gap_abs_within_1e-4'], 3)} |")
     lines += ["", "Targets, as measured:", ""]
     lines += [f"- `{k}`: {v}" for k, v in verdict.items()]
+    lines += ["", "What the numbers say:", ""] + reading(table)
     return "\n".join(lines) + "\n"
+
+
+def reading(table: list[dict]) -> list[str]:
+    """The README's reading of the table, its numbers taken from the rows."""
+    by = {(r["scenario"], r["coordination"], r["transport"], str(r["rounds"]), r["delay_samples"],
+           r["loss_probability"]): r for r in table}
+
+    def get(scheme, rounds, scenario="paper-v5", transport="inproc", delay=0, loss=0.0):
+        return by[(scenario, scheme, transport, str(rounds), delay, loss)]
+
+    c, a, g, j = (get("centralized", "converged"), get("admm", "converged"), get("gauss-seidel", "converged"),
+                  get("jacobi", "converged"))
+    five, n20 = get("admm", "converged", "five-robots"), get("admm", "converged", "transient-N20")
+    three = {s: get(s, 3) for s in SCHEMES}
+    d_gs, d_admm, l_gs = get("gauss-seidel", 3, delay=1), get("admm", 3, delay=1), get("gauss-seidel", 3, loss=0.2)
+
+    def run(r):
+        conv = "never converges" if math.isinf(r["conv_time_s"]) else f"{r['conv_time_s']:.2f} s"
+        return f"{conv} / {r['energy']:.1f}"
+
+    out = [
+        f"- Until convergence, consensus ADMM plans what the centralized SCP plans from the same warm start: on the "
+        f"paper scenario {a['j_gap_within_1e-4']:.0%} of the samples are within 1e-4 (median gap "
+        f"{a['j_gap_median']:.1e}) and the closed loop is the centralized one ({run(a)}, Σ J "
+        f"{a['closed_loop_cost']:.1f} against {run(c)}, {c['closed_loop_cost']:.1f}). The best-response schemes "
+        f"stop earlier: Gauss-Seidel is block-coordinate descent, and its plan changes fall below the tolerance "
+        f"while J is still above the stationary value ({g['j_gap_within_1e-4']:.0%} within 1e-4); damped Jacobi "
+        f"lands on other stationary points, often lower ones (Σ J {j['closed_loop_cost']:.1f}: the region of the "
+        "multi-start centralized loop of Table II's modes).",
+        f"- Not met: the five-robot scenario (complete graph, three follower neighbours per robot) has "
+        f"{five['j_gap_within_1e-4']:.0%} of its samples within 1e-4 and the transient N = 20 grid "
+        f"{n20['j_gap_within_1e-4']:.0%} (ADMM, mean {n20['mean_rounds']:.0f} rounds): the samples far from "
+        f"formation reach the {300}-round cap first. The N = 20 runs last {DURATIONS['transient-N20']:g} s to keep "
+        "`relaxmpc reproduce` bounded, so none of them converges in formation.",
+        "- Three rounds per sample, against the centralized " + run(c) + ": "
+        + ", ".join(f"{s} {run(three[s])}" for s in SCHEMES) + ".",
+        f"- A one-sample delay of the robot-to-robot messages breaks the coordination: a message of this sample's "
+        f"rounds is usable only at the next sample, so the rounds inside a sample bring no news and each robot "
+        f"answers its neighbours' one-sample-old plans; the answers oscillate (Gauss-Seidel {run(d_gs)}, ADMM "
+        f"{run(d_admm)}). Losing 20 % of the messages costs far less (Gauss-Seidel, 3 rounds: {run(l_gs)}).",
+    ]
+    z = by.get(("paper-v5", "admm", "zenoh", "converged", 0, 0.0))
+    if z is not None:
+        same = all(z[k] == a[k] for k in COLUMNS if k not in TIMING_COLUMNS + ("transport",))
+        out.append(f"- The Zenoh rows (one OS process per follower) {'equal' if same else 'differ from'} the "
+                   "in-process rows in every column but the timing one.")
+    return out
 
 
 def run_distributed(out: Path, workers: int | None = None, progress: bool = True, cache: Path | None = None) -> dict:

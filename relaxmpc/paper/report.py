@@ -132,7 +132,7 @@ All CSVs except their timing columns (`*_ms`) are deterministic and checked by t
 | `table2_modes.csv` | Table II by solve mode (warm-start, multi-start, certified) with continuity (largest input change, orientation and handedness flips), the closed-loop cost Σ_k J_k and the samples certified globally optimal | beside Table II: see "Solve modes" below |
 | `table2_certificates.csv`, `table2_certificates.json` | per sample of the multi-start runs: J, the Shor-RLT and moment2 lower bounds, the gap; the JSON stores the bounds (recomputed by `relaxmpc reproduce --certify`) | |
 | `paper_match.csv`, [`paper_match.md`](paper_match.md) | the paper's open choices scanned jointly: the variants closest to all four Table II values, defensible or not | Table II |
-| `extensions/` ([README](extensions/README.md)) | the paper's perspectives as experiments: orientation regulation (`orientation.csv`), offset-free MPC (`integral_action.csv`), unicycle followers (`unicycle.csv`), the absolute formalism (`absolute.csv`), imperfect communication (`communication.csv`), a figure each | Section V's future work and Table III's third row, which the paper does not simulate |
+| `extensions/` ([README](extensions/README.md)) | the paper's perspectives as experiments: orientation regulation (`orientation.csv`), offset-free MPC (`integral_action.csv`), unicycle followers (`unicycle.csv`), the absolute formalism (`absolute.csv`), imperfect communication (`communication.csv`), the distributed MPC against the centralized one (`distributed.csv`), a figure each | Section V's future work (the distributed MPC is its last perspective) and Table III's third row, which the paper does not simulate |
 
 ## Table II
 
