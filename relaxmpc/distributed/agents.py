@@ -97,7 +97,7 @@ class FollowerAgent:
 
     Per sample: :meth:`begin` with the leader's broadcast, then for each phase of each round
     :meth:`act` (solve, return the message to send) and :meth:`receive` (a neighbour's message) or
-    :meth:`missed` (a message that did not come); :attr:`plan` is the agent's plan (frame R).
+    :meth:`missed` (a message that did not come); ``plan`` is the agent's plan (frame R).
     """
 
     def __init__(self, robot: int, settings: DistributedSettings, parts: Decomposition):
