@@ -98,7 +98,10 @@ def row(run: Run, metrics: dict, log) -> dict:
                    messages_per_sample=0.0, bytes_per_sample=0.0, j_gap_median=math.nan, j_gap_p95=math.nan)
         out["j_gap_within_1e-4"] = out["j_gap_abs_within_1e-4"] = math.nan
         return out
-    gaps = np.array([r["j_gap"] for r in records], dtype=float)
+    gaps = np.array([r["j_gap"] for r in records if "j_gap" in r], dtype=float)
+    if not records or not gaps.size:  # every sample raised (the metrics hold the first error): a row of NaN
+        out.update({c: math.nan for c in COLUMNS[10:]})
+        return out
     out.update(
         mean_rounds=float(np.mean([r["rounds"] for r in records])),
         # the first sample loads the compiled kernels into each process: left out of the timing
