@@ -44,14 +44,18 @@ def _rounds(text: str):
         raise argparse.ArgumentTypeError(f"must be a positive integer or 'converged', got {text!r}") from None
 
 
-def _count(text: str) -> int:
+def _integer_at_least(text: str, low: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be at least 0, got {text!r}")
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be at least {low}, got {text!r}")
     return value
+
+
+def _count(text: str) -> int:
+    return _integer_at_least(text, 0)
 
 
 def _probability(text: str) -> float:
@@ -84,13 +88,7 @@ def _distributed(args, scenario, strategy):
 
 
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return value
+    return _integer_at_least(text, 1)
 
 
 def _check_method(name: str | None, field: str = "--method") -> None:

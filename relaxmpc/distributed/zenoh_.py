@@ -158,8 +158,7 @@ class ZenohFleet:
         # the local problems' compiled kernels, once in this process: the robots then load them from the cache
         warm = FollowerAgent(1, self.settings, self.parts)
         warm.begin(data)
-        for phase, _ in ((("plan", ()),) if self.settings.coordination != "admm" else (("share", ()),)):
-            warm.act(phase, 0)
+        warm.act("share" if self.settings.coordination == "admm" else "plan", 0)
         for i in range(1, self.parts.n_robots):
             if self.spawn:
                 self._spawn(i)
