@@ -160,12 +160,53 @@ def test_time_limit_stops_every_iterative_method():
         result = rm.solve(problem, method=method, time_limit=0.05)
         assert time.process_time() - started < 5.0, method  # CPU seconds, 100x the limit
         assert result.status == "time_limit", (method, result.status)
-    # IPOPT's limit covers the solve (its NLP is built before, once per shape)
+    # IPOPT's limit covers the solve once its NLP is built
     small = rm.sim.initial_problem(rm.paper_scenario(prediction_horizon=60, control_horizon=12))
     rm.solve(small, method="ipopt", time_limit=1e-4)
     started = time.process_time()
     assert rm.solve(small, method="ipopt", time_limit=1e-4).status == "time_limit"
     assert time.process_time() - started < 5.0
+
+
+def test_the_compiled_scp_loop_keeps_a_time_limit():
+    """A time limit does not send SCP to the Python loop: a limit it does not reach gives the
+    untimed iterates, all compiled; one already past stops before the first iteration."""
+    problem = rm.sim.initial_problem(rm.paper_scenario())
+    free = rm.solve(problem, method="scp-local")
+    timed = rm.solve(problem, method="scp-local", time_limit=3600.0)
+    assert timed.status == free.status == "optimal"
+    assert timed.stats["compiled_iterations"] == timed.iterations == free.iterations > 0
+    assert [h["objective"] for h in timed.history] == [h["objective"] for h in free.history]
+    past = rm.solve(problem, method="scp-local", time_limit=1e-9)
+    assert past.status == "time_limit" and past.iterations == 0
+    assert np.array_equal(past.inputs, problem.default_guess())  # the start, unchanged
+    assert past.objective == pytest.approx(problem.objective(past.inputs))
+
+
+def test_ipopt_time_limit_covers_the_nlp_build():
+    pytest.importorskip("casadi")
+    from relaxmpc.solvers import nlp
+
+    problem = rm.sim.initial_problem(rm.paper_scenario(prediction_horizon=160, control_horizon=32))
+    result = rm.solve(problem, method="ipopt", time_limit=1e-3)
+    building = bool(nlp._PENDING)  # the build was still running when the answer came back
+    assert result.status == "time_limit" and "building the NLP" in result.message
+    assert result.objective == pytest.approx(problem.objective(result.inputs))
+    assert building
+    nlp._finish_pending()
+    # the build finished in the background and is used by the next call
+    assert rm.solve(problem, method="ipopt", time_limit=600.0).status == "optimal"
+
+
+@pytest.mark.parametrize("method", ["fatrop", "scp-relaxed", "qp"])
+def test_methods_without_a_time_limit_refuse_one_by_name(method):
+    problem = rm.sim.initial_problem(rm.paper_scenario())
+    if method == "qp":
+        problem = rm.CentroidMPC.from_formation(rm.paper_scenario().formation, positions=problem.positions,
+                                                previous_inputs=problem.previous_inputs,
+                                                leader_inputs=problem.leader_inputs)
+    with pytest.raises(rm.InvalidInputError, match="time_limit.*cannot honour a time limit"):
+        rm.solve(problem, method=method, time_limit=1.0)
 
 
 @pytest.mark.parametrize("options", [

@@ -7,15 +7,20 @@ iteration's cost): the same model choice, step QP, trial point, extension and ru
 iterates (a test). Where a step needs what only the Python loop has (a QP that every compiled
 method failed, a row multiplier above the penalty, a trial point outside the limits beyond
 rounding) the loop hands over: the Python loop continues from that point on the route's fallback.
+A finite deadline (the clock of ``time.perf_counter``) is checked before every iteration, as the
+Python loop does, so a time limit does not send the solve to the slower loop.
 """
 
 from __future__ import annotations
+
+import sys
+import time
 
 import numpy as np
 
 from . import blocks, chain, evaluate
 from .evaluate import CONVEXIFIED, DAMPING, NEWTON
-from .jit import njit
+from .jit import interpreted, njit
 
 ACTIVE_TOL = 1e-6  # an input limit this close counts as tight (and is stiffened)
 ROUNDING_TOL = 1e-12  # limit excess accepted as rounding after clipping to the bounds
@@ -26,7 +31,30 @@ EXTEND_RATIO = 0.9  # actual/predicted above which the step is tried doubled
 EXTEND_MAX = 8.0
 BASIN = 1e-3  # an iterate this close (inf-norm) to a better start's solution is in its basin
 LOCAL_RATIO = 0.1  # |rho - 1| below this: the model is accurate at the iterate (the Newton regime)
-CONVERGED, COLLAPSED, ITERATION_LIMIT, HANDOVER, DOMINATED = 0, 1, 2, 3, 4
+CONVERGED, COLLAPSED, ITERATION_LIMIT, HANDOVER, DOMINATED, TIME_LIMIT = 0, 1, 2, 3, 4, 5
+
+COMPILED_CLOCK = interpreted() or sys.platform.startswith("linux")
+"""Whether :func:`monotonic` reads the clock of ``time.perf_counter`` inside compiled code
+(Linux: ``clock_gettime(CLOCK_MONOTONIC)``); elsewhere a timed solve runs the Python loop."""
+
+if interpreted():
+    def monotonic(buffer):
+        """Seconds on the clock of ``time.perf_counter``."""
+        return time.perf_counter()
+elif COMPILED_CLOCK:
+    from numba import types
+
+    _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.voidptr))
+
+    @njit
+    def monotonic(buffer):
+        """Seconds on the clock of ``time.perf_counter`` (``buffer``: two int64, a timespec)."""
+        _clock_gettime(1, buffer.ctypes.data)  # CLOCK_MONOTONIC
+        return buffer[0] + 1e-9 * buffer[1]
+else:  # pragma: no cover - no clock_gettime: the caller never passes a finite deadline
+    @njit
+    def monotonic(buffer):
+        return 0.0
 
 
 @njit
@@ -134,7 +162,8 @@ def merit(z, P, S, model, costs, rows, prows, irows, mu, has_rows):
 
 @njit
 def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, settings, work, user, radius, max_radius,
-             history, counts, incumbent_z, incumbent_J, methods, dual_max, row_capacity, row_nnz, row_width):
+             history, counts, incumbent_z, incumbent_J, methods, dual_max, row_capacity, row_nnz, row_width,
+             deadline):
     """The trust-region iteration from a z within the input limits: ``(end state, z, J, merit,
     iterations, radius)``. ``settings = (min_radius, rho0, rho1, rho2, shrink, grow,
     tol_decrease, tol_step, max_iterations)``; ``work = (diag, off, fdiag, foff, rdiag, roff, kdiag,
@@ -176,7 +205,11 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
     F, b = diag.shape[0], diag.shape[1]
     xb, Hx = np.empty((F, b)), np.empty((F, b))
     Pt = np.empty_like(P)
+    timed = deadline < np.inf
+    clock = np.zeros(2, np.int64)
     for it in range(1, max_iterations + 1):
+        if timed and monotonic(clock) > deadline:
+            return TIME_LIMIT, z, J, M, it - 1, radius
         evaluate.predict(z, model, P, S, np.bool_(True))
         evaluate.step_bounds(z, previous, lb, ub, rate, radius, lo, hi, dlo, dhi)
         definite, kind = choose_model(z, P, S, model, costs, lay, lim, curvature, diag, off, g, fdiag, foff, user)

@@ -80,6 +80,12 @@ class Method:
             return None
         known = {f.name for f in dataclasses.fields(self.settings)}
         unknown = set(options) - known
+        if "time_limit" in unknown:
+            timed = sorted(m.name for m in METHODS.values() if m.settings is not None
+                           and "time_limit" in {f.name for f in dataclasses.fields(m.settings)})
+            why = getattr(self.settings, "no_time_limit", "its settings have none")
+            raise InvalidInputError("options.time_limit", f"method {self.name!r} cannot honour a time limit ({why}); "
+                                                          f"methods that can: {', '.join(timed)}")
         if unknown:
             raise InvalidInputError("options", f"unknown option(s) {sorted(unknown)} for method {self.name!r}; "
                                                f"known: {sorted(known)}")

@@ -16,6 +16,7 @@ import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -35,22 +36,22 @@ FATROP_CAPABILITIES = Capabilities(costs=STAGEWISE_COSTS, forms={"least-squares"
 @dataclass(frozen=True)
 class FatropSettings:
     """FATROP settings; ``structure`` is "staged" (the formulation above, structure detection on)
-    or "general" (the same NLP as IPOPT's, without structure)."""
+    or "general" (the same NLP as IPOPT's, without structure). There is no ``time_limit``:
+    FATROP has no time option and CasADi calls no iteration callback for it."""
 
     tol: float = 1e-10
     max_iterations: int = 3000
     structure: str = "staged"
-    time_limit: float = math.inf
+    no_time_limit: ClassVar[str] = ("FATROP has no time option, and CasADi calls no iteration callback for it; "
+                                    "bound it with max_iterations")
 
     def __post_init__(self) -> None:
         if self.structure not in ("staged", "general"):
             raise InvalidInputError("fatrop.structure", f"must be 'staged' or 'general', got {self.structure!r}")
         if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, int) or self.max_iterations < 1:
             raise InvalidInputError("fatrop.max_iterations", f"must be a positive integer, got {self.max_iterations!r}")
-        for name in ("tol", "time_limit"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise InvalidInputError(f"fatrop.{name}", f"must be positive, got {value!r}")
+        if isinstance(self.tol, bool) or not isinstance(self.tol, (int, float)) or not self.tol > 0:
+            raise InvalidInputError("fatrop.tol", f"must be positive, got {self.tol!r}")
 
 
 @lru_cache(maxsize=16)
@@ -191,7 +192,7 @@ def solve_fatrop(problem, request) -> SolveResult:
     wall = time.perf_counter()
     p = nlp.parameters(problem)
     if settings.structure == "general":
-        built = nlp.build(problem, "fatrop", settings.tol, settings.max_iterations, math.inf)
+        built = nlp.build(problem, "fatrop", settings.tol, settings.max_iterations)
         solver = built.solver
         lbx, ubx, lbg, ubg = nlp.bounds(problem)
         x0 = request.initial_guess

@@ -89,7 +89,7 @@ def start_points(problem, z_given, settings) -> list[np.ndarray]:
 def raw_call(problem, z0: np.ndarray, tol: float = 1e-8, max_iterations: int = 3000):
     """The bare CasADi solver call for ``problem`` from ``z0``, as a function of no arguments (for
     timing against the wrapper: the NLP is built here, before the call)."""
-    built = nlp.build(problem, "ipopt", tol, max_iterations, math.inf)
+    built = nlp.build(problem, "ipopt", tol, max_iterations)
     built.bind(problem)
     lbx, ubx, lbg, ubg = nlp.bounds(problem)
     p = nlp.parameters(problem)
@@ -102,7 +102,7 @@ def raw_call(problem, z0: np.ndarray, tol: float = 1e-8, max_iterations: int = 3
     return call
 
 
-def _one_start(built, problem, z0, p, bounds_):
+def _one_start(built, problem, z0, p, bounds_, deadline=math.inf):
     lbx, ubx, lbg, ubg = bounds_
     start = time.perf_counter()
     out = built.solver(x0=z0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
@@ -111,6 +111,8 @@ def _one_start(built, problem, z0, p, bounds_):
     z = np.array(out["x"]).reshape(-1)
     status = IPOPT_STATUS.get(stats["return_status"], "solver_error")
     message = stats["return_status"]
+    if message == "User_Requested_Stop" and time.perf_counter() > deadline:  # the deadline callback
+        status = "time_limit"
     if not np.all(np.isfinite(z)) or problem.constraint_violation(z) > 1e-6:
         status = "solver_error" if status == "optimal" else status
     history = [float(v) for v in stats.get("iterations", {}).get("obj", [])]
@@ -122,16 +124,23 @@ def solve_ipopt(problem, request) -> SolveResult:
     or the best of several starts."""
     settings = request.settings
     wall = time.perf_counter()
-    built = nlp.build(problem, "ipopt", settings.tol, settings.max_iterations, settings.time_limit)
-    built.bind(problem)
+    z_given = request.initial_guess
+    # the deadline was fixed before the build: its time counts, and it is bounded by the limit
+    built = nlp.build(problem, "ipopt", settings.tol, settings.max_iterations, request.deadline)
+    if built is None or time.perf_counter() > request.deadline:
+        return SolveResult("time_limit", math.nan, z_given.reshape(problem.input_shape), 0, 0.0,
+                           solver="casadi-ipopt", wall_time=time.perf_counter() - wall,
+                           message=f"time limit of {settings.time_limit:g} s reached while building the NLP "
+                                   "(the build completes in the background and is kept for the next call)",
+                           stats={"starts": 0})
+    built.bind(problem, request.deadline)
     bounds_ = nlp.bounds(problem)
     p = nlp.parameters(problem)
-    z_given = request.initial_guess
     starts = start_points(problem, z_given, settings)
     best = None
     total_iter, total_time = 0, 0.0
     for z0 in starts:
-        z, status, iters, elapsed, message, history = _one_start(built, problem, z0, p, bounds_)
+        z, status, iters, elapsed, message, history = _one_start(built, problem, z0, p, bounds_, request.deadline)
         total_iter += iters
         total_time += elapsed
         J = problem.objective(z) if np.all(np.isfinite(z)) else np.inf

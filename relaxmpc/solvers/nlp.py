@@ -9,6 +9,10 @@ The NLP is built once per problem structure with all data as parameters
 
 from __future__ import annotations
 
+import atexit
+import math
+import threading
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -216,11 +220,15 @@ class NLP:
     solver: object
     callbacks: list
     uses_callbacks: bool
+    clock: object = None
 
-    def bind(self, problem) -> None:
-        """Point the NLP's callbacks (user terms without a CasADi expression) at ``problem``."""
+    def bind(self, problem, deadline: float = math.inf) -> None:
+        """Point the NLP's callbacks (user terms without a CasADi expression) at ``problem``, and
+        its deadline (``time.perf_counter`` seconds; an NLP built timed stops there)."""
         for cb in self.callbacks:
             cb.problem = problem
+        if self.clock is not None:
+            self.clock.deadline = deadline
 
 
 def bounds(problem):
@@ -250,10 +258,89 @@ def _constraint_sizes(problem) -> list[int]:
     return [len(c.values(t)) for c in problem.constraints if not isinstance(c, InputLimits)]
 
 
-def build(problem, plugin: str, tol: float, max_iterations: int, time_limit: float) -> NLP:
-    """The NLP of ``problem`` for ``plugin`` ("ipopt"), cached by structure."""
-    key = (problem.shape_key(), plugin, tol, max_iterations, time_limit)
-    return _build(key, problem)
+def build(problem, plugin: str, tol: float, max_iterations: int, deadline: float = math.inf) -> NLP | None:
+    """The NLP of ``problem`` for ``plugin`` ("ipopt"), cached by structure.
+
+    With a finite ``deadline`` (``time.perf_counter`` seconds) IPOPT checks the deadline given to
+    :meth:`NLP.bind` after every iteration, and the build itself is bounded: it runs in a thread
+    (CasADi's construction releases the GIL), and ``None`` is returned if it is not done by the
+    deadline. It then completes in the background and is cached for the next call."""
+    timed = deadline < math.inf
+    key = (problem.shape_key(), plugin, tol, max_iterations, timed)
+    if not timed:
+        return _build(key, problem)
+    with _PENDING_LOCK:
+        pending = _PENDING.get(key)
+        if pending is None:
+            outcome: dict = {}
+
+            def work():
+                try:
+                    outcome["nlp"] = _build(key, problem)
+                except BaseException as exc:  # handed to the caller that waits for it
+                    outcome["error"] = exc
+
+            thread = threading.Thread(target=work, name="relaxmpc-nlp-build", daemon=True)
+            pending = _PENDING[key] = (thread, outcome)
+            thread.start()
+    thread, outcome = pending
+    thread.join(max(0.0, deadline - time.perf_counter()))
+    if thread.is_alive():
+        return None
+    with _PENDING_LOCK:
+        if _PENDING.get(key) is pending:
+            del _PENDING[key]
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["nlp"]
+
+
+_PENDING: dict = {}  # builds under way in a thread, by key
+_PENDING_LOCK = threading.Lock()
+
+
+@atexit.register
+def _finish_pending() -> None:
+    """Let a build left running by a time limit end before the interpreter does (CasADi aborts
+    the process if its objects are torn down under a running construction)."""
+    with _PENDING_LOCK:
+        threads = [thread for thread, _ in _PENDING.values()]
+    for thread in threads:
+        thread.join()
+
+
+def _deadline_class():
+    ca = casadi()
+
+    class DeadlineCallback(ca.Callback):
+        """IPOPT's iteration callback: asks it to stop once ``deadline`` has passed."""
+
+        def __init__(self, n, m, n_params):
+            ca.Callback.__init__(self)
+            self.sizes = {"x": n, "lam_x": n, "g": m, "lam_g": m, "f": 1, "lam_p": n_params}
+            self.deadline = math.inf
+            self.construct("relaxmpc_deadline", {})
+
+        def get_n_in(self):
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i):
+            return "stop"
+
+        def get_sparsity_in(self, i):
+            size = self.sizes.get(ca.nlpsol_out(i), 0)
+            return ca.Sparsity.dense(size) if size else ca.Sparsity(0, 0)
+
+        def eval(self, arg):
+            return [1 if time.perf_counter() > self.deadline else 0]
+
+    return DeadlineCallback
 
 
 def _build(key, problem):
@@ -281,7 +368,7 @@ class _NeedsCallback(Exception):
 def _cached(key, holder) -> NLP:
     ca = casadi()
     problem = holder.problem
-    _, plugin, tol, max_iterations, time_limit = key
+    _, plugin, tol, max_iterations, timed = key
     try:
         nlp, callbacks = _formulate(problem, ca.SX, allow_callbacks=False)
     except _NeedsCallback:
@@ -291,15 +378,17 @@ def _cached(key, holder) -> NLP:
         # objectives below the exact optimum (seen: 5e-7 below the centroid QP)
         options = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.tol": tol,
                    "ipopt.bound_relax_factor": 0.0, "ipopt.max_iter": max_iterations}
-        if np.isfinite(time_limit):
-            options["ipopt.max_wall_time"] = float(time_limit)
+        if timed:
+            lbx, _, lbg, _ = bounds(problem)
+            clock = _deadline_class()(len(lbx), len(lbg), len(parameters(problem)))
+            options["iteration_callback"] = clock
         if callbacks:
             options["ipopt.hessian_approximation"] = "limited-memory"
     else:
         options = {"print_time": 0, "structure_detection": "none", "fatrop.print_level": 0, "fatrop.tol": tol,
                    "fatrop.max_iter": max_iterations}
     solver = ca.nlpsol(f"relaxmpc_{plugin}", plugin, nlp, options)
-    return NLP(solver, callbacks, bool(callbacks))
+    return NLP(solver, callbacks, bool(callbacks), options.get("iteration_callback"))
 
 
 def _formulate(problem, Sym, allow_callbacks: bool):

@@ -203,8 +203,8 @@ def _single(problem, request, z0: np.ndarray, local: bool = True, incumbent=None
     v = _v_lim(problem)
     radius = settings.initial_radius or (LOCAL_RADIUS * v if local else v)
     max_radius = settings.max_radius or 2.0 * v
-    if model.can_run_compiled() and request.deadline == math.inf:
-        outcome = model.run_compiled(z0, settings, radius, max_radius, incumbent)
+    if model.can_run_compiled(request.deadline):
+        outcome = model.run_compiled(z0, settings, radius, max_radius, incumbent, request.deadline)
     else:
         outcome = trust_region.run(model, z0, settings, radius, max_radius, model._unbounded, request.deadline)
     U = outcome.z.reshape(problem.input_shape)

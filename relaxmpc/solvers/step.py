@@ -233,14 +233,18 @@ class StructuredStep:
         return Step(z_new, float(size), predicted, self.trial.merit, out.iterations, out.solve_time)
 
     # ---------------------------------------------------------------- the compiled loop
-    def can_run_compiled(self) -> bool:
-        """Whether the whole iteration can run compiled: every part compiled, a block route."""
-        return self.program.compiled and self.route_entry.compiled and not self.program.cones
+    def can_run_compiled(self, deadline: float = np.inf) -> bool:
+        """Whether the whole iteration can run compiled: every part compiled, a block route, and
+        a clock in compiled code if there is a deadline."""
+        return (self.program.compiled and self.route_entry.compiled and not self.program.cones
+                and (deadline == np.inf or loop.COMPILED_CLOCK))
 
-    def run_compiled(self, z0, settings, radius: float, max_radius: float, incumbent=None):
+    def run_compiled(self, z0, settings, radius: float, max_radius: float, incumbent=None,
+                     deadline: float = np.inf):
         """The iteration in one compiled call (``relaxmpc.kernels.loop.run_loop``) from z0
-        (within the input limits); where it hands over, :func:`~relaxmpc.solvers.trust_region.run`
-        continues from that point with this step model."""
+        (within the input limits) until ``deadline`` (``time.perf_counter`` seconds); where it
+        hands over, :func:`~relaxmpc.solvers.trust_region.run` continues from that point with this
+        step model."""
         prog = self.program
         lay = prog.layout
         z0 = np.ascontiguousarray(z0, dtype=float).reshape(-1)
@@ -260,7 +264,7 @@ class StructuredStep:
             z0, prog.model, prog.costs, prog.rows, prog.prows, prog.irows, prog.lim, prog.lay, self.curvature,
             float(self.mu), tr, work, user, float(radius), float(max_radius), history, counts,
             np.ascontiguousarray(inc_z, dtype=float), float(inc_J), self.route_entry.methods, chain.DUAL_MAX_VARS,
-            prog.n_compiled_rows, prog.row_nnz, prog.row_width)
+            prog.n_compiled_rows, prog.row_nnz, prog.row_width, float(deadline))
         self.path_counts += counts
         self.compiled_iterations += its
         steps = counts[:5]
@@ -275,13 +279,14 @@ class StructuredStep:
         if end == loop.HANDOVER:
             self.current = prog.point(np.ascontiguousarray(z), self.mu)
             rest = replace(settings, max_iterations=max(1, settings.max_iterations - its))
-            outcome = trust_region.run(self, z, rest, radius, max_radius, self._unbounded, resume=(M, True))
+            outcome = trust_region.run(self, z, rest, radius, max_radius, self._unbounded, deadline, resume=(M, True))
             for h in outcome.history[1:]:
                 h["iteration"] += its
             outcome.history = records + outcome.history[1:]
             return outcome
         status, message = {loop.CONVERGED: trust_region.CONVERGED, loop.COLLAPSED: trust_region.COLLAPSED,
-                           loop.ITERATION_LIMIT: trust_region.unfinished(settings), loop.DOMINATED: DOMINATED}[end]
+                           loop.ITERATION_LIMIT: trust_region.unfinished(settings), loop.DOMINATED: DOMINATED,
+                           loop.TIME_LIMIT: trust_region.timed_out(settings)}[end]
         self.current = prog.point(z, self.mu, sensitivities=False)
         return trust_region.LoopOutcome(z, float(M), status, message, records, 0, 0.0, True, objective=float(J))
 

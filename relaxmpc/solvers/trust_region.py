@@ -77,6 +77,11 @@ def unfinished(settings) -> tuple[str, str]:
     return "max_iterations", f"no convergence in {settings.max_iterations} iterations"
 
 
+def timed_out(settings) -> tuple[str, str]:
+    """The end state when the deadline passed before an iteration."""
+    return "time_limit", f"time limit of {settings.time_limit:g} s reached"
+
+
 def qp_failed(out, iteration: int) -> tuple[str, str]:
     """The end state after a step QP without a solution (from a feasible point δ = 0 is feasible,
     so the QP cannot be infeasible: a failure is the solver's)."""
@@ -111,7 +116,7 @@ def run(model, z0: np.ndarray, settings, radius: float, max_radius: float, unbou
     extend = getattr(model, "extend", None)
     for iteration in range(1, settings.max_iterations + 1):
         if timed and time.perf_counter() > deadline:
-            status, message = "time_limit", f"time limit of {settings.time_limit:g} s reached"
+            status, message = timed_out(settings)
             break
         used_radius = radius if feasible else unbounded_radius(z)
         step = step_of(used_radius, feasible)
