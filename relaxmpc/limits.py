@@ -1,9 +1,10 @@
 """Documented resource limits, checked before anything is allocated.
 
-Every request is sized before work starts: a problem's fleet, horizons and variables (and from
-them an estimate of the largest arrays any method builds), a file's size, a sweep's number of
-cases. What exceeds a limit raises :class:`~relaxmpc.errors.ResourceLimitError` (exit code 2 on the
-command line) naming the field and the limit. The limits are overridable: in Python with
+Every request is sized before work starts: a problem's fleet, horizons and variables, a solve's
+memory (estimated for the method and route about to run, :mod:`relaxmpc.solvers.memory`), a
+file's size, a sweep's number of cases. What exceeds a limit raises
+:class:`~relaxmpc.errors.ResourceLimitError` (exit code 2 on the command line) naming the field
+and the limit. The limits are overridable: in Python with
 :func:`~relaxmpc.set_limits` (or the :func:`limits` context manager), on the command line and in worker
 processes with the environment variable ``RELAXMPC_LIMITS``, e.g.
 ``RELAXMPC_LIMITS="max_robots=5000,max_memory_gb=16"``.
@@ -32,7 +33,8 @@ class Limits:
     max_variables : int
         Decision variables ``Nc (N-1) nu`` [20000].
     max_memory_gb : float
-        Estimated memory of the largest arrays a solve builds, in GiB [4].
+        Estimated memory a solve (or a bound) adds, in GiB [4], by the measured model of the method
+        and route that is about to run (:mod:`relaxmpc.solvers.memory`).
     max_file_mb : float
         Size of an instance, scenario or sweep file read from disk, in MiB [64].
     max_sweep_cases : int
@@ -103,16 +105,6 @@ def apply_environment() -> None:
             setattr(LIMITS, key, value)
 
 
-def estimated_bytes(n_robots: int, prediction_horizon: int, control_horizon: int, n_inputs: int = 2,
-                    n_states: int = 2) -> float:
-    """A conservative estimate of the largest arrays a solve of this size builds: dense Hessians
-    and factors (~3 n²), a dense prediction Jacobian (rows ``Np N 2`` times n, as the centroid QP
-    and the CVXPY routes form it) and per-step data."""
-    n = control_horizon * (n_robots - 1) * n_inputs
-    rows = prediction_horizon * n_robots * 2
-    return 8.0 * (3.0 * n * n + rows * n + 40.0 * prediction_horizon * n_robots * max(n_states, 2))
-
-
 def check_problem_size(n_robots: int, prediction_horizon: int, control_horizon: int, n_inputs: int = 2,
                        n_states: int = 2) -> None:
     """Refuse a problem beyond the limits (before any array is built)."""
@@ -126,10 +118,7 @@ def check_problem_size(n_robots: int, prediction_horizon: int, control_horizon: 
     if n > LIMITS.max_variables:
         raise ResourceLimitError("horizon.control", f"{n} decision variables exceed the limit of "
                                                     f"{LIMITS.max_variables}")
-    need = estimated_bytes(n_robots, prediction_horizon, control_horizon, n_inputs, n_states)
-    if need > LIMITS.max_memory_gb * 2**30:
-        raise ResourceLimitError("positions", f"the problem needs an estimated {need / 2**30:.1f} GiB, more than "
-                                              f"the limit of {LIMITS.max_memory_gb:g} GiB")
+    # memory depends on the method and route: relaxmpc.solvers.memory checks it before each solve
 
 
 def check_steps(steps: int, field: str = "duration") -> None:

@@ -131,9 +131,12 @@ def test_resource_estimates_refuse_before_allocating():
         rm.CentroidMPC.from_formation(big, positions=np.zeros((2000, 2)), previous_inputs=np.zeros((2000, 2)),
                                       leader_inputs=np.zeros((20, 2)))
     with rm.limits.limits(max_robots=5000):
-        with pytest.raises(rm.ResourceLimitError, match="GiB"):
-            rm.CentroidMPC.from_formation(big, positions=np.zeros((2000, 2)), previous_inputs=np.zeros((2000, 2)),
-                                          leader_inputs=np.zeros((20, 2)))
+        problem = rm.CentroidMPC.from_formation(big, positions=np.zeros((2000, 2)),
+                                                previous_inputs=np.zeros((2000, 2)), leader_inputs=np.zeros((20, 2)))
+        started = time.process_time()
+        with pytest.raises(rm.ResourceLimitError, match="'qp' needs an estimated .* GiB"):
+            rm.solve(problem)  # memory is checked per method, from the terms' counts: nothing large is built
+        assert time.process_time() - started < 10.0  # CPU seconds (about 0.5 s); the program alone takes 37 s
     with pytest.raises(rm.ResourceLimitError, match="Np"):
         rm.sim.initial_problem(rm.paper_scenario(prediction_horizon=10**6))
     with pytest.raises(rm.ResourceLimitError):

@@ -268,3 +268,58 @@ def test_formations_and_graphs_refuse_bad_values_by_name(build, field):
     # the good ones still build, with the distances a hand computation gives
     f = rm.Formation.isosceles(leg=2.0, apex_deg=60.0)
     assert np.allclose(sorted(f.distances), [2.0, 2.0, 2.0])
+
+
+_UNDER_ADDRESS_LIMIT = r'''
+import json, resource, sys
+import numpy as np
+import relaxmpc as rm
+from relaxmpc.solvers import memory
+from relaxmpc.studies.transient import grid_formation
+
+kind, limit_gb = sys.argv[1], float(sys.argv[2])
+cls, method = (rm.CentroidMPC, "qp") if kind == "centroid" else (rm.DistanceMPC, "scp")
+
+
+def problem(n, Np=20, Nc=4):
+    f = grid_formation(n)
+    pos = f.positions + np.random.default_rng(n).uniform(-0.3, 0.3, f.positions.shape)
+    return cls.from_formation(f, positions=pos - pos[0], previous_inputs=np.tile([2.0, 0.0], (n, 1)),
+                              leader_inputs=np.tile([2.0, 0.0], (Np, 1)), prediction_horizon=Np, control_horizon=Nc)
+
+
+rm.solve(problem(4))  # load the solver stack before the address space is limited
+rm.set_limits(max_memory_gb=limit_gb, max_variables=10**6)
+sizes = {}
+for n in range(20, 2000, 10):
+    sizes[n] = memory.estimated_bytes(problem(n), "structured") / (limit_gb * 2**30)
+    if sizes[n] > 1.05:
+        break
+inside = max(n for n, share in sizes.items() if share <= 0.9)
+outside = min(n for n, share in sizes.items() if share > 1.0)
+vm = next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("VmSize"))
+resource.setrlimit(resource.RLIMIT_AS, (vm + int(limit_gb * 2**30), resource.RLIM_INFINITY))
+result = rm.solve(problem(inside), method)
+try:
+    rm.solve(problem(outside), method)
+    refused = ""
+except rm.ResourceLimitError as exc:
+    refused = str(exc)
+print(json.dumps({"inside": inside, "share": sizes[inside], "status": result.status, "outside": outside,
+                  "refused": refused}))
+'''
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="address-space limits as on Linux")
+@pytest.mark.parametrize("kind, limit_gb", [("centroid", 0.25), ("distance", 0.08)])
+def test_the_memory_estimate_holds_just_inside_the_limit_and_refuses_just_outside(kind, limit_gb):
+    """Under an address-space limit (``ulimit -v``) of the process's size plus ``max_memory_gb``,
+    the largest fleet the estimate admits solves, and the next one is refused by the estimate
+    before anything is allocated (finding 7: the estimate had no edge term)."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MALLOC_ARENA_MAX": "2"}
+    done = subprocess.run([sys.executable, "-c", _UNDER_ADDRESS_LIMIT, kind, str(limit_gb)], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    out = __import__("json").loads(done.stdout.strip().splitlines()[-1])
+    assert out["status"] == "optimal" and out["share"] > 0.7
+    assert "positions" in out["refused"] and "GiB" in out["refused"]

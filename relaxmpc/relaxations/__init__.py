@@ -108,8 +108,11 @@ def bound(problem, relaxation: str = "shor-rlt", solver: str = "clarabel") -> Bo
     -------
     BoundResult
     """
+    from ..solvers.memory import refuse_above, relaxation_bytes
+
     problem = as_problem(problem)
     entry = check_relaxation(relaxation, problem, solver)
+    refuse_above(relaxation_bytes(problem, relaxation), f"the {relaxation!r} bound of this problem")
     if solver not in entry.solvers:
         solver = entry.solvers[0]
     try:

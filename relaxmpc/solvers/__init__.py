@@ -22,8 +22,9 @@ import numpy as np
 from ..errors import InvalidInputError, RelaxmpcError, SolverError, UnsupportedProblemError
 from ..modelling.capabilities import ANY, Capabilities
 from ..modelling.problems import MPCProblem, as_problem
-from ..qp import ROUTES
+from ..qp import ROUTES, default_route
 from ..registry import Registry
+from . import memory
 from .result import FEASIBILITY_TOL, STATUSES, SolveResult
 
 
@@ -46,6 +47,9 @@ class Method:
         ``model="gauss-newton"``).
     uses_backend : bool
         Whether ``backend=`` (a QP route) applies.
+    memory : str
+        Its memory model (:mod:`relaxmpc.solvers.memory`): ``"structured"``, ``"nlp"``,
+        ``"dense"``, ``"cvxpy"``, or ``"data"`` (the problem's data alone; a user method's default).
     """
 
     name: str
@@ -55,6 +59,7 @@ class Method:
     description: str = ""
     preset: dict = field(default_factory=dict)
     uses_backend: bool = False
+    memory: str = "data"
 
     def make_settings(self, options: dict):
         """The method's settings from keyword options (cached per option set); an unknown option is an
@@ -137,7 +142,7 @@ METHODS: Registry[Method] = Registry("method")
 
 def register_method(name: str, function: Callable, settings: type | None = None,
                     capabilities: Capabilities = ANY, description: str = "", preset: dict | None = None,
-                    uses_backend: bool = False, replace: bool = False) -> Method:
+                    uses_backend: bool = False, replace: bool = False, memory: str = "data") -> Method:
     """Register a method (see the module docstring); returns its :class:`~relaxmpc.Method` entry.
 
     Examples
@@ -148,7 +153,11 @@ def register_method(name: str, function: Callable, settings: type | None = None,
     ...     return rm.SolveResult.from_inputs(problem, U, status="optimal")
     >>> entry = rm.register_method("hold-previous", hold_previous, replace=True)
     """
-    entry = Method(name, function, settings, capabilities, description, dict(preset or {}), uses_backend)
+    from .memory import FAMILIES
+
+    if memory not in FAMILIES:
+        raise InvalidInputError("memory", f"unknown memory model {memory!r}; available: {', '.join(FAMILIES)}")
+    entry = Method(name, function, settings, capabilities, description, dict(preset or {}), uses_backend, memory)
     METHODS.register(name, entry, replace=replace)
     return entry
 
@@ -235,6 +244,8 @@ def solve(problem: MPCProblem, method: str | Callable | None = None, backend: st
     guess = options.pop("initial_guess", None)
     settings = entry.make_settings(options)
     check_method(entry, problem, backend)
+    memory.check(problem, entry, backend if backend is not None or not entry.uses_backend
+                 else default_route(problem.input_set == "norm"))
     z0 = problem.default_guess().reshape(-1) if guess is None else problem.check_guess(guess)
     limit = getattr(settings, "time_limit", math.inf)
     started = time.perf_counter()
@@ -310,11 +321,11 @@ def _register_builtins() -> None:
                                                 "indefinite"),
             ("scp-multistart", {"starts": 6}, "SCP from the given start, zero, the held inputs and seeded random "
                                               "starts; the best")):
-        register_method(name, solve_scp, SCPSettings, scp_caps, text, preset, uses_backend=True)
+        register_method(name, solve_scp, SCPSettings, scp_caps, text, preset, uses_backend=True, memory="structured")
     register_method("qp", solve_qp, QPSettings, Capabilities(convex_only=True),
-                    "a convex problem (centroid, absolute) as one exact QP", uses_backend=True)
+                    "a convex problem (centroid, absolute) as one exact QP", uses_backend=True, memory="structured")
     register_method("slsqp", solve_slsqp, SLSQPSettings, Capabilities(custom_evaluation=True),
-                    "SciPy SLSQP on the problem's own objective, gradient and constraints")
+                    "SciPy SLSQP on the problem's own objective, gradient and constraints", memory="dense")
     try:  # optional: the IPOPT reference needs CasADi (the "ipopt" extra)
         import casadi  # noqa: F401
     except ImportError:  # pragma: no cover
@@ -325,9 +336,9 @@ def _register_builtins() -> None:
 
         register_method("ipopt", solve_ipopt, IpoptSettings, IPOPT_CAPABILITIES,
                         "CasADi + IPOPT, exact Hessian, NLP from the problem's terms (reference); starts='best' for "
-                        "the best-known mode")
+                        "the best-known mode", memory="nlp")
         register_method("fatrop", solve_fatrop, FatropSettings, FATROP_CAPABILITIES,
-                        "CasADi + FATROP on the staged (multiple-shooting) formulation")
+                        "CasADi + FATROP on the staged (multiple-shooting) formulation", memory="nlp")
     import importlib.util
 
     from .global_ import CAPABILITIES as GLOBAL_CAPABILITIES
@@ -336,15 +347,16 @@ def _register_builtins() -> None:
     if importlib.util.find_spec("gurobipy") is not None:  # optional: the "gurobi" extra
         register_method("gurobi", solve_gurobi, GlobalSettings, GLOBAL_CAPABILITIES,
                         "Gurobi (NonConvex=2) on the distance MPC as a QCQP: proven global optimum or time_limit "
-                        "(reference; size-limited licence from pip)")
+                        "(reference; size-limited licence from pip)", memory="nlp")
     if importlib.util.find_spec("pyscipopt") is not None:  # optional: the "scip" extra
         register_method("scip", solve_scip, GlobalSettings, GLOBAL_CAPABILITIES,
                         "SCIP (spatial branch and bound) on the distance MPC as a QCQP: proven global optimum or "
-                        "time_limit (reference)")
+                        "time_limit (reference)", memory="nlp")
     from .relaxed import RELAXED_CAPABILITIES, RelaxedSCPSettings, solve_scp_relaxed
 
     register_method("scp-relaxed", solve_scp_relaxed, RelaxedSCPSettings, RELAXED_CAPABILITIES,
-                    "SCP started from the candidate of a convex relaxation (shor-rlt by default)", uses_backend=True)
+                    "SCP started from the candidate of a convex relaxation (shor-rlt by default)", uses_backend=True,
+                    memory="cvxpy")
 
 
 _register_builtins()
