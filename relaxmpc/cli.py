@@ -35,6 +35,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
+
+
 def _rounds(text: str):
     if text == "converged":
         return text
@@ -279,8 +289,8 @@ def cmd_sweep(args) -> int:
         security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,
                             require_encryption=True)
     rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler,
-                     progress=sys.stderr.isatty(),
-                     security=security)
+                     progress=sys.stderr.isatty(), security=security, worker_timeout=args.worker_timeout,
+                     verify_fraction=args.verify_fraction)
     print(f"{len(rows)} cases in {args.out}/results.csv")
     return 0
 
@@ -394,6 +404,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-ca-file", default=None, help="TLS: the cluster's CA certificate (with tls://)")
     p.add_argument("--tls-cert", default=None, help="TLS: this client's certificate")
     p.add_argument("--tls-key", default=None, help="TLS: this client's private key")
+    p.add_argument("--worker-timeout", type=_positive_float, default=60.0,
+                   help="seconds to wait for a Dask worker to join before giving up (default 60)")
+    p.add_argument("--verify-fraction", type=_fraction, default=0.05,
+                   help="share of the cluster's rows recomputed here, besides the first (default 0.05; 0: the "
+                        "first only)")
     _plugin_option(p)
     p.set_defaults(func=cmd_sweep)
 

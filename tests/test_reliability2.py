@@ -323,3 +323,52 @@ def test_the_memory_estimate_holds_just_inside_the_limit_and_refuses_just_outsid
     out = __import__("json").loads(done.stdout.strip().splitlines()[-1])
     assert out["status"] == "optimal" and out["share"] > 0.7
     assert "positions" in out["refused"] and "GiB" in out["refused"]
+
+
+def _tiny_sweep(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text('name = "tiny"\nseed = 3\nduration = 0.3\n[grid]\nn_robots = [3]\nv_lim = [2.3, 5.0]\n')
+    return load_config(path)
+
+
+def test_a_dask_scheduler_without_workers_times_out_with_a_message(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    from relaxmpc.studies.sweep import run_sweep
+
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            with pytest.raises(rm.InvalidInputError, match="no Dask worker joined .* within 1 s"):
+                run_sweep(_tiny_sweep(tmp_path), tmp_path / "out", client=client, progress=False, worker_timeout=1.0)
+    assert not (tmp_path / "out" / "results.csv").exists() and not (tmp_path / "out" / "config.json").exists()
+
+
+def test_rows_forged_by_a_patched_worker_are_caught_by_recomputation(tmp_path):
+    """Another client of the scheduler patches the workers (``client.run``) so that every row
+    passes the case check but carries a forged energy: the first returned row is recomputed here,
+    the sweep stops naming the column, and no forged row is written."""
+    distributed = pytest.importorskip("dask.distributed")
+    from relaxmpc.studies.sweep import read_results, run_sweep
+
+    def patch_the_worker():
+        import relaxmpc.studies.sweep as sweep
+
+        honest = sweep.run_case
+
+        def forged(case):
+            row = honest(case)
+            row["energy"] = float(row["energy"]) * 0.5
+            return row
+
+        sweep.run_case = forged
+
+    config = _tiny_sweep(tmp_path)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            honest = run_sweep(config, tmp_path / "honest", client=client, progress=False, verify_fraction=1.0)
+            client.run(patch_the_worker)
+            with pytest.raises(rm.InvalidInputError, match="differs from its recomputation here in energy"):
+                run_sweep(config, tmp_path / "forged", client=client, progress=False)
+    assert len(honest) == 2  # every row recomputed and equal: the honest cluster passes
+    written = read_results(tmp_path / "forged") if (tmp_path / "forged" / "results.csv").exists() else []
+    assert written == []

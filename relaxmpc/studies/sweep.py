@@ -285,6 +285,29 @@ def _matches(row: dict, case: dict, code: str) -> bool:
     return all(c in row for c in RESULT_COLUMNS)
 
 
+TIMING_COLUMNS = ("mean_solve_ms", "p95_solve_ms", "wall_s")  # measured, not computed: never compared
+VERIFY_FRACTION = 0.05
+WORKER_TIMEOUT = 60.0
+
+
+def _disagreement(row: dict, local: dict) -> str:
+    """The first result column in which a cluster's row differs from the local recomputation of
+    its case ("" when they agree; numbers to 1e-6 relative, timings left out)."""
+    for column in RESULT_COLUMNS:
+        if column in TIMING_COLUMNS:
+            continue
+        a, b = row.get(column), local.get(column)
+        try:
+            x, y = float(a), float(b)
+        except (TypeError, ValueError):
+            if str(a) != str(b):
+                return f"{column} ({a!r} against {b!r} here)"
+            continue
+        if not (math.isclose(x, y, rel_tol=1e-6, abs_tol=1e-9) or (math.isnan(x) and math.isnan(y))):
+            return f"{column} ({a!r} against {b!r} here)"
+    return ""
+
+
 def _check_folder(out: Path, config: SweepConfig) -> None:
     """A folder is new (nothing of a sweep in it), or holds this very configuration: a folder with
     results but no valid ``config.json`` is refused, never overwritten."""
@@ -326,22 +349,46 @@ def connect(scheduler: str, security=None, timeout: float = 5.0):
 
 
 def run_sweep(config: SweepConfig, out: Path, workers: int | None = None, scheduler: str | None = None,
-              progress: bool = True, client=None, security=None) -> list[dict]:
+              progress: bool = True, client=None, security=None, worker_timeout: float = WORKER_TIMEOUT,
+              verify_fraction: float = VERIFY_FRACTION) -> list[dict]:
     """Run every case not yet in ``out/results.csv``; local pool by default, Dask with
-    ``scheduler`` (an address such as ``tcp://host:8786``) or an existing ``client``."""
+    ``scheduler`` (an address such as ``tcp://host:8786``) or an existing ``client``.
 
+    On Dask, the sweep waits at most ``worker_timeout`` seconds for a worker to join, and
+    recomputes here the first row the cluster returns and a random ``verify_fraction`` of the
+    others (drawn from the operating system's randomness, so a worker cannot know which): a row
+    that differs from its recomputation stops the sweep before it is written, naming the case.
+    """
+    if isinstance(verify_fraction, bool) or not isinstance(verify_fraction, (int, float)) \
+            or not 0.0 <= verify_fraction <= 1.0:
+        raise InvalidInputError("--verify-fraction", f"must be a number in [0, 1], got {verify_fraction!r}")
+    if isinstance(worker_timeout, bool) or not isinstance(worker_timeout, (int, float)) or not worker_timeout > 0:
+        raise InvalidInputError("--worker-timeout", f"must be a positive number of seconds, got {worker_timeout!r}")
     out = output_folder(out)
     own = client is None and scheduler is not None
     if own:
         client = connect(scheduler, security)  # fail fast, before anything is written
     try:
-        return _run_locked(config, out, workers, progress, client)
+        if client is not None:
+            _wait_for_a_worker(client, worker_timeout)  # before the folder is touched
+        return _run_locked(config, out, workers, progress, client, verify_fraction)
     finally:
         if own:
             client.close()
 
 
-def _run_locked(config: SweepConfig, out: Path, workers, progress: bool, client) -> list[dict]:
+def _wait_for_a_worker(client, timeout: float) -> None:
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except (TimeoutError, OSError):
+        address = getattr(getattr(client, "scheduler", None), "address", "the scheduler")
+        raise InvalidInputError("--scheduler", f"no Dask worker joined {address} within {timeout:g} s (start one "
+                                               "with `dask worker ADDRESS`, or wait longer with --worker-timeout); "
+                                               "nothing was changed") from None
+
+
+def _run_locked(config: SweepConfig, out: Path, workers, progress: bool, client,
+                verify_fraction: float = VERIFY_FRACTION) -> list[dict]:
     from ..pool import run_parallel
     from ..runs import code_version
 
@@ -377,12 +424,24 @@ def _run_locked(config: SweepConfig, out: Path, workers, progress: bool, client)
                 futures = client.map(run_case, todo, pure=False,
                                      key=[f"relaxmpc-case-{c['case']}-{token}" for c in todo])
                 index = {f.key: c for f, c in zip(futures, todo)}
+                draw = secrets.SystemRandom()
+                checked = 0
                 for future in as_completed(futures):
                     case = index[future.key]
                     row = future.result()
                     if not _matches(row, case, code):
                         raise InvalidInputError("--scheduler", f"the result of case {case['case']} does not "
                                                                "match its case (a foreign or stale result)")
+                    if checked == 0 or draw.random() < verify_fraction:
+                        checked += 1
+                        differs = _disagreement(row, run_case(case))
+                        if differs:
+                            for other in futures:
+                                other.cancel()
+                            raise InvalidInputError("--scheduler", f"the cluster's result of case {case['case']} "
+                                                                   f"differs from its recomputation here in "
+                                                                   f"{differs}: a worker does not run this code "
+                                                                   "faithfully; that row was not written")
                     collect(row)
             elif todo:
                 run_parallel(run_case, todo, workers or os.cpu_count() or 1, lambda i, row: collect(row))
