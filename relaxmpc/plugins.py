@@ -30,6 +30,13 @@ def load_plugin(name: str) -> None:
             path = Path(name).resolve()
             if not path.is_file():
                 raise InvalidInputError("--plugin", f"no such file {name!r}")
+            loaded = sys.modules.get(path.stem)
+            if loaded is not None and _same_file(getattr(loaded, "__file__", None), path):
+                _LOADED.add(name)  # this very file, loaded under another spelling of its path
+                return
+            if loaded is not None or _importable(path.stem):
+                raise InvalidInputError("--plugin", f"{name!r} would shadow the module {path.stem!r} (a plug-in file "
+                                                    "is imported under its own name); rename the file")
             spec = importlib.util.spec_from_file_location(path.stem, path)
             module = importlib.util.module_from_spec(spec)
             sys.modules[path.stem] = module
@@ -45,8 +52,24 @@ def load_plugin(name: str) -> None:
     _LOADED.add(name)
 
 
+def _same_file(a, b: Path) -> bool:
+    try:
+        return a is not None and Path(a).resolve() == b
+    except OSError:
+        return False
+
+
+def _importable(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def load_entry_points() -> list[str]:
-    """Load every installed ``relaxmpc.plugins`` entry point; returns their names."""
+    """Load every installed ``relaxmpc.plugins`` entry point; returns their names. One that fails
+    is reported in one line on stderr and skipped: an installed package's broken plug-in does not
+    stop the commands that do not need it."""
     names = []
     for ep in importlib.metadata.entry_points(group=GROUP):
         if ep.name in _LOADED:
@@ -56,8 +79,11 @@ def load_entry_points() -> list[str]:
             if callable(target) and not isinstance(target, type):
                 target()
         except Exception as exc:  # noqa: BLE001
-            raise InvalidInputError("plugins", f"entry point {ep.name!r} ({ep.value}) failed: "
-                                               f"{type(exc).__name__}: {exc}") from None
+            text = " ".join(f"{type(exc).__name__}: {exc}".split())[:160]
+            print(f"relaxmpc: warning: plug-in entry point {ep.name!r} ({ep.value}) failed and is skipped: {text}",
+                  file=sys.stderr)
+            _LOADED.add(ep.name)
+            continue
         _LOADED.add(ep.name)
         names.append(ep.name)
     return names

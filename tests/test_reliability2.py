@@ -372,3 +372,55 @@ def test_rows_forged_by_a_patched_worker_are_caught_by_recomputation(tmp_path):
     assert len(honest) == 2  # every row recomputed and equal: the honest cluster passes
     written = read_results(tmp_path / "forged") if (tmp_path / "forged" / "results.csv").exists() else []
     assert written == []
+
+
+def test_inputs_the_review_found_still_accepted_are_refused_by_name(tmp_path):
+    """Finding 14: an edge index beyond int64 (a raw OverflowError), nested desired distances
+    (silently flattened), a sweep ``[name]`` table (str() of a dict), a duplicate manifest id
+    (one instance silently fewer)."""
+    with pytest.raises(rm.InvalidInputError, match=r"edges\[0\].*out of range 0\.\.2"):
+        rm.Graph(3, [(0, 10**30)])
+    positions = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    common = dict(edges=[(0, 1), (1, 2), (0, 2)], positions=positions, previous_inputs=np.zeros((3, 2)),
+                  leader_inputs=np.zeros((20, 2)))
+    with pytest.raises(rm.InvalidInputError, match="desired_distances.*flat list.*shape \\(3, 1\\)"):
+        rm.DistanceMPC(desired_distances=[[1.0], [1.0], [1.4]], **common)
+    assert list(rm.DistanceMPC(desired_distances=[1.0, 1.0, 1.4], **common).desired_distances) == [1.0, 1.0, 1.4]
+    config = tmp_path / "named.toml"
+    config.write_text("[name]\nx = 1\n[grid]\nv_lim = [5.0]\n")
+    with pytest.raises(rm.InvalidInputError, match="name: must be a string"):
+        load_config(config)
+    from relaxmpc.studies.instance_sets import read_manifest
+
+    folder = tmp_path / "instances"
+    folder.mkdir()
+    (folder / "manifest.csv").write_text("id,file,source,n_robots\na,a.json,,3\nb,b.json,,3\na,c.json,,3\n")
+    with pytest.raises(rm.InvalidInputError, match="duplicate id 'a' \\(rows 1 and 3\\)"):
+        read_manifest(folder)
+
+
+def test_a_plugin_file_cannot_shadow_an_importable_module(tmp_path):
+    planted = tmp_path / "numpy.py"
+    planted.write_text("raise SystemExit('the plug-in ran')\n")
+    done = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "--plugin", str(planted), "simulate"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "would shadow the module 'numpy'" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and "the plug-in ran" not in done.stderr
+
+
+def test_a_broken_entry_point_is_skipped_with_one_line(monkeypatch, capsys):
+    import importlib.metadata
+
+    from relaxmpc import plugins
+
+    class Broken:
+        name, value = "broken-plugin", "nowhere.at:all"
+
+        def load(self):
+            raise ImportError("No module named 'nowhere'")
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda group=None: [Broken()])
+    monkeypatch.setattr(plugins, "_LOADED", set())
+    assert plugins.load_entry_points() == []
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'broken-plugin'" in err[0] and "skipped" in err[0] and "nowhere" in err[0]

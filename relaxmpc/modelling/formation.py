@@ -45,6 +45,9 @@ class Graph:
                     raise InvalidInputError(f"edges[{index}]", f"must be a pair, got {edge!r}"[:100])
                 if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in edge):
                     raise InvalidInputError(f"edges[{index}]", f"indices must be integers, got {edge!r}"[:100])
+                for v in edge:  # integers too large for int64 make an object array: name them here
+                    if not 0 <= v < n:
+                        raise InvalidInputError(f"edges[{index}]", f"robot {v} out of range 0..{n - 1}"[:100])
             if not len(edges):
                 raise InvalidInputError("edges", "the graph has no edges")
         if not len(edges):

@@ -701,9 +701,13 @@ class DistanceMPC(FormationMPC):
         if self.desired_distances is None:
             raise InvalidInputError("desired_distances", "is required for a distance problem")
         try:
-            distances = tuple(np.asarray(self.desired_distances, dtype=float).reshape(-1).tolist())
+            given = np.asarray(self.desired_distances, dtype=float)
         except (TypeError, ValueError):
             raise InvalidInputError("desired_distances", "must be numeric") from None
+        if given.ndim != 1:  # one distance per edge: nested lists are a mistake, not a shape to flatten
+            raise InvalidInputError("desired_distances", f"must be a flat list (one distance per edge), got an "
+                                                         f"array of shape {given.shape}")
+        distances = tuple(given.tolist())
         edges, d = _formation_data(self.n_robots, _edge_tuple(self.edges), distances)
         object.__setattr__(self, "edges", edges)
         object.__setattr__(self, "desired_distances", d)

@@ -105,5 +105,12 @@ def read_manifest(directory: Path) -> list[dict]:
     directory = Path(directory)
     path = directory / "manifest.csv"
     if path.exists():
-        return read_table(path)
+        rows = read_table(path)
+        seen: dict = {}
+        for index, row in enumerate(rows):
+            key = row.get("id")
+            if key in seen:
+                raise InvalidInputError("manifest.csv", f"duplicate id {key!r} (rows {seen[key] + 1} and {index + 1})")
+            seen[key] = index
+        return rows
     return [{"id": p.stem, "file": p.name, "source": "", "n_robots": ""} for p in sorted(directory.glob("*.json"))]

@@ -172,6 +172,8 @@ def config_from_dict(data: dict, name: str = "sweep", plugins: list[str] | tuple
     scenario = data.get("scenario", {})
     if not isinstance(scenario, dict):
         raise InvalidInputError("scenario", "must be a table")
+    if "name" in data and not isinstance(data["name"], str):
+        raise InvalidInputError("name", f"must be a string, got a {type(data['name']).__name__}")
     config = SweepConfig(str(data.get("name", name))[:80], parsed, reps, seed, duration, offset, scenario,
                          tuple(plugins))
     if config.n_cases > LIMITS.max_sweep_cases:
