@@ -424,3 +424,23 @@ def test_a_broken_entry_point_is_skipped_with_one_line(monkeypatch, capsys):
     assert plugins.load_entry_points() == []
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'broken-plugin'" in err[0] and "skipped" in err[0] and "nowhere" in err[0]
+
+
+@pytest.mark.parametrize("body, field", [
+    ('[initial]\npositions = [["a", 0.0], [1.0, 0.0], [0.0, 1.0]]', "initial.positions"),
+    ('[initial]\nkind = "line"\nheadings_deg = ["x", 0, 0]', "initial.headings_deg"),
+    ('[initial]\nkind = "line"\noffset = ["x", 0]', "initial.offset"),
+    ('[initial]\nkind = "line"\n[path]\nkind = "sine"\namplitude = "big"', "path.amplitude"),
+    ('[initial]\nkind = "line"\n[path]\nkind = "line"\nheading_deg = "north"', "path.heading_deg"),
+    ('[initial]\nkind = "line"\n[plant]\nkind = "single-integrator"\ndrift = ["a", 0.1]', "plant.drift"),
+])
+def test_strings_in_numeric_scenario_fields_are_errors_naming_the_field(tmp_path, body, field):
+    """Finding 14: these were exit 1 (a raw ValueError from a float conversion)."""
+    path = tmp_path / "s.toml"
+    path.write_text(f"duration = 0.1\n{body}\n")
+    with pytest.raises(rm.InvalidInputError, match=f"^{field}: must be"):
+        rm.load_scenario(path)
+    done = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "simulate", "--scenario", str(path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [done.stderr.strip()]
+    assert field in done.stderr

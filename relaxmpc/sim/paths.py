@@ -61,8 +61,9 @@ class SinePath(Path):
     _table: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if isinstance(self.amplitude, bool) or not np.isfinite(float(self.amplitude)):
-            raise InvalidInputError("path.amplitude", f"must be finite, got {self.amplitude!r}")
+        if isinstance(self.amplitude, bool) or not isinstance(self.amplitude, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(float(self.amplitude)):
+            raise InvalidInputError("path.amplitude", f"must be a finite number, got {self.amplitude!r}"[:100])
         for name in ("wavelength", "speed", "length"):
             _positive(f"path.{name}", getattr(self, name))
         if self.length > 1e5:
@@ -111,8 +112,16 @@ class StraightPath(Path):
 
     def __post_init__(self) -> None:
         _positive("path.speed", self.speed)
-        if not np.isfinite(float(self.heading_deg)):
-            raise InvalidInputError("path.heading_deg", "must be finite")
+        number = (int, float, np.integer, np.floating)
+        if isinstance(self.heading_deg, bool) or not isinstance(self.heading_deg, number) \
+                or not np.isfinite(float(self.heading_deg)):
+            raise InvalidInputError("path.heading_deg", f"must be a finite number, got {self.heading_deg!r}"[:100])
+        try:
+            start = np.asarray(self.start, dtype=float)
+        except (TypeError, ValueError):
+            start = np.zeros(0)
+        if start.shape != (2,) or not np.all(np.isfinite(start)):
+            raise InvalidInputError("path.start", f"must be two finite numbers, got {self.start!r}"[:100])
 
     def _direction(self) -> np.ndarray:
         a = np.deg2rad(self.heading_deg)

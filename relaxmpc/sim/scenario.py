@@ -311,18 +311,26 @@ def formation_from_dict(spec: dict, where: str = "formation.") -> Formation:
     return Formation.from_distances(n, spec.get("edges", []), spec.get("distances", []))
 
 
+def _floats(value, field: str) -> np.ndarray:
+    """``value`` as a float array, or an error naming ``field`` (strings, nested tables)."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidInputError(field, f"must be numbers, got {value!r}"[:100]) from None
+
+
 def _initial(spec: dict, formation: Formation) -> tuple[np.ndarray, tuple | None]:
     n = formation.graph.n_robots
     headings = spec.get("headings_deg")
-    headings = None if headings is None else tuple(np.deg2rad(np.asarray(headings, dtype=float)).tolist())
+    headings = None if headings is None else tuple(np.deg2rad(_floats(headings, "initial.headings_deg")).tolist())
     if spec.get("kind") == "line":
         spacing, offset = spec.get("spacing", 1.5), spec.get("offset", [0.0, 1.0])
         positive("initial.spacing", spacing)
         line = np.array([[0.0, 0.0]] + [[spacing * ((k + 2) // 2) * (-1) ** (k + 1), 0.0] for k in range(n - 1)])
-        return line + np.asarray(offset, dtype=float), headings
+        return line + _floats(offset, "initial.offset"), headings
     if "positions" not in spec:
         raise InvalidInputError("initial.positions", "is required (or kind = 'line')")
-    return np.asarray(spec["positions"], dtype=float), headings
+    return _floats(spec["positions"], "initial.positions"), headings
 
 
 def _parts(items, registry, where: str) -> tuple:
@@ -334,7 +342,7 @@ def _parts(items, registry, where: str) -> tuple:
 def _plant(spec: dict, where: str = "plant"):
     spec = dict(spec)
     if spec.get("kind") == "single-integrator" and "drift" in spec:
-        drift = spec.pop("drift")
+        drift = _floats(spec.pop("drift"), f"{where}.drift")
         return SingleIntegratorPlant(disturbance=ConstantDrift(drift))
     if "plant" in spec and isinstance(spec["plant"], dict):
         spec["plant"] = _plant(spec["plant"], f"{where}.plant")
