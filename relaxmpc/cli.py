@@ -284,6 +284,10 @@ def cmd_sweep(args) -> int:
     config = load_config(args.config, plugins=list(args.global_plugin) + list(getattr(args, "plugin", [])))
     security = None
     if args.tls_ca_file or args.tls_cert or args.tls_key:
+        for flag, value in (("--tls-ca-file", args.tls_ca_file), ("--tls-cert", args.tls_cert),
+                            ("--tls-key", args.tls_key)):
+            if value is not None and not Path(value).is_file():
+                raise InvalidInputError(flag, f"no such file {value!r}")
         from distributed.security import Security
 
         security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,

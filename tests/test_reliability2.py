@@ -444,3 +444,13 @@ def test_strings_in_numeric_scenario_fields_are_errors_naming_the_field(tmp_path
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and done.stderr.strip().splitlines() == [done.stderr.strip()]
     assert field in done.stderr
+
+
+def test_a_missing_tls_file_is_named(tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text("duration = 0.3\n[grid]\nv_lim = [5.0]\n")
+    done = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "sweep", str(config), "--out", str(tmp_path / "o"),
+                           "--scheduler", "tls://127.0.0.1:9", "--tls-ca-file", str(tmp_path / "ca.pem")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--tls-ca-file: no such file" in done.stderr
+    assert not (tmp_path / "o").exists()
