@@ -145,6 +145,10 @@ def load_instance(path: str | os.PathLike, require_rigid: bool = False) -> MPCPr
 
 def save_instance(problem: MPCProblem, path: str | os.PathLike) -> None:
     """Write a problem as a ``relaxmpc-instance/1`` file (atomically)."""
+    if not isinstance(problem, MPCProblem):
+        raise InvalidInputError("problem", f"must be an MPCProblem, got {type(problem).__name__}")
+    if not isinstance(path, (str, os.PathLike)):
+        raise InvalidInputError("path", f"must be a file path, got {type(path).__name__}")
     atomic_write_text(path, dumps(problem_to_dict(problem), indent=1) + "\n")
 
 

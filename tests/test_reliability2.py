@@ -454,3 +454,26 @@ def test_a_missing_tls_file_is_named(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "--tls-ca-file: no such file" in done.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_library_calls_with_wrong_types_raise_errors_naming_the_argument(tmp_path):
+    """Finding 14's raw exceptions from the library API, each now a RelaxmpcError naming what is
+    wrong."""
+    problem = rm.sim.initial_problem(rm.paper_scenario())
+    formation = rm.paper_scenario().formation
+    calls = [
+        (lambda: rm.simulate("paper", "distance"), "scenario"),
+        (lambda: rm.Graph.complete(1.5), "n_robots"),
+        (lambda: rm.Graph.minimally_rigid(2.5), "n_robots"),
+        (lambda: rm.save_instance(problem, 5), "path"),
+        (lambda: rm.save_instance("paper", tmp_path / "x.json"), "problem"),
+        (lambda: rm.DistanceTracking(edges="ab", distances=[1.0]), r"distance\.edges\[0\]"),
+        (lambda: rm.BearingTracking(edges=[(0, "a")]), r"bearing\.edges\[0\]"),
+        (lambda: problem.replace(horizon=5), "horizon: not a field of DistanceMPC"),
+        (lambda: formation.check_realizable(time_budget="1s"), "time_budget"),
+    ]
+    for call, field in calls:
+        with pytest.raises(rm.RelaxmpcError, match=f"^{field}"):
+            call()
+    assert not (tmp_path / "x.json").exists()
+    assert problem.replace(v_lim=2.3).v_lim == 2.3  # a real field still works

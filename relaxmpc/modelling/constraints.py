@@ -414,7 +414,9 @@ class BearingCone(LinearPositionConstraint):
     kind = "bearing-cone"
 
     def __post_init__(self) -> None:
-        edges = tuple((int(a), int(b)) for a, b in self.edges)
+        from .terms import edge_pairs
+
+        edges = edge_pairs("bearing-cone.edges", self.edges)
         if not edges:
             raise InvalidInputError("bearing-cone.edges", "at least one edge is required")
         if self.bearings is None:

@@ -19,6 +19,11 @@ def _check_finite(name: str, array: np.ndarray) -> None:
         raise InvalidInputError(name, "contains NaN or infinite values")
 
 
+def _robot_count(n) -> None:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        raise InvalidInputError("n_robots", f"must be an integer >= 2, got {n!r}"[:100])
+
+
 @dataclass(frozen=True)
 class Graph:
     """An undirected interaction graph on robots ``0..n_robots-1`` (0 is the leader).
@@ -81,6 +86,7 @@ class Graph:
     @classmethod
     def complete(cls, n_robots: int) -> Graph:
         """All ``n(n-1)/2`` pairs."""
+        _robot_count(n_robots)
         return cls(n_robots, tuple(itertools.combinations(range(n_robots), 2)))
 
     @classmethod
@@ -90,6 +96,7 @@ class Graph:
         Robot ``i >= 2`` is joined to ``i-1`` and ``i-2`` (a triangle strip), which is
         infinitesimally rigid for generic positions.
         """
+        _robot_count(n_robots)
         edges: list[Edge] = [(0, 1)]
         for i in range(2, n_robots):
             edges += [(i - 2, i), (i - 1, i)]
@@ -498,6 +505,10 @@ class Formation:
         True (the distances may still be realizable); a failed triangle inequality or MDS test is
         a proof.
         """
+        for name, value in (("tol", tol), ("time_budget", time_budget)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or \
+                    not 0 < float(value) < np.inf:
+                raise InvalidInputError(name, f"must be a positive finite number, got {value!r}"[:100])
         g, d = self.graph, self.distances
         n = g.n_robots
         complete = g.n_edges == n * (n - 1) // 2

@@ -582,6 +582,11 @@ class MPCProblem:
 
     def replace(self, **changes) -> MPCProblem:
         """A copy with some fields changed (validated again)."""
+        fields = {f.name for f in dataclasses.fields(self) if f.init}
+        unknown = sorted(set(changes) - fields)
+        if unknown:
+            raise InvalidInputError(unknown[0], f"not a field of {type(self).__name__}; fields: "
+                                                f"{', '.join(sorted(fields))}"[:300])
         return dataclasses.replace(self, **changes)
 
 

@@ -60,6 +60,21 @@ class TermGradient:
     inputs: np.ndarray | None = None
 
 
+def edge_pairs(field: str, edges) -> tuple:
+    """``edges`` as a tuple of integer pairs ``(i, j)``, or an error naming ``field``."""
+    out = []
+    try:
+        items = list(edges)
+    except TypeError:
+        raise InvalidInputError(field, f"must be a list of (i, j) pairs, got {edges!r}"[:100]) from None
+    for index, edge in enumerate(items):
+        if isinstance(edge, (str, bytes)) or not hasattr(edge, "__len__") or len(edge) != 2 or \
+                not all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in edge):
+            raise InvalidInputError(f"{field}[{index}]", f"must be a pair of robot indices, got {edge!r}"[:100])
+        out.append((int(edge[0]), int(edge[1])))
+    return tuple(out)
+
+
 def _weight(name: str, value) -> float:
     try:
         w = float(value)
@@ -217,8 +232,11 @@ class DistanceTracking(LeastSquaresCost):
     needs = frozenset({"positions"})
 
     def __post_init__(self) -> None:
-        edges = tuple((int(a), int(b)) for a, b in self.edges)
-        d = np.asarray(self.distances, dtype=float).reshape(-1)
+        edges = edge_pairs("distance.edges", self.edges)
+        try:
+            d = np.asarray(self.distances, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise InvalidInputError("distance.distances", "must be numbers") from None
         if d.size != len(edges) or not len(edges):
             raise InvalidInputError("distance.distances", f"needs one distance per edge ({len(edges)} edges, "
                                                           f"{d.size} distances)")
@@ -456,7 +474,7 @@ class BearingTracking(LeastSquaresCost):
     needs = frozenset({"positions"})
 
     def __post_init__(self) -> None:
-        edges = tuple((int(a), int(b)) for a, b in self.edges)
+        edges = edge_pairs("bearing.edges", self.edges)
         if not edges:
             raise InvalidInputError("bearing.edges", "at least one edge is required")
         if self.bearings is None:

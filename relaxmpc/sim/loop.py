@@ -259,6 +259,10 @@ def simulate(scenario: Scenario, strategy: str | None = None, method=None, backe
     applies the previous plan shifted by one step and records the fallback; exceptions are
     counted, the first message is kept in the log and the metrics, and a warning is given once.
     """
+    from .scenario import Scenario
+
+    if not isinstance(scenario, Scenario):
+        raise InvalidInputError("scenario", f"must be a relaxmpc Scenario, got {type(scenario).__name__}")
     sc = scenario
     name = strategy or sc.strategy
     if builder is None:
