@@ -1,5 +1,9 @@
 """The edges of extension: models declare how their states enter frame R; a double-integrator
 loop converges; a model that declares nothing is refused; comparisons cover every method."""
+import csv
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from conftest import double_integrator
@@ -90,3 +94,64 @@ def test_metrics_measure_the_points_the_mpc_regulates():
     m = log.metrics()
     assert m["converged"]  # the look-ahead points converge (the bodies trail them)
     assert log.error[-1] < sc.epsilon
+
+
+def _extended_problems():
+    p = rm.sim.initial_problem(rm.paper_scenario())
+    return {
+        "minimum-distance": p.replace(extra_constraints=(rm.MinimumDistance(0.3),)),
+        "input-magnitude": p.replace(extra_costs=(rm.InputMagnitude(weight=0.1),)),
+        "bearing": p.replace(extra_costs=(rm.BearingTracking(edges=[(0, 1)], angles_deg=(30.0,), weight=2.0),)),
+        "linear-input": p.replace(extra_constraints=(rm.LinearInputConstraint(matrix=np.ones((1, p.n_vars)),
+                                                                              upper=np.array([3.0])),)),
+        "unicycle": p.replace(model=rm.Unicycle(), follower_states=np.c_[p.positions[1:], np.zeros(2)]),
+        "drift": p.replace(drift=np.tile([0.1, -0.05], (3, 1))),
+        "input-limits": p.replace(input_limits_override=rm.InputLimits(upper=(4.0, 3.0), rate=(0.5, 0.6))),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_extended_problems()))
+def test_extended_problems_round_trip_through_instance_files(tmp_path, name):
+    """relaxmpc-instance/2: the stored problem evaluates exactly as the original (J and the
+    constraint violation at random inputs, compared with the problem built in Python)."""
+    import json
+
+    problem = _extended_problems()[name]
+    rm.save_instance(problem, tmp_path / "x.json")
+    data = json.loads((tmp_path / "x.json").read_text())
+    assert data["format"] == "relaxmpc-instance/2"
+    again = rm.load_instance(tmp_path / "x.json")
+    for seed in range(3):
+        z = np.random.default_rng(seed).uniform(-3, 3, problem.n_vars)
+        assert again.objective(z) == problem.objective(z)
+        assert again.constraint_violation(z) == problem.constraint_violation(z)
+    # the paper problem itself keeps the first format
+    rm.save_instance(rm.sim.initial_problem(rm.paper_scenario()), tmp_path / "paper.json")
+    assert json.loads((tmp_path / "paper.json").read_text())["format"] == "relaxmpc-instance/1"
+
+
+def test_a_user_term_holding_code_is_refused_by_name(tmp_path):
+    p = rm.sim.initial_problem(rm.paper_scenario())
+    term = rm.LeastSquaresTerm(residual_function=lambda t: t.positions[:, 1, 0],
+                               jacobian_function=lambda t: None, weight=1.0)
+    with pytest.raises(rm.InvalidInputError, match=r"^costs\[0\]\.residual_function: a function .* cannot be stored"):
+        rm.save_instance(p.replace(extra_costs=(term,)), tmp_path / "u.json")
+    assert not (tmp_path / "u.json").exists()
+
+
+def test_compare_runs_on_a_folder_of_extended_instances(tmp_path):
+    folder = tmp_path / "ext"
+    folder.mkdir()
+    problems = _extended_problems()
+    for name in ("minimum-distance", "unicycle"):
+        rm.save_instance(problems[name], folder / f"{name}.json")
+    done = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "compare", "--instances", str(folder), "--out",
+                           str(tmp_path / "cmp"), "--methods", "scp-local,slsqp"], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-1000:]
+    rows = list(csv.DictReader((tmp_path / "cmp" / "results.csv").open()))
+    assert {(r["instance"], r["entry"]) for r in rows} == {(i, m) for i in ("minimum-distance", "unicycle")
+                                                           for m in ("scp-local", "slsqp")}
+    for r in rows:  # the stored problems solve as the ones built in Python do
+        direct = rm.solve(problems[r["instance"]], r["entry"])
+        assert float(r["objective"]) == pytest.approx(direct.objective, rel=1e-9, abs=1e-12)
