@@ -35,14 +35,19 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _fraction(text: str) -> float:
+def _unit_interval(text: str, closed: bool) -> float:
+    """A number in [0, 1] (``closed``) or [0, 1)."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    if not (0 <= value <= 1 if closed else 0 <= value < 1):
+        raise argparse.ArgumentTypeError(f"must be in [0, 1{']' if closed else ')'}, got {text!r}")
     return value
+
+
+def _fraction(text: str) -> float:
+    return _unit_interval(text, closed=True)
 
 
 def _rounds(text: str):
@@ -69,13 +74,7 @@ def _count(text: str) -> int:
 
 
 def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text!r}")
-    return value
+    return _unit_interval(text, closed=False)
 
 
 DISTRIBUTED_FLAGS = {"coordination": "--coordination", "transport": "--transport", "rounds": "--rounds",
@@ -292,9 +291,10 @@ def cmd_sweep(args) -> int:
 
         security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,
                             require_encryption=True)
+    given = {k: v for k, v in (("worker_timeout", args.worker_timeout), ("verify_fraction", args.verify_fraction))
+             if v is not None}  # the defaults are run_sweep's
     rows = run_sweep(config, Path(args.out), workers=args.workers, scheduler=args.scheduler,
-                     progress=sys.stderr.isatty(), security=security, worker_timeout=args.worker_timeout,
-                     verify_fraction=args.verify_fraction)
+                     progress=sys.stderr.isatty(), security=security, **given)
     print(f"{len(rows)} cases in {args.out}/results.csv")
     return 0
 
@@ -408,9 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-ca-file", default=None, help="TLS: the cluster's CA certificate (with tls://)")
     p.add_argument("--tls-cert", default=None, help="TLS: this client's certificate")
     p.add_argument("--tls-key", default=None, help="TLS: this client's private key")
-    p.add_argument("--worker-timeout", type=_positive_float, default=60.0,
+    p.add_argument("--worker-timeout", type=_positive_float, default=None,
                    help="seconds to wait for a Dask worker to join before giving up (default 60)")
-    p.add_argument("--verify-fraction", type=_fraction, default=0.05,
+    p.add_argument("--verify-fraction", type=_fraction, default=None,
                    help="share of the cluster's rows recomputed here, besides the first (default 0.05; 0: the "
                         "first only)")
     _plugin_option(p)

@@ -130,7 +130,7 @@ def _extended_parts(problem) -> dict[str, Any]:
                               for i, c in enumerate(problem.extra_constraints)]
     if problem.input_limits_override is not None:
         out["input_limits"] = part_to_dict(problem.input_limits_override, CONSTRAINTS, "input_limits")
-    if not isinstance(problem.model, SingleIntegrator) or type(problem.model) is not SingleIntegrator:
+    if type(problem.model) is not SingleIntegrator:
         out["model"] = part_to_dict(problem.model, MODELS, "model")
     if problem.drift is not None:
         out["drift"] = problem.drift.tolist()
@@ -255,8 +255,6 @@ def save_instance(problem: MPCProblem, path: str | os.PathLike) -> None:
     """Write a problem as an instance file (atomically): ``relaxmpc-instance/1`` for the paper's
     problems, ``relaxmpc-instance/2`` with its extra parts (refused by name when one cannot be
     stored)."""
-    if not isinstance(problem, MPCProblem):
-        raise InvalidInputError("problem", f"must be an MPCProblem, got {type(problem).__name__}")
     if not isinstance(path, (str, os.PathLike)):
         raise InvalidInputError("path", f"must be a file path, got {type(path).__name__}")
     atomic_write_text(path, dumps(problem_to_dict(problem), indent=1) + "\n")

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..checks import array
+from ..checks import array, positive
 from ..errors import InvalidInputError
 
 Edge = tuple[int, int]
@@ -37,8 +37,7 @@ class Graph:
 
     def __post_init__(self) -> None:
         n = self.n_robots
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
-            raise InvalidInputError("n_robots", f"must be an integer >= 2, got {n!r}"[:100])
+        _robot_count(n)
         edges = self.edges
         try:
             arr = np.array(edges)
@@ -505,10 +504,8 @@ class Formation:
         True (the distances may still be realizable); a failed triangle inequality or MDS test is
         a proof.
         """
-        for name, value in (("tol", tol), ("time_budget", time_budget)):
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or \
-                    not 0 < float(value) < np.inf:
-                raise InvalidInputError(name, f"must be a positive finite number, got {value!r}"[:100])
+        positive("tol", tol)
+        positive("time_budget", time_budget)
         g, d = self.graph, self.distances
         n = g.n_robots
         complete = g.n_edges == n * (n - 1) // 2

@@ -12,16 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..checks import array, number, positive
 from ..errors import InvalidInputError
 from ..registry import Registry
-
-
-def _positive(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise InvalidInputError(name, f"must be a number, got {value!r}"[:100])
-    if not np.isfinite(value) or value <= 0:
-        raise InvalidInputError(name, f"must be positive and finite, got {value!r}")
-    return float(value)
 
 
 class Path:
@@ -61,11 +54,10 @@ class SinePath(Path):
     _table: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if isinstance(self.amplitude, bool) or not isinstance(self.amplitude, (int, float, np.integer, np.floating)) \
-                or not np.isfinite(float(self.amplitude)):
-            raise InvalidInputError("path.amplitude", f"must be a finite number, got {self.amplitude!r}"[:100])
+        if not np.isfinite(number("path.amplitude", self.amplitude)):
+            raise InvalidInputError("path.amplitude", f"must be a finite number, got {self.amplitude!r}")
         for name in ("wavelength", "speed", "length"):
-            _positive(f"path.{name}", getattr(self, name))
+            positive(f"path.{name}", getattr(self, name))
         if self.length > 1e5:
             raise InvalidInputError("path.length", f"must be at most 1e5 m, got {self.length!r}")
         x = np.linspace(0.0, self.length, int(self.length * 400) + 1)
@@ -111,17 +103,10 @@ class StraightPath(Path):
     start: tuple = (0.0, 0.0)
 
     def __post_init__(self) -> None:
-        _positive("path.speed", self.speed)
-        number = (int, float, np.integer, np.floating)
-        if isinstance(self.heading_deg, bool) or not isinstance(self.heading_deg, number) \
-                or not np.isfinite(float(self.heading_deg)):
-            raise InvalidInputError("path.heading_deg", f"must be a finite number, got {self.heading_deg!r}"[:100])
-        try:
-            start = np.asarray(self.start, dtype=float)
-        except (TypeError, ValueError):
-            start = np.zeros(0)
-        if start.shape != (2,) or not np.all(np.isfinite(start)):
-            raise InvalidInputError("path.start", f"must be two finite numbers, got {self.start!r}"[:100])
+        positive("path.speed", self.speed)
+        if not np.isfinite(number("path.heading_deg", self.heading_deg)):
+            raise InvalidInputError("path.heading_deg", f"must be a finite number, got {self.heading_deg!r}")
+        array("path.start", self.start, (2,))
 
     def _direction(self) -> np.ndarray:
         a = np.deg2rad(self.heading_deg)
@@ -146,8 +131,8 @@ class CirclePath(Path):
     clockwise: bool = False
 
     def __post_init__(self) -> None:
-        _positive("path.radius", self.radius)
-        _positive("path.speed", self.speed)
+        positive("path.radius", self.radius)
+        positive("path.speed", self.speed)
 
     def point(self, s) -> np.ndarray:
         s = np.asarray(s, dtype=float)
@@ -171,7 +156,7 @@ class PolylinePath(Path):
     speed: float = 2.0
 
     def __post_init__(self) -> None:
-        _positive("path.speed", self.speed)
+        positive("path.speed", self.speed)
         try:
             W = np.asarray(self.waypoints, dtype=float)
         except (TypeError, ValueError):

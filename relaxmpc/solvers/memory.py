@@ -37,28 +37,18 @@ BASE = 64 * 2**20  # buffers, Python objects and the program itself at any size
 FAMILIES = ("structured", "sparse", "cvxpy", "nlp", "dense", "data")
 
 
-_SIZES: dict = {}
-
-
 def sizes(problem) -> dict:
-    """The structural counts the model uses (from the problem's evaluation program; once per
-    problem shape)."""
-    key = problem.shape_key()
-    found = _SIZES.get(key)
-    if found is not None:
-        return found
+    """The structural counts the model uses (from the problem's evaluation program)."""
     from ..evaluation.program import program_of
 
     prog = program_of(problem)
     lay = prog.layout
-    found = {"N": prog.N, "Np": prog.Np, "F": lay.n_followers, "b": lay.block, "n": lay.n,
-             "blocks": lay.n_followers + lay.n_off, "pairs": len(prog.costs[-3]),  # the pair terms' edges
-             "row_nnz": int(prog.row_nnz), "rows": int(prog.n_compiled_rows),
-             "states": int(problem.model.state_dim)}
-    if len(_SIZES) > 1024:
-        _SIZES.clear()
-    _SIZES[key] = found
-    return found
+    return {"N": prog.N, "Np": prog.Np, "F": lay.n_followers, "b": lay.block, "n": lay.n,
+            "blocks": lay.n_followers + lay.n_off, "pairs": len(prog.costs[-3]),  # the pair terms' edges
+            "row_nnz": int(prog.row_nnz), "rows": int(prog.n_compiled_rows), "states": int(problem.model.state_dim)}
+
+
+_ESTIMATES: dict = {}  # bytes by (problem shape, family): a closed loop's samples share one
 
 
 def _lower_sizes(problem) -> dict:
@@ -80,10 +70,18 @@ def estimated_bytes(problem, family: str) -> float:
     and the evaluation program (itself large then) is not built."""
     from ..limits import LIMITS
 
+    key = (problem.shape_key(), family)
+    found = _ESTIMATES.get(key)
+    if found is not None:
+        return found
     lower = _bytes(_lower_sizes(problem), family)
     if lower > LIMITS.max_memory_gb * 2**30:
         return lower
-    return _bytes(sizes(problem), family)
+    found = _bytes(sizes(problem), family)
+    if len(_ESTIMATES) > 1024:
+        _ESTIMATES.clear()
+    _ESTIMATES[key] = found
+    return found
 
 
 def _bytes(s: dict, family: str) -> float:

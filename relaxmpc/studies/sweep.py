@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import number
 from ..errors import InvalidInputError, ResourceLimitError
 from ..io import atomic_write_text, dumps, output_folder, parse_json, parse_toml, read_text
 from ..limits import LIMITS
@@ -361,10 +362,9 @@ def run_sweep(config: SweepConfig, out: Path, workers: int | None = None, schedu
     others (drawn from the operating system's randomness, so a worker cannot know which): a row
     that differs from its recomputation stops the sweep before it is written, naming the case.
     """
-    if isinstance(verify_fraction, bool) or not isinstance(verify_fraction, (int, float)) \
-            or not 0.0 <= verify_fraction <= 1.0:
+    if not 0.0 <= number("--verify-fraction", verify_fraction) <= 1.0:
         raise InvalidInputError("--verify-fraction", f"must be a number in [0, 1], got {verify_fraction!r}")
-    if isinstance(worker_timeout, bool) or not isinstance(worker_timeout, (int, float)) or not worker_timeout > 0:
+    if not number("--worker-timeout", worker_timeout) > 0:
         raise InvalidInputError("--worker-timeout", f"must be a positive number of seconds, got {worker_timeout!r}")
     out = output_folder(out)
     own = client is None and scheduler is not None
