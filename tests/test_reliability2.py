@@ -234,7 +234,10 @@ def test_no_writable_cache_or_home_still_imports_and_solves(tmp_path):
     assert done.returncode == 0 and done.stdout.strip() == "optimal", done.stderr[-800:]
 
 
-def test_ctrl_c_during_a_large_compiled_solve_exits_130_at_once(tmp_path):
+@pytest.mark.parametrize("method", ["scp", "ipopt"])
+def test_ctrl_c_during_a_large_solve_exits_130_at_once(tmp_path, method):
+    """Finding 8: Ctrl-C took 115 s and ended exit 1 in the compiled loop, and IPOPT ignored it for
+    over 150 s (here it lands in the NLP build or in IPOPT's iterations, both native code)."""
     import signal
     import time
 
@@ -243,7 +246,7 @@ def test_ctrl_c_during_a_large_compiled_solve_exits_130_at_once(tmp_path):
     _, problem = next(iter(transient_instances((200,), per_size=1, prediction_horizon=60, control_horizon=12)))
     path = tmp_path / "big.json"
     rm.save_instance(problem, path)
-    proc = subprocess.Popen([sys.executable, "-m", "relaxmpc.cli", "solve", str(path), "--method", "scp"],
+    proc = subprocess.Popen([sys.executable, "-m", "relaxmpc.cli", "solve", str(path), "--method", method],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "RELAXMPC_JIT": "compile"})
     time.sleep(8.0)  # well inside the solve (it takes minutes)
@@ -477,3 +480,87 @@ def test_library_calls_with_wrong_types_raise_errors_naming_the_argument(tmp_pat
             call()
     assert not (tmp_path / "x.json").exists()
     assert problem.replace(v_lim=2.3).v_lim == 2.3  # a real field still works
+
+
+@pytest.mark.parametrize("damage", ["missing", "torn", "foreign"])
+def test_a_sweep_folder_without_a_valid_config_is_refused_and_keeps_its_rows(tmp_path, damage):
+    """Finding 5: a folder whose config.json was missing or torn took another configuration and
+    dropped every earlier row (72 -> 4 rows, exit 0)."""
+    from relaxmpc.studies.sweep import read_results, run_sweep
+
+    first = config_from_dict({"seed": 1, "repetitions": 3, "duration": 0.3, "grid": {"v_lim": [5.0]}})
+    other = config_from_dict({"seed": 2, "repetitions": 1, "duration": 0.3, "grid": {"v_lim": [5.0]}})
+    out = tmp_path / "out"
+    run_sweep(first, out, workers=1, progress=False)
+    before = (out / "results.csv").read_bytes()
+    config = out / "config.json"
+    if damage == "missing":
+        config.unlink()
+    elif damage == "torn":
+        config.write_text(config.read_text()[: len(config.read_text()) // 2])
+    else:
+        config.write_text('{"name": "x"}')
+    for again in (other, first):  # neither another configuration nor the same one overwrites the folder
+        with pytest.raises(rm.InvalidInputError, match="config.json|another configuration") as caught:
+            run_sweep(again, out, workers=1, progress=False)
+        assert caught.value.field == "--out"
+    assert (out / "results.csv").read_bytes() == before and len(read_results(out)) == 3
+    toml = tmp_path / "other.toml"
+    toml.write_text("seed = 2\nrepetitions = 1\nduration = 0.3\n[grid]\nv_lim = [5.0]\n")
+    cli = subprocess.run([sys.executable, "-m", "relaxmpc.cli", "sweep", str(toml), "--out", str(out),
+                          "--workers", "1"], capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 2 and len(cli.stderr.strip().splitlines()) == 1 and "--out" in cli.stderr
+    assert (out / "results.csv").read_bytes() == before
+
+
+def _over_limits(problem, U) -> tuple[float, float]:
+    """How far a plan leaves its limits, each relative to its own limit (an independent reading of
+    the problem: speeds against v_lim, per-step changes against a_lim * Ts from the previous inputs)."""
+    U = np.asarray(U, dtype=float).reshape(problem.control_horizon, -1, 2)
+    steps = np.diff(np.concatenate([problem.previous_inputs[1:][None], U]), axis=0)
+    v, rho = problem.v_lim, problem.a_lim * problem.sample_time
+    if problem.input_set == "norm":
+        speed, change = np.linalg.norm(U, axis=-1), np.linalg.norm(steps, axis=-1)
+    else:
+        speed, change = np.abs(U), np.abs(steps)
+    return float(speed.max() / v - 1.0), float(change.max() / rho - 1.0)
+
+
+@pytest.mark.parametrize("input_set", ["box", "norm"])
+@pytest.mark.parametrize("limit", [1e-12, 1e-8])
+def test_no_optimal_plan_breaks_tiny_limits(input_set, limit):
+    """Finding 9: with an absolute feasibility tolerance of 1e-6, SCP's plan was 35x over a rate limit
+    of 1e-12 and FATROP's 1e-8 outside the box, both 'optimal'; IPOPT 21 % over at v_lim 1e-8 (norm
+    set). An optimal plan must now meet each limit to 1e-6 of the limit itself."""
+    from relaxmpc.paper import paper_problem
+
+    problem = paper_problem("distance").replace(v_lim=limit, a_lim=limit, input_set=input_set,
+                                                previous_inputs=np.zeros((3, 2)))
+    seen = {}
+    for method in ("scp", "scp-local", "ipopt", "fatrop", "slsqp"):
+        try:
+            result = rm.solve(problem, method=method)
+        except rm.UnsupportedProblemError:
+            continue  # refused by capability (FATROP on the norm set), never a wrong answer
+        seen[method] = result.status
+        if result.status == "optimal":
+            speed, change = _over_limits(problem, result.inputs)
+            assert speed <= 1e-6 + 1e-12 / limit and change <= 1e-6 + 1e-12 / (limit * problem.sample_time), \
+                (method, speed, change)
+    assert seen.get("scp") == "optimal"  # the toolkit's own method does find a plan inside such limits
+
+
+def test_ci_docs_refuses_a_file_or_a_foreign_folder_as_outdir(tmp_path):
+    """Finding 14: `.ci/docs` overwrote files in a non-empty OUTDIR and showed a traceback when
+    OUTDIR was a file. Both are refused with one line before anything is installed or built."""
+    script = Path(__file__).resolve().parents[1] / ".ci" / "docs"
+    a_file = tmp_path / "site.html"
+    a_file.write_text("mine")
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    for out in (a_file, foreign):
+        done = subprocess.run(["bash", str(script), str(out)], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1 and str(out) in done.stderr
+    assert a_file.read_text() == "mine" and (foreign / "notes.txt").read_text() == "keep me"
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
