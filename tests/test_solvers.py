@@ -175,3 +175,30 @@ def test_closed_loop_solve_modes():
         rm.sim.simulate(sc, solve_mode="best")
     with pytest.raises(rm.InvalidInputError, match="solver.mode"):
         sc.with_(solve_mode="best")
+
+
+def test_a_norm_set_solve_does_not_depend_on_what_the_process_solved_before():
+    """The Clarabel route object is shared by every problem of one shape in the process. Updated
+    in place it kept the equilibration of the first data, so a norm-set SCP could fail only after
+    other solves (a property test that failed only in the full suite). The answer to a problem is
+    now the same, bit for bit, whatever was solved before it."""
+    from relaxmpc.qp import routes
+
+    def problem(seed, scale):
+        rng = np.random.default_rng(seed)
+        positions = rm.Formation.isosceles(apex_deg=rng.uniform(60, 120)).positions * scale
+        positions = positions + rng.normal(scale=0.1, size=(3, 2))
+        return rm.DistanceMPC.from_formation(
+            rm.Formation.isosceles(apex_deg=rng.uniform(60, 120)), positions=positions - positions[0],
+            previous_inputs=rng.normal(scale=0.2, size=(3, 2)), leader_inputs=rng.normal(scale=0.3, size=(12, 2)),
+            prediction_horizon=12, control_horizon=3, input_set="norm", v_lim=float(rng.uniform(2.0, 5.0)),
+            initial_guess=rng.uniform(-1, 1, size=(3, 2, 2)))
+
+    target = problem(644, 1.0)
+    routes._SHARED.clear()
+    alone = rm.solve(target, method="scp-local")
+    for seed, scale in ((1, 1e-3), (2, 30.0), (3, 1.0)):  # other data of the same shape, far apart in scale
+        rm.solve(problem(seed, scale), method="scp-local")
+    after = rm.solve(target, method="scp-local")
+    assert alone.status == after.status == "optimal" and alone.solver == "clarabel"
+    assert after.objective == alone.objective and np.array_equal(after.inputs, alone.inputs)

@@ -15,26 +15,23 @@ STATUS = {"Solved": "optimal", "AlmostSolved": "optimal_inaccurate", "MaxIterati
 
 
 def settings(clarabel):
-    """Clarabel settings for the project's QPs: tolerances 1e-10, no presolve (the structure stays
-    fixed for updates in place), quiet.
-    """
+    """Clarabel settings for the project's QPs: tolerances 1e-10, no presolve, quiet."""
     s = clarabel.DefaultSettings()
     s.verbose = False
     s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = 1e-10
     s.tol_ktratio = 1e-8
-    s.presolve_enable = False  # keep the structure fixed for in-place updates
+    s.presolve_enable = False
     return s
 
 
 class ClarabelRoute:
-    """Any :class:`~relaxmpc.qp.QP` on Clarabel; updated in place while the structure is the same."""
+    """Any :class:`~relaxmpc.qp.QP` on Clarabel, on a solver built for each QP (see :meth:`solve`)."""
 
     def __init__(self):
         import clarabel
 
         self.clarabel = clarabel
         self.solver = None
-        self.key = None
 
     def _conic_form(self, qp: QP):
         cl = self.clarabel
@@ -78,19 +75,18 @@ class ClarabelRoute:
 
     def solve(self, step_qp) -> QPResult:
         """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) with Clarabel
-        (cones allowed), updated in place while the structure is the same."""
+        (cones allowed); the answer depends on this QP only, never on the QPs solved before."""
         qp, n_out = as_library_qp(step_qp)
         start = time.perf_counter()
         P = sp.triu(sp.csc_matrix(qp.P), format="csc")
         P.sort_indices()
         Ac, b, cones = self._conic_form(qp)
-        key = (P.shape, P.indptr.tobytes(), P.indices.tobytes(), Ac.shape, Ac.indptr.tobytes(), Ac.indices.tobytes(),
-               tuple(type(c).__name__ for c in cones))
-        if self.solver is None or key != self.key:
-            self.solver = self.clarabel.DefaultSolver(P, qp.q, Ac, b, cones, settings(self.clarabel))
-            self.key = key
-        else:
-            self.solver.update(P=P, q=qp.q, A=Ac, b=b)
+        # A fresh solver every time. Clarabel's in-place update keeps the equilibration scaling of
+        # the data it was built with, and the route object is shared by every problem of one
+        # shape in the process, so updates made an answer depend on what was solved before (a
+        # norm-set SCP that failed only after other tests); building costs no measurable time
+        # here (N = 3 and N = 20 norm-set SCP solves: the same CPU time within noise).
+        self.solver = self.clarabel.DefaultSolver(P, qp.q, Ac, b, cones, settings(self.clarabel))
         sol = self.solver.solve()
         wall = time.perf_counter() - start
         name = str(sol.status)
