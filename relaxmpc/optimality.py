@@ -29,7 +29,8 @@ def constraint_gradients(problem, inputs, active_tol: float = 1e-5) -> np.ndarra
         for j in np.flatnonzero(-rho - inc >= -active_tol):
             rows.append(-D[j])
     elif lim is not None:
-        for values, jac, limit in ((z, np.eye(n), lim.upper[0]), (inc, D, lim.rate[0])):
+        v, rho = lim.cone_limits(problem)
+        for values, jac, limit in ((z, np.eye(n), v), (inc, D, rho)):
             pairs = values.reshape(-1, 2)
             norms = np.linalg.norm(pairs, axis=1)
             for kf in np.flatnonzero(norms - limit >= -active_tol):

@@ -155,3 +155,101 @@ def test_compare_runs_on_a_folder_of_extended_instances(tmp_path):
     for r in rows:  # the stored problems solve as the ones built in Python do
         direct = rm.solve(problems[r["instance"]], r["entry"])
         assert float(r["objective"]) == pytest.approx(direct.objective, rel=1e-9, abs=1e-12)
+
+
+# ---------------------------------------------------------------- per-robot limits (heterogeneous fleets)
+def _own_limits_met(problem, U, v, rho, input_set):
+    """Each follower's speeds and per-step changes against its own limits, by hand (NumPy only)."""
+    U = np.asarray(U, dtype=float).reshape(problem.control_horizon, problem.n_followers, 2)
+    steps = np.diff(np.concatenate([problem.previous_inputs[1:][None], U]), axis=0)
+    size = (lambda a: np.abs(a).max(axis=-1)) if input_set == "box" else (lambda a: np.linalg.norm(a, axis=-1))
+    speed, change = size(U).max(axis=0), size(steps).max(axis=0)  # per follower
+    return bool(np.all(speed <= np.asarray(v) * (1 + 1e-6)) and np.all(change <= np.asarray(rho) * (1 + 1e-6))), speed
+
+
+def test_per_robot_box_limits_reach_the_proven_global_optimum():
+    """Two followers with their own speed and rate limits: the default SCP meets each robot's own
+    limits, each robot runs at its own binding limit, and J equals SCIP's proven global optimum (a
+    spatial branch and bound on the same QCQP, code shared only in the problem data)."""
+    pytest.importorskip("pyscipopt")
+    from relaxmpc.paper import paper_problem
+
+    v, rho = [1.0, 3.0], [0.5, 0.2]
+    problem = paper_problem("distance").replace(
+        previous_inputs=np.zeros((3, 2)), input_limits_override=rm.InputLimits.per_robot(v, rho))
+    ours = rm.solve(problem)
+    ok, speed = _own_limits_met(problem, ours.inputs, v, rho, "box")
+    assert ours.status == "optimal" and ok
+    # each robot is held by its own limit: the first by its speed (1 < 4 steps x 0.5), the second by
+    # its rate chain from rest (4 steps x 0.2 = 0.8 < 3)
+    assert speed[0] == pytest.approx(1.0, abs=1e-9) and speed[1] == pytest.approx(0.8, abs=1e-9)
+    proven = rm.solve(problem, method="scip", time_limit=120)
+    assert proven.status == "optimal"
+    assert ours.objective == pytest.approx(proven.objective, rel=1e-6)
+    assert ours.objective == pytest.approx(problem.objective(ours.inputs), rel=1e-12)
+
+
+def test_per_robot_norm_limits_agree_with_ipopt_and_shared_rows_are_the_paper_limits():
+    from relaxmpc.paper import paper_problem
+
+    base = paper_problem("distance").replace(previous_inputs=np.zeros((3, 2)))
+    v, rho = [1.0, 3.0], [0.5, 0.2]
+    problem = base.replace(input_limits_override=rm.InputLimits.per_robot(v, rho, input_set="norm"))
+    assert problem.input_set == "norm"  # the limits given decide the set every method reads
+    for method in ("scp", "scp-local", "ipopt"):
+        result = rm.solve(problem, method=method, initial_guess=problem.default_guess())
+        ok, _ = _own_limits_met(problem, result.inputs, v, rho, "norm")
+        assert result.status == "optimal" and ok, method
+    from relaxmpc.optimality import stationarity_residual
+
+    local = rm.solve(problem, method="scp-local", initial_guess=problem.default_guess())
+    ref = rm.solve(problem, method="ipopt", initial_guess=problem.default_guess())
+    # one start may end at another local minimum (186.82 against IPOPT's 186.56 here), but a
+    # stationary one (KKT by NNLS on the active constraints' gradients), and the default's starts
+    # reach IPOPT's value
+    assert stationarity_residual(problem, local.inputs) < 1e-5
+    assert rm.solve(problem).objective <= ref.objective * (1 + 1e-9)
+    # limits equal for every robot are the paper's limits: same problem, same answer
+    shared = base.replace(input_limits_override=rm.InputLimits.per_robot([5.0, 5.0], [0.75, 0.75]))
+    assert shared.input_limits.n_robots is None
+    assert rm.solve(shared).objective == pytest.approx(rm.solve(base).objective, rel=1e-12)
+    with pytest.raises(rm.UnsupportedProblemError, match="uniform input limit"):
+        rm.bound(problem.replace(input_limits_override=rm.InputLimits.per_robot(v, rho)), "shor-rlt")
+
+
+def test_a_closed_loop_with_per_robot_limits_has_no_fallback_and_keeps_each_robot_within_its_own():
+    from relaxmpc.sim import paper_scenario
+
+    v, rho = [2.0, 4.0], [0.3, 0.75]
+    for input_set in ("box", "norm"):
+        scenario = paper_scenario(5.0, input_limits=rm.InputLimits.per_robot(v, rho, input_set=input_set),
+                                  duration=2.0)
+        log = rm.simulate(scenario, strategy="distance", method="scp-local")
+        assert [int(r["fallback"]) for r in log.solver] == [0] * len(log.solver), input_set
+        assert all(r["status"] == "optimal" for r in log.solver)
+        if input_set == "norm":  # the plant saturates each follower at its own speed (world frame)
+            speeds = np.linalg.norm(np.asarray(log.inputs)[:, 1:], axis=-1).max(axis=0)
+            assert np.all(speeds <= np.array(v) * (1 + 1e-9)) and speeds[0] == pytest.approx(2.0, rel=1e-6)
+
+
+def test_per_robot_limits_round_trip_and_bad_shapes_are_refused_by_field(tmp_path):
+    from relaxmpc.paper import paper_problem
+
+    problem = paper_problem("distance").replace(
+        previous_inputs=np.zeros((3, 2)), input_limits_override=rm.InputLimits.per_robot([1.0, 3.0], [0.5, 0.2]))
+    rm.save_instance(problem, tmp_path / "fleet.json")
+    again = rm.load_instance(tmp_path / "fleet.json")
+    z = np.random.default_rng(0).uniform(-1, 1, problem.n_vars)
+    assert again.objective(z) == problem.objective(z)
+    assert again.input_limits.violation(again, z) == problem.input_limits.violation(problem, z) > 0
+    for build, field in [
+        (lambda: rm.InputLimits.per_robot([1.0, 3.0], [0.5, 0.2, 0.1]), "limits.a_lim"),
+        (lambda: rm.InputLimits(upper=[[1.0, 1.0], [2.0, 2.0]], rate=[[0.5, 0.5]] * 3), "limits"),
+        (lambda: rm.InputLimits(upper=[[1.0, 2.0], [1.0, 1.0]], set="norm"), "input_set"),
+        (lambda: rm.InputLimits(upper=[[[1.0, 2.0]]]), "limits.v_lim"),
+        (lambda: paper_problem("distance").replace(input_limits_override=rm.InputLimits.per_robot([1, 2, 3], 0.5)),
+         "limits"),
+    ]:
+        with pytest.raises(rm.InvalidInputError) as caught:
+            build()
+        assert caught.value.field == field

@@ -101,17 +101,39 @@ def _vector(name: str, value, size: int | None = None, positive: bool = False) -
     return v
 
 
+def _limit_array(name: str, value, positive: bool = False) -> np.ndarray:
+    """A limit as given: one row ``(nu,)`` shared by every follower, or one row per follower
+    ``(n_followers, nu)``."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidInputError(name, f"must be numeric, got {value!r}") from None
+    if a.ndim not in (1, 2) or a.size == 0:
+        raise InvalidInputError(name, f"must be one row (nu,) or one row per follower (n_followers, nu), "
+                                      f"got shape {a.shape}")
+    return _vector(name, a, positive=positive).reshape(a.shape)
+
+
+def _shared(a: np.ndarray) -> np.ndarray:
+    """Per-robot rows that are all equal, as the one shared row."""
+    return a[0].copy() if a.ndim == 2 and np.all(a == a[0]) else a
+
+
 @dataclass(frozen=True, eq=False)
 class InputLimits(Constraint):
     """Limits on the follower inputs and on their change per step (SPEC §3).
 
+    Each limit is one row shared by every follower (the paper's), or one row per follower for a
+    heterogeneous fleet: an array ``(n_followers, nu)`` (:meth:`per_robot` builds one from a speed
+    and a rate per robot).
+
     Parameters
     ----------
-    upper : sequence of float (nu,)
+    upper : array of float, (nu,) or (n_followers, nu)
         Upper bound of each input component (box), or the norm limit v_lim repeated (norm).
-    rate : sequence of float (nu,)
+    rate : array of float, (nu,) or (n_followers, nu)
         Bound on ``|Δu|`` per step for each component (box: ``a_lim * Te``), or the norm limit.
-    lower : sequence of float (nu,), optional
+    lower : array of float, (nu,) or (n_followers, nu), optional
         Lower bound of each component (box only; default ``-upper``).
     set : {"box", "norm"}
         ``"box"``: componentwise (the paper's); ``"norm"``: ``||u_i|| <= v_lim`` and
@@ -130,26 +152,42 @@ class InputLimits(Constraint):
     def __post_init__(self) -> None:
         if self.set not in INPUT_SETS:
             raise InvalidInputError("input_set", f"must be one of {INPUT_SETS}, got {self.set!r}")
-        upper = _vector("limits.v_lim", self.upper)
-        rate = _vector("limits.a_lim", self.rate, upper.size, positive=True)
-        lower = -upper if self.lower is None else _vector("limits.lower", self.lower, upper.size)
-        if np.any(lower >= upper):
+        upper = _limit_array("limits.v_lim", self.upper)
+        rate = _limit_array("limits.a_lim", self.rate, positive=True)
+        lower = -upper if self.lower is None else _limit_array("limits.lower", self.lower)
+        nu = upper.shape[-1]
+        for name, v in (("limits.a_lim", rate), ("limits.lower", lower)):
+            if v.shape[-1] != nu:
+                raise InvalidInputError(name, f"needs {nu} entries per row (one per input component), "
+                                              f"got {v.shape[-1]}")
+        robots = {v.shape[0] for v in (upper, rate, lower) if v.ndim == 2}
+        if len(robots) > 1:
+            raise InvalidInputError("limits", f"per-robot limits need the same number of rows, got {sorted(robots)}")
+        upper, rate, lower = _shared(upper), _shared(rate), _shared(lower)  # equal rows: the shared row
+        robots = {v.shape[0] for v in (upper, rate, lower) if v.ndim == 2}
+        lo_b, hi_b = np.broadcast_arrays(lower, upper)
+        if np.any(lo_b >= hi_b):
             raise InvalidInputError("limits.v_lim", f"each lower bound must be below its upper bound "
                                                     f"({lower.tolist()} vs {upper.tolist()})")
-        if self.set == "norm" and not (np.all(upper == upper[0]) and np.all(rate == rate[0])
-                                       and np.array_equal(lower, -upper)):
-            raise InvalidInputError("input_set", "the norm input set needs one symmetric limit for all components")
-        if self.set == "norm" and upper.size != 2:
-            raise InvalidInputError("input_set", "the norm input set is for planar (2-component) inputs")
+        if self.set == "norm":
+            same = all(np.all(v == v[..., :1]) for v in (upper, rate))
+            if not (same and np.array_equal(lo_b, -hi_b)):
+                raise InvalidInputError("input_set", "the norm input set needs one symmetric limit for all "
+                                                     "components (per robot: one speed and one rate per row)")
+            if nu != 2:
+                raise InvalidInputError("input_set", "the norm input set is for planar (2-component) inputs")
         for label, v in (("upper", upper), ("rate", rate), ("lower", lower)):
             v.flags.writeable = False
             object.__setattr__(self, label, v)
-        symmetric = bool(np.array_equal(lower, -upper))
+        per_robot = bool(robots)
+        symmetric = bool(np.array_equal(lo_b, -hi_b))
+        object.__setattr__(self, "_robots", robots.pop() if robots else None)
         object.__setattr__(self, "_symmetric", symmetric)
-        object.__setattr__(self, "_uniform", symmetric and bool(np.all(upper == upper[0]) and np.all(rate == rate[0])))
-        object.__setattr__(self, "_v", float(upper[0]))
-        object.__setattr__(self, "_rho", float(rate[0]))
-        object.__setattr__(self, "_vmax", float(np.max(np.abs(np.concatenate([upper, lower])))))
+        object.__setattr__(self, "_uniform", symmetric and not per_robot
+                           and bool(np.all(upper == upper[0]) and np.all(rate == rate[0])))
+        object.__setattr__(self, "_v", float(upper.flat[0]))
+        object.__setattr__(self, "_rho", float(rate.flat[0]))
+        object.__setattr__(self, "_vmax", float(np.max(np.abs(np.concatenate([upper.ravel(), lower.ravel()])))))
         object.__setattr__(self, "_rmax", float(np.max(rate)))
 
     @classmethod
@@ -159,6 +197,29 @@ class InputLimits(Constraint):
         v = _positive_scalar("limits.v_lim", v_lim)
         rho = _positive_scalar("limits.a_lim", rate_limit)
         return cls(upper=(v,) * n_inputs, rate=(rho,) * n_inputs, set=input_set)
+
+    @classmethod
+    def per_robot(cls, v_lim, rate_limit, input_set: str = "box", n_inputs: int = 2) -> InputLimits:
+        """A heterogeneous fleet's limits: follower ``i`` (in the order of the positions, leader
+        excluded) has ``|u| <= v_lim[i]`` and ``|Δu| <= rate_limit[i]`` (= its a_lim times Te), for
+        every component (box) or as norms (norm). A scalar is shared by every follower."""
+        v = np.atleast_1d(np.asarray(_limit_array("limits.v_lim", np.atleast_1d(v_lim), positive=True)))
+        rho = np.atleast_1d(np.asarray(_limit_array("limits.a_lim", np.atleast_1d(rate_limit), positive=True)))
+        if v.size > 1 and rho.size > 1 and v.size != rho.size:
+            raise InvalidInputError("limits.a_lim", f"needs one rate per follower ({v.size}), got {rho.size}")
+        v, rho = np.broadcast_arrays(v, rho)
+        return cls(upper=np.repeat(v[:, None], n_inputs, axis=1), rate=np.repeat(rho[:, None], n_inputs, axis=1),
+                   set=input_set)
+
+    @property
+    def n_robots(self) -> int | None:
+        """The number of followers the per-robot rows are for (None: one row shared by all)."""
+        return self._robots
+
+    def rows(self, n_followers: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(lower, upper, rate)``, one row per follower ``(n_followers, nu)``."""
+        shape = (n_followers, self.upper.shape[-1])
+        return tuple(np.broadcast_to(v, shape).copy() for v in (self.lower, self.upper, self.rate))
 
     @property
     def symmetric(self) -> bool:
@@ -181,20 +242,28 @@ class InputLimits(Constraint):
         return self._rmax
 
     def structure_key(self) -> tuple:
-        return ("input-limits", self.set, self.upper.size)
+        return ("input-limits", self.set, self.upper.shape[-1], self._robots)
 
     def describe(self) -> str:
-        return f"input limits ({self.set})"
+        return f"input limits ({self.set}{', per robot' if self._robots else ''})"
 
     def check(self, problem) -> None:
-        if self.upper.size != problem.n_inputs:
+        if self.upper.shape[-1] != problem.n_inputs:
             raise InvalidInputError("limits", f"give one limit per input component ({problem.n_inputs}), "
-                                              f"got {self.upper.size}")
+                                              f"got {self.upper.shape[-1]}")
+        if self._robots is not None and self._robots != problem.n_followers:
+            raise InvalidInputError("limits", f"per-robot limits need one row per follower ({problem.n_followers}), "
+                                              f"got {self._robots}")
 
     def tiled(self, problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(lower, upper, rate)`` per entry of z (n,)."""
-        reps = problem.n_vars // self.upper.size
-        return np.tile(self.lower, reps), np.tile(self.upper, reps), np.tile(self.rate, reps)
+        reps = problem.n_vars // (problem.n_followers * self.upper.shape[-1])
+        return tuple(np.tile(v.reshape(-1), reps) for v in self.rows(problem.n_followers))
+
+    def cone_limits(self, problem) -> tuple[np.ndarray, np.ndarray]:
+        """The norm set's ``(v_lim, rate)`` per input pair of z (one per robot and step)."""
+        _, hi, rho = self.tiled(problem)
+        return hi[0::2], rho[0::2]
 
     def within(self, problem, z: np.ndarray, rtol: float = 1e-6, atol: float = 1e-12) -> bool:
         """Whether z meets these limits to a tolerance relative to each limit: an entry may exceed
@@ -206,7 +275,7 @@ class InputLimits(Constraint):
             lo, hi, rho = self.tiled(problem)
             return bool(np.all(z - hi <= atol + rtol * np.abs(hi)) and np.all(lo - z <= atol + rtol * np.abs(lo))
                         and np.all(np.abs(inc) - rho <= atol + rtol * rho))
-        v, rho = float(self.upper[0]), float(self.rate[0])
+        v, rho = self.cone_limits(problem)
         return bool(np.all(np.hypot(z[0::2], z[1::2]) - v <= atol + rtol * v)
                     and np.all(np.hypot(inc[0::2], inc[1::2]) - rho <= atol + rtol * rho))
 
@@ -219,8 +288,9 @@ class InputLimits(Constraint):
                 return float(max(0.0, np.abs(z).max() - self._v, np.abs(increments).max() - self._rho))
             lo, hi, rho = self.tiled(problem)
             return float(max(0.0, np.max(z - hi), np.max(lo - z), np.max(np.abs(increments) - rho)))
+        v, rho = self.cone_limits(problem)
         size_u, size_du = np.hypot(z[0::2], z[1::2]), np.hypot(increments[0::2], increments[1::2])
-        return float(max(0.0, size_u.max() - self.upper[0], size_du.max() - self.rate[0]))
+        return float(max(0.0, np.max(size_u - v), np.max(size_du - rho)))
 
     def values(self, trajectory) -> np.ndarray:
         """Box rows ``lower - u``, ``u - upper`` and rate rows of the increments (or, for the norm set,
@@ -231,8 +301,8 @@ class InputLimits(Constraint):
         if self.set == "box":
             lo, hi, rho = self.tiled(problem)
             return np.concatenate([z - hi, lo - z, inc - rho, -rho - inc])
-        return np.concatenate([np.hypot(z[0::2], z[1::2]) - self.upper[0],
-                               np.hypot(inc[0::2], inc[1::2]) - self.rate[0]])
+        v, rho = self.cone_limits(problem)
+        return np.concatenate([np.hypot(z[0::2], z[1::2]) - v, np.hypot(inc[0::2], inc[1::2]) - rho])
 
     def jacobian(self, trajectory) -> TermJacobian:
         """Derivative of ``values`` with respect to the inputs."""

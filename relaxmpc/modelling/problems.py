@@ -236,12 +236,13 @@ class MPCProblem:
         if lim is None:
             return
         prev = self.previous_inputs[1:]
+        lower, upper, rate = lim.rows(len(prev))
         if lim.set == "box":
             slack = 1 + 1e-12
-            bad = np.argwhere((prev > (lim.upper + lim.rate) * slack + 1e-300)
-                              | (prev < lim.lower - lim.rate * slack - np.abs(lim.lower) * 1e-12))
+            bad = np.argwhere((prev > (upper + rate) * slack + 1e-300)
+                              | (prev < lower - rate * slack - np.abs(lower) * 1e-12))
         else:
-            bad = np.argwhere(np.linalg.norm(prev, axis=1) > (lim.upper[0] + lim.rate[0]) * (1 + 1e-12))
+            bad = np.argwhere(np.linalg.norm(prev, axis=1) > (upper[:, 0] + rate[:, 0]) * (1 + 1e-12))
         if bad.size:
             i = int(bad[0][0]) + 1
             raise InvalidInputError(
@@ -455,8 +456,9 @@ class MPCProblem:
         For the paper's symmetric limits: the previous inputs scaled by α, with ``|α u|`` <
         v_lim and ``(1-α)|u|`` < rate (per component for "box", per robot for "norm"), an
         interval that is not empty exactly when the problem is feasible (checked at
-        construction). Otherwise each component goes to the middle of ``[lower, upper] ∩
-        [u - rate, u + rate]``. Other constraints are not considered.
+        construction). Per-robot norm limits scale each robot's previous input by its own α; other
+        box limits put each component in the middle of ``[lower, upper] ∩ [u - rate, u + rate]``.
+        Other constraints are not considered.
         """
         lim = self._limits
         prev = self.previous_inputs[1:]
@@ -470,8 +472,15 @@ class MPCProblem:
             high = float(np.min(np.minimum(1.0, v / size)))
             alpha = 0.5 * (low + high)
             return np.repeat((alpha * prev)[None], self.control_horizon, axis=0).reshape(-1)
-        lo = np.maximum(lim.lower, prev - lim.rate)
-        hi = np.minimum(lim.upper, prev + lim.rate)
+        lower, upper, rate = lim.rows(len(prev))
+        if lim.set == "norm":  # per robot: the same scaling, with each robot's own limits
+            size = np.maximum(np.linalg.norm(prev, axis=1), 1e-300)
+            low = np.maximum(0.0, 1.0 - rate[:, 0] / size)
+            high = np.minimum(1.0, upper[:, 0] / size)
+            scaled = (0.5 * (low + high))[:, None] * prev
+            return np.repeat(scaled[None], self.control_horizon, axis=0).reshape(-1)
+        lo = np.maximum(lower, prev - rate)
+        hi = np.minimum(upper, prev + rate)
         return np.repeat((0.5 * (lo + hi))[None], self.control_horizon, axis=0).reshape(-1)
 
     def repair(self, z: np.ndarray) -> np.ndarray:
@@ -504,7 +513,8 @@ class MPCProblem:
                 if np.any(shrink):
                     theta = min(theta, float(np.min((low[shrink] - p[shrink]) / q[shrink])))
         else:
-            for p, q, limit in ((zc, d, lim.upper[0]), (D @ zc - d0, D @ d, lim.rate[0])):
+            v, rho = lim.cone_limits(self)
+            for p, q, limit in ((zc, d, v), (D @ zc - d0, D @ d, rho)):
                 P, Q = p.reshape(-1, 2), q.reshape(-1, 2)
                 a = np.sum(Q * Q, axis=1)
                 b = np.sum(P * Q, axis=1)
@@ -625,7 +635,8 @@ class FormationMPC(MPCProblem):
     input_set : {"box", "norm"}
     input_limits : InputLimits, optional
         Replaces the limits built from v_lim, a_lim and input_set (e.g. per-component limits of a
-        unicycle).
+        unicycle, or per-robot limits of a heterogeneous fleet); ``input_set`` then reads the set
+        of these limits.
     extra_costs : sequence of CostTerm
         Added to the paper's terms (see also ``with_costs``).
     extra_constraints : sequence of Constraint
@@ -661,6 +672,8 @@ class FormationMPC(MPCProblem):
                                      getattr(self.model, "input_dim", 2))
         elif not isinstance(limits, InputLimits):
             raise InvalidInputError("input_limits", f"must be an InputLimits, got {type(limits).__name__}")
+        else:
+            set_("input_set", limits.set)  # the limits given replace those of input_set: every reader agrees
         set_("costs", self.tracking_terms() + (_input_rate(self.r),) + tuple(self.extra_costs))
         set_("constraints", (limits,) + tuple(self.extra_constraints))
 

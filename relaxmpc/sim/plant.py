@@ -23,14 +23,17 @@ from ..modelling.models import Unicycle
 from ..registry import Registry
 
 
-def saturate(commanded: np.ndarray, previous: np.ndarray, v_lim: float, rate_limit: float) -> np.ndarray:
+def saturate(commanded: np.ndarray, previous: np.ndarray, v_lim, rate_limit) -> np.ndarray:
     """Saturate commanded inputs row by row (one robot per row, SPEC §1).
 
     First the change from ``previous`` is scaled down to norm ``rate_limit`` (= a_lim * Te),
-    then the input itself to norm ``v_lim``.
+    then the input itself to norm ``v_lim``; either is one value for every robot or one per row.
     """
     commanded = np.atleast_2d(np.asarray(commanded, dtype=float))
     previous = np.atleast_2d(np.asarray(previous, dtype=float))
+    if np.ndim(v_lim) or np.ndim(rate_limit):  # per robot: a column against the rows
+        v_lim = np.reshape(np.asarray(v_lim, dtype=float), (-1, 1))
+        rate_limit = np.reshape(np.asarray(rate_limit, dtype=float), (-1, 1))
     change = commanded - previous
     norm = np.linalg.norm(change, axis=1, keepdims=True)
     change = change * np.minimum(1.0, rate_limit / np.maximum(norm, 1e-300))
@@ -107,13 +110,14 @@ class Plant:
 
 @dataclass(frozen=True)
 class SingleIntegratorPlant(Plant):
-    """SPEC §1: rate-then-magnitude saturation of every robot's command (Euclidean norms), then
+    """SPEC §1: rate-then-magnitude saturation of every robot's command (Euclidean norms; each
+    follower's own limits when the problem has per-robot norm limits), then
     ``p(k+1) = p(k) + Te (u + d(t))`` with an optional disturbance ``d``."""
 
     disturbance: ConstantDrift | None = None
 
     def apply(self, t, k, state, command, previous, scenario):
-        applied = saturate(command, previous, scenario.v_lim, scenario.rate_limit)
+        applied = saturate(command, previous, *scenario.robot_limits())
         velocity = applied if self.disturbance is None else applied + self.disturbance.velocity(t, state)
         return step(state, velocity, scenario.sample_time), applied
 
@@ -192,7 +196,7 @@ class ModelPlant(Plant):
 
     def apply(self, t, k, state, command, previous, scenario):
         Te = scenario.sample_time
-        applied = saturate(command, previous, scenario.v_lim, scenario.rate_limit)
+        applied = saturate(command, previous, *scenario.robot_limits())
         nxt = np.array(state)
         nxt[0, :2] = state[0, :2] + Te * applied[0]
         nxt[1:] = self.model.step(state[1:], applied[1:], Te)

@@ -217,6 +217,18 @@ class Scenario:
         """The input change allowed per sample, ``a_lim * sample_time`` (m/s)."""
         return self.problem.rate_limit
 
+    def robot_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each robot's speed limit and input change per sample ``(v (N,), rate (N,))`` for the
+        plant's saturation: the leader's are ``v_lim`` and ``rate_limit``; a follower's are its own
+        when the template's ``input_limits`` are per-robot norm limits, else the leader's."""
+        n = self.n_robots
+        v, rate = np.full(n, float(self.v_lim)), np.full(n, float(self.rate_limit))
+        lim = self.problem.input_limits
+        if lim is not None and lim.set == "norm" and lim.n_robots == n - 1:
+            _, upper, step = lim.rows(n - 1)
+            v[1:], rate[1:] = upper[:, 0], step[:, 0]
+        return v, rate
+
     @property
     def n_robots(self) -> int:
         """N, the leader included."""

@@ -146,8 +146,9 @@ def _staged_bounds(problem, lbg_kind, width_x):
             ubw.append(np.full(width_x, np.inf))
         if k < Np:
             if lim is not None:
-                lbw.append(np.tile(lim.lower, F))
-                ubw.append(np.tile(lim.upper, F))
+                lower, upper, _ = lim.rows(F)
+                lbw.append(lower.reshape(-1))
+                ubw.append(upper.reshape(-1))
             else:
                 lbw.append(np.full(F * nu, -np.inf))
                 ubw.append(np.full(F * nu, np.inf))
@@ -157,7 +158,7 @@ def _staged_bounds(problem, lbg_kind, width_x):
             lbg.append(np.zeros(size))
             ubg.append(np.zeros(size))
         else:  # rate rows
-            rho = np.tile(lim.rate, F)
+            rho = lim.rows(F)[2].reshape(-1)
             lbg.append(-rho)
             ubg.append(rho)
     return np.concatenate(lbw), np.concatenate(ubw), np.concatenate(lbg), np.concatenate(ubg)

@@ -81,7 +81,8 @@ def start_points(problem, z_given, settings) -> list[np.ndarray]:
         z = rng.uniform(lo, hi)
         if lim is not None and lim.set == "norm":
             pairs = z.reshape(-1, 2)
-            pairs *= np.minimum(1.0, lim.upper[0] / np.maximum(np.linalg.norm(pairs, axis=1, keepdims=True), 1e-12))
+            v = lim.cone_limits(problem)[0][:, None]
+            pairs *= np.minimum(1.0, v / np.maximum(np.linalg.norm(pairs, axis=1, keepdims=True), 1e-12))
         points.append(z)
     return points
 

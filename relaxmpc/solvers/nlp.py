@@ -245,7 +245,7 @@ def bounds(problem):
             ubg.append(rho)
         else:
             lbg.append(np.full(n, -np.inf))
-            ubg.append(np.concatenate([np.full(n // 2, lim.upper[0] ** 2), np.full(n // 2, lim.rate[0] ** 2)]))
+            ubg.append(np.concatenate(lim.cone_limits(problem)) ** 2)
     for size in _constraint_sizes(problem):
         lbg.append(np.full(size, -np.inf))
         ubg.append(np.zeros(size))

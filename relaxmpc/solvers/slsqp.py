@@ -58,7 +58,8 @@ def _constraints(problem):
 
             return {"type": "ineq", "fun": fun, "jac": jac}
 
-        out += [norm_con(np.eye(n), np.zeros(n), lim.upper[0]), norm_con(D, d0, lim.rate[0])]
+        v, rho = lim.cone_limits(problem)
+        out += [norm_con(np.eye(n), np.zeros(n), v), norm_con(D, d0, rho)]
     for con in problem.constraints:
         if isinstance(con, InputLimits):
             continue

@@ -45,7 +45,7 @@ def cone_data(program, z: np.ndarray):
     D = p.increment_matrix
     inc = D @ z - p.increment_offset
     M = sp.vstack([sp.eye(n, format="csr"), D], format="csr")
-    rho = np.concatenate([np.full(n // 2, lim.upper[0]), np.full(n // 2, lim.rate[0])])
+    rho = np.concatenate(lim.cone_limits(p))
     return M, np.concatenate([z, inc]), rho
 
 
