@@ -21,14 +21,13 @@ INF = 1e30
 
 
 class OsqpRoute:
-    """A QP with bounds and general rows on OSQP, set up afresh for each new structure."""
+    """A QP with bounds and general rows on OSQP, set up afresh for each QP."""
 
     def __init__(self):
         import osqp
 
         self.osqp = osqp
         self.solver = None
-        self.key = None
 
     def solve(self, step_qp) -> QPResult:
         """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) with OSQP: a
@@ -48,13 +47,11 @@ class OsqpRoute:
         A = sp.vstack(parts, format="csc")
         lower = np.clip(np.concatenate(lows), -INF, INF)
         upper = np.clip(np.concatenate(ups), -INF, INF)
-        key = (P.indptr.tobytes(), P.indices.tobytes(), A.indptr.tobytes(), A.indices.tobytes())
-        if self.solver is None or key != self.key:
-            self.solver = self.osqp.OSQP()
-            self.solver.setup(P, np.asarray(qp.q, dtype=float), A, lower, upper, **SETTINGS)
-            self.key = key
-        else:
-            self.solver.update(q=np.asarray(qp.q, dtype=float), l=lower, u=upper, Px=P.data, Ax=A.data)
+        # set up afresh for every QP: an update in place keeps the previous data's scaling, rho and
+        # warm start, and the route object is shared by every problem of one shape in the process,
+        # so the status of a QP depended on what was solved before it
+        self.solver = self.osqp.OSQP()
+        self.solver.setup(P, np.asarray(qp.q, dtype=float), A, lower, upper, **SETTINGS)
         with quiet_native_output():
             res = self.solver.solve(raise_error=False)
         wall = time.perf_counter() - start
