@@ -14,7 +14,7 @@ __version__ = "0.3.0"
 _NAMES = {
     "relaxmpc.modelling.capabilities": ("Capabilities",),
     "relaxmpc.modelling.constraints": ("CONSTRAINTS", "BearingCone", "Constraint", "InputLimits",
-                                       "LinearInputConstraint", "LinearPositionConstraint", "MinimumDistance",
+                                       "KeepOut", "LinearInputConstraint", "LinearPositionConstraint", "MinimumDistance",
                                        "NonlinearConstraint"),
     "relaxmpc.errors": ("InvalidInputError", "RelaxmpcError", "ResourceLimitError", "SolverError",
                         "SolverNotFoundError", "UnsupportedProblemError"),

@@ -253,3 +253,103 @@ def test_per_robot_limits_round_trip_and_bad_shapes_are_refused_by_field(tmp_pat
         with pytest.raises(rm.InvalidInputError) as caught:
             build()
         assert caught.value.field == field
+
+
+def test_a_drifting_leader_leaves_no_static_error_with_the_drift_estimator():
+    """The leader's own drift used to leave a static error (7.8e-3 m on a straight path): the
+    leader's roll-out over the horizon moved it without its drift, so its predicted inputs closed a
+    lag it never closes. Now the offset-free loop reaches the undisturbed run's error."""
+    path = rm.sim.StraightPath()
+    undisturbed = rm.simulate(rm.paper_scenario(path=path, duration=8.0), "distance")
+    errors = {}
+    for name, velocities in (("leader", [[0.3, -0.2], [0.0, 0.0], [0.0, 0.0]]),
+                             ("all alike", [[0.3, -0.2]] * 3)):
+        plant = rm.sim.SingleIntegratorPlant(disturbance=rm.sim.ConstantDrift(velocities=velocities))
+        scenario = rm.paper_scenario(path=path, plant=plant, duration=8.0)
+        plain = rm.simulate(scenario, "distance")
+        offset_free = rm.simulate(scenario, "distance", estimator=rm.sim.DriftEstimator(gain=0.5))
+        last = plain.times >= plain.times[-1] - 2.0
+        errors[name] = (np.mean(plain.error[last]), np.mean(offset_free.error[last]))
+        assert errors[name][1] <= np.mean(undisturbed.error[last]) + 1e-5, (name, errors[name])
+        assert np.allclose(offset_free.estimates[-1][0], velocities[0], atol=1e-3)  # the leader's drift found
+    assert errors["leader"][0] > 1e-2  # without the estimate the leader's drift does leave an error
+
+
+def test_refusals_say_why():
+    from relaxmpc.paper import paper_problem
+
+    problem = paper_problem("distance")
+    for changed, part, reason in [
+        (problem.replace(input_set="norm"), "input_set 'norm'", "quadratic rows"),
+        (problem.with_constraints(rm.MinimumDistance(0.1)), "minimum-distance", "stage-wise path constraints"),
+    ]:
+        with pytest.raises(rm.UnsupportedProblemError) as caught:
+            rm.solve(changed, method="fatrop")
+        assert part in str(caught.value) and reason in str(caught.value) and "use 'ipopt'" in str(caught.value)
+    with pytest.raises(rm.UnsupportedProblemError, match="the QCQP has box limits only"):
+        rm.solve(problem.replace(input_set="norm"), method="scip")
+    with pytest.raises(rm.InvalidInputError) as caught:
+        rm.Capabilities(why={"cost": "a typo"})
+    assert caught.value.field == "why"
+
+
+# ---------------------------------------------------------------- world-frame constraints
+def test_keep_out_values_and_jacobian_match_finite_differences():
+    from relaxmpc.paper import paper_problem
+
+    problem = paper_problem("distance").with_constraints(rm.KeepOut(centre=(0.5, -1.0), radius=0.8))
+    con = problem.constraints[-1]
+    z = np.random.default_rng(1).uniform(-2, 2, problem.n_vars)
+    t = problem.predict(z)
+    P = t.positions  # (Np, N, 2)
+    by_hand = 0.64 - ((P[:, 1:, 0] - 0.5) ** 2 + (P[:, 1:, 1] + 1.0) ** 2)
+    assert np.allclose(con.values(t), by_hand.reshape(-1))
+    G = problem.chain(t, con.jacobian(t)).toarray()
+    h = 1e-6
+    for j in range(problem.n_vars):
+        e = np.zeros(problem.n_vars)
+        e[j] = h
+        fd = (con.values(problem.predict(z + e)) - con.values(problem.predict(z - e))) / (2 * h)
+        assert np.allclose(G[:, j], fd, atol=1e-6)
+
+
+def test_a_world_fixed_obstacle_is_avoided_in_the_closed_loop_and_scp_agrees_with_ipopt():
+    """An obstacle fixed in the world, in the way of a follower on a straight path, rebuilt in
+    frame R each sample by a builder (the documented pattern): no follower comes within its
+    radius (measured on the logged world positions), while without it one does."""
+    obstacle, radius = np.array([3.3, 1.95]), 0.4  # on follower 1's free path at t = 1.75 s
+
+    def builder(context):
+        keep_out = rm.KeepOut(centre=context.to_frame(obstacle), radius=radius)
+        return rm.sim.distance_problem(context).with_constraints(keep_out)
+
+    scenario = rm.paper_scenario(path=rm.sim.StraightPath(start=(0.0, 1.0)), duration=3.0)
+    free = rm.simulate(scenario, "distance")
+    kept = rm.simulate(scenario, "distance", builder=builder)
+    gap = lambda log: np.linalg.norm(np.asarray(log.positions)[:, 1:] - obstacle, axis=-1).min()  # noqa: E731
+    assert gap(free) < 0.1
+    assert gap(kept) >= radius * (1 - 1e-6)
+    assert all(r["status"] == "optimal" and not r["fallback"] for r in kept.solver)
+    # one sample's problem: the default SCP's answer meets the constraint and is no worse than
+    # IPOPT's from the paper's start (CasADi builds the same constraint from casadi_values)
+    from relaxmpc.paper import paper_problem
+
+    problem = paper_problem("distance").with_constraints(rm.KeepOut(centre=(0.5, 0.3), radius=0.6))
+    ours = rm.solve(problem)
+    ref = rm.solve(problem, method="ipopt", initial_guess=problem.default_guess())
+    assert ours.status == ref.status == "optimal"
+    assert np.max(problem.constraints[-1].values(problem.predict(ours.inputs.reshape(-1)))) <= 1e-7
+    assert ours.objective <= ref.objective * (1 + 1e-6)
+
+
+def test_the_frame_helpers_invert_each_other_and_match_the_problem_positions():
+    seen = {}
+
+    def builder(context):
+        seen.setdefault("context", context)
+        return rm.sim.distance_problem(context)
+
+    rm.simulate(rm.paper_scenario(duration=0.1), "distance", builder=builder)
+    c = seen["context"]
+    world = np.asarray(c.estimate.positions)
+    assert np.allclose(c.to_frame(world), c.positions) and np.allclose(c.to_world(c.positions), world)

@@ -3,8 +3,13 @@ problem before any work starts (as cvxpy's solvers declare their capabilities)."
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+from ..errors import InvalidInputError
+
+WHY_KEYS = frozenset({"model", "costs", "constraints", "input_set"})
 
 
 def _names(values) -> frozenset | None:
@@ -36,6 +41,9 @@ class Capabilities:
         Needs a CasADi expression of the model's step (the IPOPT/FATROP references).
     check : callable, optional
         ``check(problem) -> list of str``: further reasons to refuse.
+    why : mapping, optional
+        Why each kind of part is refused, added to the refusal: keys ``"model"``, ``"costs"``,
+        ``"constraints"``, ``"input_set"`` (e.g. ``{"input_set": "no cones in its QPs"}``).
     """
 
     models: frozenset | None = None
@@ -47,12 +55,20 @@ class Capabilities:
     custom_evaluation: bool = False
     requires_casadi: bool = False
     check: Callable | None = None
+    why: Mapping | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("models", "costs", "constraints"):
             object.__setattr__(self, name, _names(getattr(self, name)))
         object.__setattr__(self, "forms", frozenset(self.forms))
         object.__setattr__(self, "input_sets", frozenset(self.input_sets))
+        unknown = set(self.why or {}) - WHY_KEYS
+        if unknown:
+            raise InvalidInputError("why", f"unknown keys {sorted(unknown)}; known: {sorted(WHY_KEYS)}")
+        object.__setattr__(self, "why", MappingProxyType(dict(self.why or {})))
+
+    def _because(self, key: str, text: str) -> str:
+        return f"{text} ({self.why[key]})" if key in self.why else text
 
     def unsupported(self, problem) -> list[str]:
         """What of ``problem`` this cannot honour (empty: everything is supported)."""
@@ -63,17 +79,17 @@ class Capabilities:
                        "terms and would bypass it; add a cost term instead, or use method 'slsqp')")
         model = problem.model
         if self.models is not None and model.name not in self.models:
-            out.append(f"model {model.name!r}")
+            out.append(self._because("model", f"model {model.name!r}"))
         if self.requires_casadi and not _has_casadi_step(model):
             out.append(f"model {model.name!r} without a CasADi step")
         for term in problem.costs:
             if term.form not in self.forms or (self.costs is not None and term.kind not in self.costs):
-                out.append(term.describe())
+                out.append(self._because("costs", term.describe()))
         for con in problem.constraints:
             if self.constraints is not None and con.kind not in self.constraints:
-                out.append(con.describe())
+                out.append(self._because("constraints", con.describe()))
         if problem.input_set not in self.input_sets:
-            out.append(f"input_set {problem.input_set!r}")
+            out.append(self._because("input_set", f"input_set {problem.input_set!r}"))
         if self.convex_only and not custom and not problem.is_quadratic():
             out.append("a nonconvex problem (this method solves convex QPs only: affine model, affine "
                        "least-squares terms, linear constraints)")
@@ -98,7 +114,11 @@ def _has_casadi_step(model) -> bool:
 ANY = Capabilities()
 """Accepts every problem built from terms (the default for user methods)."""
 
-GLOBAL_QCQP = Capabilities(models={"single-integrator"}, costs={"distance", "input-rate", "input-magnitude"},
-                           forms={"least-squares"}, constraints={"input-limits"}, input_sets={"box"})
+GLOBAL_QCQP = Capabilities(
+    models={"single-integrator"}, costs={"distance", "input-rate", "input-magnitude"}, forms={"least-squares"},
+    constraints={"input-limits"}, input_sets={"box"},
+    why={"model": "the QCQP predicts single-integrator followers", "costs": "the QCQP is built from the distance, "
+         "input-rate and input-magnitude terms only", "constraints": "the QCQP holds the input limits only",
+         "input_set": "the QCQP has box limits only"})
 """What the global solvers' QCQP (:mod:`relaxmpc.solvers.global_`) is built from: the methods
 ``gurobi`` and ``scip`` and their dual bounds."""

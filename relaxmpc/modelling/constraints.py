@@ -651,8 +651,88 @@ class MinimumDistance(Constraint):
         return params[0] - (X[0::2] ** 2 + X[1::2] ** 2)
 
 
+@dataclass(frozen=True, eq=False)
+class KeepOut(Constraint):
+    """``||p_i(k) - centre|| >= radius`` for the followers (default: all) at every prediction step:
+    a round obstacle, as ``radius² - ||p_i - c||² <= 0`` (nonconvex: linearized per SCP step).
+
+    ``centre`` is a point of frame R, the frame of the problem's positions. An obstacle fixed in
+    the world moves in frame R from sample to sample: build the constraint each sample from
+    ``context.to_frame(world_centre)`` in a closed-loop builder (see the extending guide).
+
+    Parameters
+    ----------
+    centre : (float, float)
+        The obstacle's centre (m, frame R).
+    radius : float
+        The distance each follower keeps from it (m): the obstacle's radius plus the robot's.
+    robots : sequence of int, optional
+        The robots kept out (1..N-1; default every follower).
+    """
+
+    centre: tuple = (0.0, 0.0)
+    radius: float = 0.5
+    robots: tuple | None = None
+
+    kind = "keep-out"
+    linear_in = None
+    needs = frozenset({"positions"})
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", tuple(_vector("keep-out.centre", self.centre, 2).tolist()))
+        object.__setattr__(self, "radius", _positive_scalar("keep-out.radius", self.radius))
+        if self.robots is not None:
+            robots = _vector("keep-out.robots", self.robots)
+            if robots.size == 0 or np.any(robots != np.round(robots)):
+                raise InvalidInputError("keep-out.robots", f"must be robot indices, got {self.robots!r}")
+            object.__setattr__(self, "robots", tuple(int(i) for i in robots))
+
+    def _robots(self, N: int) -> tuple:
+        return tuple(range(1, N)) if self.robots is None else self.robots
+
+    def check(self, problem) -> None:
+        bad = [i for i in self._robots(problem.n_robots) if not 1 <= i < problem.n_robots]
+        if bad:
+            raise InvalidInputError("keep-out.robots", f"followers are 1..{problem.n_robots - 1}, got {bad[0]}")
+
+    def describe(self) -> str:
+        return f"keep-out zone of radius {self.radius:g} m"
+
+    def structure_key(self) -> tuple:
+        return ("keep-out", self.robots)
+
+    def parameters(self) -> np.ndarray:
+        return np.array([self.radius**2, *self.centre])
+
+    def _columns(self, N: int, Np: int) -> np.ndarray:
+        """Column of x(k, i) in the flat positions ``(k, i, d)``; y is the next."""
+        robots = np.array(self._robots(N))
+        return ((np.arange(Np)[:, None] * N + robots[None, :]) * 2).reshape(-1)
+
+    def values(self, trajectory) -> np.ndarray:
+        P = trajectory.positions[:, list(self._robots(trajectory.problem.n_robots))]  # (Np, m, 2)
+        X = P - np.asarray(self.centre)
+        return (self.radius**2 - np.einsum("kmd,kmd->km", X, X)).reshape(-1)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        p = trajectory.problem
+        N, Np = p.n_robots, p.prediction_horizon
+        X = (trajectory.positions[:, list(self._robots(N))] - np.asarray(self.centre)).reshape(-1, 2)
+        cols = self._columns(N, Np)
+        rows = np.arange(len(cols))
+        J = sp.csr_matrix((-2.0 * X.reshape(-1), (np.repeat(rows, 2), np.column_stack([cols, cols + 1]).reshape(-1))),
+                          shape=(len(cols), Np * N * 2))
+        return TermJacobian(positions=J)
+
+    def casadi_values(self, sym, params):
+        cols = self._columns(sym.n_robots, sym.prediction_horizon)
+        x = sym.positions[cols.tolist()] - params[1]
+        y = sym.positions[(cols + 1).tolist()] - params[2]
+        return params[0] - (x**2 + y**2)
+
+
 CONSTRAINTS: Registry = Registry("constraint")
 """Constraints by name (configuration files build them with ``kind = NAME``)."""
 for _cls in (InputLimits, LinearInputConstraint, LinearPositionConstraint, BearingCone, NonlinearConstraint,
-             MinimumDistance):
+             MinimumDistance, KeepOut):
     CONSTRAINTS.register(_cls.kind, _cls)

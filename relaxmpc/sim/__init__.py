@@ -17,12 +17,12 @@ from .plant import (
     saturate,
 )
 from .scenario import Scenario, load_scenario, paper_scenario, scenario_from_dict
-from .strategies import STRATEGIES, MPCContext
+from .strategies import STRATEGIES, MPCContext, absolute_problem, centroid_problem, distance_problem
 
 __all__ = ["BiasedLeaderPredictor", "CirclePath", "ConstantDrift", "DelayedMeasurement", "DriftEstimator",
            "ESTIMATORS", "Estimate", "Estimator", "LeaderTracker", "LookaheadUnicyclePlant", "LossyChannel",
            "MPCContext", "ModelPlant", "PATHS", "PLANTS", "Path", "PerfectMeasurement", "Plant", "PolylinePath",
-           "STRATEGIES",
+           "STRATEGIES", "absolute_problem", "centroid_problem", "distance_problem",
            "Scenario", "SimulationLog", "SingleIntegratorPlant", "SinePath", "StraightPath", "UnicyclePlant",
            "initial_problem", "load_scenario", "mpc_problem", "paper_scenario", "rotation", "saturate",
            "scenario_from_dict", "simulate"]

@@ -91,9 +91,13 @@ class DriftEstimator(Estimator):
 
         d̂(t) = (1 - α) d̂(t-1) + α (p(t) - p̂(t | t-1)) / Te.
 
-    The estimate enters the problem's prediction (``MPCProblem.drift``), so that a constant
-    disturbance, or a constant mismatch in the leader's predicted inputs, leaves no static error:
-    the disturbance-model approach of offset-free MPC (not an integral state).
+    The estimate enters the problem's prediction (``MPCProblem.drift``), and the leader's own
+    estimate enters the leader's roll-out (:meth:`LeaderTracker.predict`, or any leader predictor
+    whose ``predict`` takes ``drift``), so that a constant disturbance of any robot, the leader
+    included, or a constant mismatch in the leader's predicted inputs, leaves no static error: the
+    disturbance-model approach of offset-free MPC (not an integral state). A leader predictor
+    without a ``drift`` parameter predicts the leader without its drift, and a drifting leader
+    then leaves a static error (7.6e-3 m on a straight path at 0.36 m/s).
     """
 
     def __init__(self, gain: float = 0.5, inner: Estimator | None = None):

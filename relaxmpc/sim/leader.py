@@ -26,16 +26,18 @@ class LeaderTracker:
         return v + self.gain * (r - leader_position)
 
     def predict(self, t: float, leader_position: np.ndarray, previous_input: np.ndarray, steps: int,
-                sample_time: float, v_lim: float, rate_limit: float) -> np.ndarray:
+                sample_time: float, v_lim: float, rate_limit: float, drift=None) -> np.ndarray:
         """The leader's inputs over the horizon (world frame, shape (steps, 2)); row 0 is the input
-        it applies now."""
+        it applies now. ``drift`` (m/s, world frame): the leader's estimated disturbance, which moves
+        it in the roll-out as in the plant (the law then keeps commanding against it)."""
         p = np.array(leader_position, dtype=float)
         u_prev = np.array(previous_input, dtype=float)
+        d = np.zeros(2) if drift is None else np.asarray(drift, dtype=float)
         out = np.empty((steps, 2))
         for k in range(steps):
             u = saturate_row(self.command(t + k * sample_time, p), u_prev, v_lim, rate_limit)
             out[k] = u
-            p = p + sample_time * u
+            p = p + sample_time * (u + d)
             u_prev = u
         return out
 

@@ -193,12 +193,25 @@ def _predictor(sc: Scenario):
     return sc.leader_predictor if sc.leader_predictor is not None else LeaderTracker(sc.path, sc.leader_gain)
 
 
+def _takes_drift(predictor) -> bool:
+    """Whether a leader predictor's ``predict`` accepts the leader's estimated ``drift``."""
+    import inspect
+
+    try:
+        return "drift" in inspect.signature(predictor.predict).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def _context(sc, t, k, estimate, previous, plan_world, drift, predictor):
     Rot = rotation(sc.path.heading(t))
     p = estimate.positions
     model = sc.model or SingleIntegrator()
-    leader_world = predictor.predict(t, p[0], previous[0], sc.prediction_horizon, sc.sample_time, sc.v_lim,
-                                     sc.rate_limit)
+    args = (t, p[0], previous[0], sc.prediction_horizon, sc.sample_time, sc.v_lim, sc.rate_limit)
+    if drift is not None and _takes_drift(predictor):  # the leader's own estimated drift in its roll-out
+        leader_world = predictor.predict(*args, drift=np.asarray(drift)[0])
+    else:
+        leader_world = predictor.predict(*args)
     previous_R = np.empty_like(previous)
     previous_R[0] = previous[0] @ Rot
     previous_R[1:] = model.inputs_to_frame(previous[1:], Rot)

@@ -56,6 +56,21 @@ class MPCContext:
     estimate: object
     rotation: np.ndarray
 
+    @property
+    def origin(self) -> np.ndarray:
+        """Frame R's origin in the world: the leader's estimated position (m)."""
+        return np.asarray(self.estimate.positions[0], dtype=float)
+
+    def to_frame(self, points) -> np.ndarray:
+        """World points (..., 2) in this sample's frame R, where the problem's positions live:
+        ``(x - origin) @ rotation``. Frame R is fixed over the horizon, so a point fixed in the
+        world is fixed in the prediction; it moves from one sample to the next."""
+        return (np.asarray(points, dtype=float) - self.origin) @ self.rotation
+
+    def to_world(self, points) -> np.ndarray:
+        """Frame-R points (..., 2) in the world: the inverse of :meth:`to_frame`."""
+        return np.asarray(points, dtype=float) @ self.rotation.T + self.origin
+
     def common(self) -> dict:
         """The fields every formation problem takes (data, horizons, weights, limits, model and
         the scenario's extra parts)."""

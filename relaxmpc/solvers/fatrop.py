@@ -29,8 +29,13 @@ from .result import SolveResult
 STAGEWISE_COSTS = {"distance", "centroid", "absolute", "bearing", "input-rate", "input-magnitude"}
 # Only the input limits become stage-wise path constraints here; FATROP stops without success on the
 # norm input set's quadratic rows (seen on random problems, where IPOPT converges), so box only.
-FATROP_CAPABILITIES = Capabilities(costs=STAGEWISE_COSTS, forms={"least-squares"}, constraints={"input-limits"},
-                                   input_sets={"box"}, requires_casadi=True)
+FATROP_CAPABILITIES = Capabilities(
+    costs=STAGEWISE_COSTS, forms={"least-squares"}, constraints={"input-limits"}, input_sets={"box"},
+    requires_casadi=True,
+    why={"costs": "FATROP's staged NLP takes only built-in least-squares terms whose residuals are stage-local; "
+                  "a user term has no stage layout: use 'ipopt'",
+         "constraints": "only the input limits become FATROP's stage-wise path constraints: use 'ipopt'",
+         "input_set": "FATROP stops without success on the norm set's quadratic rows: use 'ipopt'"})
 
 
 @dataclass(frozen=True)
