@@ -13,8 +13,8 @@ __version__ = "0.3.0"
 
 _NAMES = {
     "relaxmpc.modelling.capabilities": ("Capabilities",),
-    "relaxmpc.modelling.constraints": ("CONSTRAINTS", "BearingCone", "Constraint", "InputLimits",
-                                       "KeepOut", "LinearInputConstraint", "LinearPositionConstraint", "MinimumDistance",
+    "relaxmpc.modelling.constraints": ("CONSTRAINTS", "BearingCone", "Constraint", "InputLimits", "KeepOut",
+                                       "LinearInputConstraint", "LinearPositionConstraint", "MinimumDistance",
                                        "NonlinearConstraint"),
     "relaxmpc.errors": ("InvalidInputError", "RelaxmpcError", "ResourceLimitError", "SolverError",
                         "SolverNotFoundError", "UnsupportedProblemError"),

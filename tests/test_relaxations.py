@@ -149,3 +149,44 @@ def test_moment2_needs_the_box_input_set():
     problem = random_problem("distance", 3, input_set="norm")
     with pytest.raises(rm.UnsupportedProblemError, match="input_set 'norm'"):
         rm.bound(problem, "moment2")
+
+
+def test_the_conic_certificate_helper_reads_a_proven_bound_and_refuses_an_unfinished_one():
+    """conic_dual_bound on closed forms: min (x - 1)^2 + (y + 2)^2 over x <= 0, y >= -1 is 1 + 1 = 2
+    (with a constant CVXPY keeps outside the conic problem); capped at two iterations the same
+    solve is not certified."""
+    import cvxpy as cp
+
+    from relaxmpc.relaxations.certify import conic_dual_bound
+
+    x, y = cp.Variable(), cp.Variable()
+    prob = cp.Problem(cp.Minimize(cp.square(x - 1) + cp.square(y + 2) + 3.0), [x <= 0, y >= -1])
+    proof = conic_dual_bound(prob)
+    assert proof.certified and proof.lower_bound == pytest.approx(5.0, abs=1e-8)
+    assert x.value == pytest.approx(0.0, abs=1e-7) and y.value == pytest.approx(-1.0, abs=1e-7)
+    capped = conic_dual_bound(cp.Problem(prob.objective, prob.constraints), {"max_iter": 2})
+    assert not capped.certified
+
+
+def test_a_user_socp_bound_through_the_helper_is_below_the_proven_optimum():
+    """The guide's 'stretch-only' pattern, checked against SCIP's proven optimum of the paper's
+    first problem: a certified bound, below J*, and above the trivial bound 0."""
+    pytest.importorskip("pyscipopt")
+    import cvxpy as cp
+
+    from relaxmpc.paper import paper_problem
+    from relaxmpc.relaxations.certify import conic_dual_bound
+
+    problem = paper_problem("distance")
+    z = cp.Variable(problem.n_vars)
+    G = problem.prediction_matrix.toarray().reshape(-1, 2, problem.n_vars)
+    x = problem.free_features.reshape(-1, 2) + cp.vstack([g @ z for g in G])
+    d2 = np.tile(problem.squared_targets, problem.prediction_horizon)
+    inc = problem.increment_matrix @ z - problem.increment_offset
+    stretch = cp.sum(cp.square(cp.pos(cp.sum(cp.square(x), axis=1) - d2)))
+    objective = problem.q * stretch + problem.r * cp.sum_squares(inc)
+    proof = conic_dual_bound(cp.Problem(cp.Minimize(objective), [cp.abs(z) <= problem.v_lim,
+                                                                 cp.abs(inc) <= problem.rate_limit]))
+    best = rm.solve(problem, method="scip", time_limit=120)
+    assert best.status == "optimal" and proof.certified
+    assert 1.0 < proof.lower_bound <= best.objective

@@ -19,15 +19,12 @@ duality gap below tolerance.
 from __future__ import annotations
 
 import time
-import warnings
 
 import numpy as np
 
 from ..modelling.problems import DistanceMPC
+from .certify import conic_dual_bound
 from .result import BoundResult
-
-CERTIFY_TOL = 1e-7  # relative duality gap required to call a bound certified
-CERTIFY_RESIDUAL = 1e-8  # primal and dual residuals required
 
 
 def _lifted_outputs(problem: DistanceMPC, z, Z):
@@ -106,20 +103,8 @@ def bound_shor(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str =
     accuracy, dual, primal = {}, np.nan, np.nan
     try:
         if solver == "clarabel":
-            # solve through the problem data so that Clarabel's own solution (dual objective,
-            # residuals) is kept, then hand it back to CVXPY for the variable values
-            data, chain, inverse = prob.get_problem_data(cp.CLARABEL)
-            options = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400}
-            raw = chain.solve_via_data(prob, data, False, False, options)
-            inverse[-1].solver_options = options
-            with warnings.catch_warnings():  # accuracy is judged below from the residuals
-                warnings.simplefilter("ignore")
-                prob.unpack_results(raw, chain, inverse)
-            primal = float(prob.value) if prob.value is not None else np.nan
-            offset = primal - float(raw.obj_val)  # constants CVXPY keeps outside the conic problem
-            dual = float(raw.obj_val_dual) + offset
-            accuracy = {"primal_residual": float(raw.r_prim), "dual_residual": float(raw.r_dual),
-                        "gap": abs(primal - dual) / max(1.0, abs(primal)), "solver_status": str(raw.status)}
+            proof = conic_dual_bound(prob)
+            primal, dual, accuracy = proof.primal, proof.lower_bound, proof.accuracy
         else:
             from ..qp.cvxpy_ import solve_quietly
 
@@ -132,13 +117,9 @@ def bound_shor(problem: DistanceMPC, relaxation: str = "shor-rlt", solver: str =
                            message=str(exc))
     elapsed = time.perf_counter() - start
     if solver == "clarabel":
-        # certified from the measured accuracy, not the status flag: Clarabel's "AlmostSolved"
-        # with residuals ~1e-11 is an accurate dual bound; a dual residual eps moves it by at most
-        # ~eps * max|W| (|z| <= v_lim, |Z| <= v_lim^2), negligible at these tolerances
-        certified = (accuracy["solver_status"] in ("Solved", "AlmostSolved")
-                     and accuracy["primal_residual"] <= CERTIFY_RESIDUAL
-                     and accuracy["dual_residual"] <= CERTIFY_RESIDUAL and accuracy["gap"] <= CERTIFY_TOL)
-        lower = dual if np.isfinite(dual) else -np.inf
+        # the certificate rule (relaxmpc.relaxations.certify): here |z| <= v_lim, |Z| <= v_lim^2,
+        # so a dual residual eps moves the bound by ~eps * v_lim^2, negligible at these tolerances
+        certified, lower = proof.certified, proof.lower_bound
     else:  # SCS: a primal value, not a rigorous bound
         certified, lower = False, primal
     status = "optimal" if prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else "solver_error"
