@@ -53,6 +53,7 @@ def test_bad_instance_gives_exit_2_and_one_line(tmp_path, content, needle):
     assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_bad_options_give_exit_2():
     for args in (["simulate", "--v-lim", "-1"], ["simulate", "--strategy", "x"], ["frobnicate"],
                  ["solve", "/nonexistent.json"]):

@@ -51,6 +51,7 @@ def test_best_known_mode_is_never_worse_than_single_start(paper_first_problem):
     assert best.objective <= single.objective
 
 
+@pytest.mark.slow
 def test_instance_generation_is_deterministic(tmp_path):
     a = generate(tmp_path / "a", every=100, random_starts=0, cold=2, progress=False)
     b = generate(tmp_path / "b", every=100, random_starts=0, cold=2, progress=False)
@@ -60,6 +61,7 @@ def test_instance_generation_is_deterministic(tmp_path):
         rm.load_instance(tmp_path / "a" / row["file"])
 
 
+@pytest.mark.slow
 def test_compare_writes_tables_and_resumes(tmp_path):
     generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
     entries = parse_methods("scp:piqp,ipopt,slsqp")
@@ -95,6 +97,7 @@ def test_unknown_method_in_compare_list_is_named():
         parse_methods("scp,nope")
 
 
+@pytest.mark.slow
 def test_rerun_into_the_same_folder_adds_no_rows_for_entries_without_a_backend(tmp_path):
     generate(tmp_path / "inst", every=100, random_starts=0, cold=1, progress=False)
     entries = parse_methods("slsqp,scp,scp-local:piqp")

@@ -22,6 +22,7 @@ def scenario(duration: float):
         duration=duration, strategy="distributed-distance")
 
 
+@pytest.mark.slow
 def test_three_robot_processes_give_the_in_process_closed_loop():
     settings = dict(coordination="gauss-seidel", rounds=3, measure_gap=False)
     local = rm.simulate(scenario(0.4).with_(distributed=settings))
@@ -59,6 +60,7 @@ class KillOnce:
         return self.inner(problem, context)
 
 
+@pytest.mark.slow
 def test_a_killed_robot_is_held_restarted_and_rejoins():
     log = rm.simulate(scenario(0.45), controller=KillOnce())
     records = [r["distributed"] for r in log.solver]

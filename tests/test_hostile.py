@@ -63,6 +63,7 @@ def test_a_method_returning_garbage_is_not_reported_optimal():
             rm.METHODS.unregister(name)
 
 
+@pytest.mark.slow
 def test_data_whose_objective_overflows_is_refused_and_json_output_is_valid(tmp_path, instance):
     data = dict(instance, positions=[[0, 0], [1e308, 0], [0, 1e308]])
     (tmp_path / "big.json").write_text(json.dumps(data))
@@ -81,6 +82,7 @@ def test_a_feasible_problem_is_never_reported_infeasible_by_the_qp():
 
 
 # ---------------------------------------------------------------------------- files and resources
+@pytest.mark.slow
 def test_special_files_and_huge_files_are_refused_without_reading(tmp_path):
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
@@ -107,6 +109,7 @@ def test_bad_instance_values_name_the_field(tmp_path, instance, change, field):
     assert one_line_error(code, err) and f"error: {field}" in err, err
 
 
+@pytest.mark.slow
 def test_deeply_nested_and_huge_integer_json_are_exit_2(tmp_path):
     for text in ("[" * 100000 + "]" * 100000, '{"kind": "distance", "sample_time": ' + "9" * 5000 + "}",
                  '{"kind": "distance", "sample_time": NaN}'):
@@ -186,6 +189,7 @@ def test_the_compiled_scp_loop_keeps_a_time_limit():
     assert past.objective == pytest.approx(problem.objective(past.inputs))
 
 
+@pytest.mark.slow
 def test_ipopt_time_limit_covers_the_nlp_build():
     pytest.importorskip("casadi")
     from relaxmpc.solvers import nlp
@@ -257,6 +261,7 @@ def test_long_rigidity_messages_stay_one_short_line():
 
 
 # ---------------------------------------------------------------------------- no code from data
+@pytest.mark.slow
 def test_the_reproduce_cache_is_data_only(tmp_path):
     from relaxmpc import runs
 
@@ -291,6 +296,7 @@ KEYS = ["kind", "positions", "previous_inputs", "leader_inputs", "edges", "desir
         "sample_time", "weights", "limits", "input_set", "initial_guess", "format"]
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                  HealthCheck.too_slow])
 @given(key=st.sampled_from(KEYS), value=JSON_VALUES, drop=st.booleans())
@@ -336,6 +342,7 @@ def test_any_sweep_config_is_accepted_or_names_the_key(top, grid):
         assert config.n_cases <= rm.limits.LIMITS.max_sweep_cases
 
 
+@pytest.mark.slow
 def test_bad_sweep_files_are_exit_2(tmp_path):
     for text in ('duration = "long"\n[grid]\nn_robots = [3]\n', 'random = 5\n[grid]\nn_robots = [3]\n',
                  "duration = 1e-9\n[grid]\nn_robots = [3]\n", "duration = 1e12\n[grid]\nn_robots = [3]\n",

@@ -59,6 +59,7 @@ def alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_ctrl_c_cancels_the_queue_keeps_finished_rows_and_exits_130(tmp_path):
     proc = start_sweep(tmp_path, "out")
     results = tmp_path / "out" / "results.csv"
@@ -73,6 +74,7 @@ def test_ctrl_c_cancels_the_queue_keeps_finished_rows_and_exits_130(tmp_path):
     assert len(again) == 120  # the rerun finishes what was cancelled; nothing lost or duplicated
 
 
+@pytest.mark.slow
 def test_workers_exit_when_the_main_process_is_killed(tmp_path):
     proc = start_sweep(tmp_path, "out")
     wait_for_rows(tmp_path / "out" / "results.csv", 1)
@@ -86,6 +88,7 @@ def test_workers_exit_when_the_main_process_is_killed(tmp_path):
     assert not any(alive(w) for w in workers)
 
 
+@pytest.mark.slow
 def test_a_second_sweep_into_a_busy_folder_is_refused(tmp_path):
     first = start_sweep(tmp_path, "out")
     try:
@@ -142,6 +145,7 @@ def test_foreign_results_are_rejected_and_keys_are_unique_per_run(tmp_path):
             assert len(set(keys)) == len(keys)
 
 
+@pytest.mark.slow
 def test_a_bad_scheduler_address_is_exit_2_quickly(tmp_path):
     (tmp_path / "c.toml").write_text("duration = 0.3\n[grid]\nv_lim = [5.0]\n")
     for address in ("tcp://127.0.0.1:1", "nonsense", "tcp://no-such-host.invalid:8786"):
@@ -150,6 +154,7 @@ def test_a_bad_scheduler_address_is_exit_2_quickly(tmp_path):
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
 
 
+@pytest.mark.slow
 def test_compare_reports_every_bad_instance_and_runs_the_rest(tmp_path):
     from relaxmpc.studies.instance_sets import generate
 

@@ -80,6 +80,7 @@ def _hold(args):
         return "refused"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stale", [False, True])
 def test_the_folder_lock_has_no_race_under_concurrent_starts(tmp_path, stale):
     import multiprocessing
@@ -110,6 +111,7 @@ def test_a_reproduction_into_a_busy_folder_is_refused(tmp_path):
     assert f"pid {os.getpid()}" in done.stderr and "reproduction" not in os.listdir(tmp_path)
 
 
+@pytest.mark.slow
 def test_the_run_cache_recomputes_edited_foreign_and_unsigned_entries(tmp_path):
     import json
 
@@ -172,6 +174,7 @@ def test_solver_typos_in_scenario_and_sweep_files_are_errors_before_any_sample(t
         rm.simulate(rm.paper_scenario(duration=0.1), "distance", solver_options={"max_iteratons": 5})
 
 
+@pytest.mark.slow
 def test_a_certificate_stage_killed_with_sigkill_resumes_with_what_it_finished(tmp_path):
     import signal
     import textwrap
@@ -225,6 +228,7 @@ def test_a_malformed_limits_environment_is_one_line(value):
     assert cli.returncode == 2 and len(cli.stderr.strip().splitlines()) == 1 and "RELAXMPC_LIMITS" in cli.stderr
 
 
+@pytest.mark.slow
 def test_no_writable_cache_or_home_still_imports_and_solves(tmp_path):
     env = {**os.environ, "XDG_CACHE_HOME": "/proc/no-such-dir", "HOME": "/proc/no-such-home",
            "RELAXMPC_JIT": "off"}
@@ -234,6 +238,7 @@ def test_no_writable_cache_or_home_still_imports_and_solves(tmp_path):
     assert done.returncode == 0 and done.stdout.strip() == "optimal", done.stderr[-800:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["scp", "ipopt"])
 def test_ctrl_c_during_a_large_solve_exits_130_at_once(tmp_path, method):
     """Finding 8: Ctrl-C took 115 s and ended exit 1 in the compiled loop, and IPOPT ignored it for
@@ -313,6 +318,7 @@ print(json.dumps({"inside": inside, "share": sizes[inside], "status": result.sta
 '''
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="address-space limits as on Linux")
 @pytest.mark.parametrize("kind, limit_gb", [("centroid", 0.25), ("distance", 0.08)])
 def test_the_memory_estimate_holds_just_inside_the_limit_and_refuses_just_outside(kind, limit_gb):
@@ -334,6 +340,7 @@ def _tiny_sweep(tmp_path):
     return load_config(path)
 
 
+@pytest.mark.slow
 def test_a_dask_scheduler_without_workers_times_out_with_a_message(tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     from relaxmpc.studies.sweep import run_sweep
@@ -345,6 +352,7 @@ def test_a_dask_scheduler_without_workers_times_out_with_a_message(tmp_path):
     assert not (tmp_path / "out" / "results.csv").exists() and not (tmp_path / "out" / "config.json").exists()
 
 
+@pytest.mark.slow
 def test_rows_forged_by_a_patched_worker_are_caught_by_recomputation(tmp_path):
     """Another client of the scheduler patches the workers (``client.run``) so that every row
     passes the case check but carries a forged energy: the first returned row is recomputed here,
@@ -429,6 +437,7 @@ def test_a_broken_entry_point_is_skipped_with_one_line(monkeypatch, capsys):
     assert len(err) == 1 and "'broken-plugin'" in err[0] and "skipped" in err[0] and "nowhere" in err[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("body, field", [
     ('[initial]\npositions = [["a", 0.0], [1.0, 0.0], [0.0, 1.0]]', "initial.positions"),
     ('[initial]\nkind = "line"\nheadings_deg = ["x", 0, 0]', "initial.headings_deg"),

@@ -73,6 +73,7 @@ def test_atomic_write_keeps_old_file_when_interrupted(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["table.csv"]  # no temporary left behind
 
 
+@pytest.mark.slow
 def test_run_cache_resumes_without_recomputing(tmp_path, monkeypatch):
     runs = [experiments.Run(paper_scenario(duration=0.5, v_lim=v), "centroid") for v in (5.0, 3.0, 2.3)]
     first = experiments.run_all(runs, workers=1, progress=False, cache=tmp_path)
@@ -94,6 +95,7 @@ def _results(path):
         return {(r["instance"], r["method"], r["backend"]): r for r in csv.DictReader(fh)}
 
 
+@pytest.mark.slow
 def test_killed_compare_resumes_without_duplicates_or_gaps(tmp_path):
     generate(tmp_path / "inst", every=50, random_starts=0, cold=2, progress=False)
     args = [sys.executable, "-m", "relaxmpc.cli", "compare", "--instances", str(tmp_path / "inst"),

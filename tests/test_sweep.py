@@ -33,6 +33,7 @@ def config(tmp_path):
     return load_config(path)
 
 
+@pytest.mark.slow
 def test_local_pool_and_dask_cluster_give_identical_results(config, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     serial = run_sweep(config, tmp_path / "serial", workers=1, progress=False)
@@ -44,6 +45,7 @@ def test_local_pool_and_dask_cluster_give_identical_results(config, tmp_path):
     assert untimed(serial) == untimed(pool) == untimed(dask)
 
 
+@pytest.mark.slow
 def test_sweep_resumes_and_skips_done_cases(config, tmp_path):
     out = tmp_path / "out"
     first = run_sweep(config, out, workers=1, progress=False)
