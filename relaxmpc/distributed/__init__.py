@@ -8,7 +8,17 @@ messages on the wire; :mod:`.transport` (and :mod:`.zenoh_`) carry them; :mod:`.
 the leader's side, called by :func:`relaxmpc.simulate` once per sample.
 """
 
-from .controller import DistributedController
 from .settings import COORDINATIONS, TRANSPORTS, DistributedSettings
 
 __all__ = ["COORDINATIONS", "TRANSPORTS", "DistributedController", "DistributedSettings"]
+
+
+def __getattr__(name: str):
+    # the controller imports the solver stack: loaded on first use, so that reading the settings
+    # (the command line's parser does) loads no solver
+    if name == "DistributedController":
+        from .controller import DistributedController
+
+        globals()[name] = DistributedController
+        return DistributedController
+    raise AttributeError(f"module 'relaxmpc.distributed' has no attribute {name!r}")
