@@ -353,3 +353,13 @@ def test_the_frame_helpers_invert_each_other_and_match_the_problem_positions():
     c = seen["context"]
     world = np.asarray(c.estimate.positions)
     assert np.allclose(c.to_frame(world), c.positions) and np.allclose(c.to_world(c.positions), world)
+
+
+def test_limits_for_more_input_components_take_the_default_rate_for_each():
+    """InputLimits(upper=[4 values]) was refused naming limits.a_lim (the default rate had two
+    entries); the default rate is now 0.75 m/s for every component given."""
+    four = rm.InputLimits(upper=[1.0, 2.0, 3.0, 4.0])
+    assert four.rate.tolist() == [0.75] * 4 and four.lower.tolist() == [-1.0, -2.0, -3.0, -4.0]
+    with pytest.raises(rm.InvalidInputError, match="one per input component") as caught:
+        rm.InputLimits(upper=[1.0, 2.0, 3.0, 4.0], rate=[0.5, 0.5])
+    assert caught.value.field == "limits.a_lim"

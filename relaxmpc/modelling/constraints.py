@@ -101,6 +101,9 @@ def _vector(name: str, value, size: int | None = None, positive: bool = False) -
     return v
 
 
+DEFAULT_RATE = 0.75  # m/s per step: the SPEC's a_lim * Te = 15 * 0.05
+
+
 def _limit_array(name: str, value, positive: bool = False) -> np.ndarray:
     """A limit as given: one row ``(nu,)`` shared by every follower, or one row per follower
     ``(n_followers, nu)``."""
@@ -131,8 +134,9 @@ class InputLimits(Constraint):
     ----------
     upper : array of float, (nu,) or (n_followers, nu)
         Upper bound of each input component (box), or the norm limit v_lim repeated (norm).
-    rate : array of float, (nu,) or (n_followers, nu)
-        Bound on ``|Δu|`` per step for each component (box: ``a_lim * Te``), or the norm limit.
+    rate : array of float, (nu,) or (n_followers, nu), optional
+        Bound on ``|Δu|`` per step for each component (box: ``a_lim * Te``), or the norm limit;
+        default the SPEC's 0.75 m/s (15 m/s² × 0.05 s) for every component of ``upper``.
     lower : array of float, (nu,) or (n_followers, nu), optional
         Lower bound of each component (box only; default ``-upper``).
     set : {"box", "norm"}
@@ -141,7 +145,7 @@ class InputLimits(Constraint):
     """
 
     upper: tuple = (5.0, 5.0)
-    rate: tuple = (0.75, 0.75)
+    rate: tuple | None = None
     lower: tuple | None = None
     set: str = "box"
 
@@ -153,7 +157,8 @@ class InputLimits(Constraint):
         if self.set not in INPUT_SETS:
             raise InvalidInputError("input_set", f"must be one of {INPUT_SETS}, got {self.set!r}")
         upper = _limit_array("limits.v_lim", self.upper)
-        rate = _limit_array("limits.a_lim", self.rate, positive=True)
+        rate = np.full(upper.shape[-1], DEFAULT_RATE) if self.rate is None else \
+            _limit_array("limits.a_lim", self.rate, positive=True)
         lower = -upper if self.lower is None else _limit_array("limits.lower", self.lower)
         nu = upper.shape[-1]
         for name, v in (("limits.a_lim", rate), ("limits.lower", lower)):
