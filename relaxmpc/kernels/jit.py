@@ -247,9 +247,11 @@ _ANNOUNCED: set = set()
 
 def announce(marker: str, what: str, seconds: str) -> None:
     """Print one line the first time ``marker``'s kernels compile on this machine."""
-    if marker in _ANNOUNCED or compiled(marker) or interpreted():
+    if marker in _ANNOUNCED:
         return
-    _ANNOUNCED.add(marker)
+    _ANNOUNCED.add(marker)  # checked once per process (a file test per solve cost ~20 us)
+    if compiled(marker) or interpreted():
+        return
     where = cache_root()
     print(f"relaxmpc: compiling {what} for this machine (once, about {seconds}; cached in "
           f"{where if where else 'no folder: every process'})", file=sys.stderr, flush=True)

@@ -261,9 +261,19 @@ class InputLimits(Constraint):
                                               f"got {self._robots}")
 
     def tiled(self, problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(lower, upper, rate)`` per entry of z (n,)."""
-        reps = problem.n_vars // (problem.n_followers * self.upper.shape[-1])
-        return tuple(np.tile(v.reshape(-1), reps) for v in self.rows(problem.n_followers))
+        """``(lower, upper, rate)`` per entry of z (n,), read-only (kept per problem shape)."""
+        F = problem.n_followers
+        reps = problem.n_vars // (F * self.upper.shape[-1])
+        cache = self.__dict__.setdefault("_tiled", {})
+        key = (F, reps)
+        if key not in cache:
+            if len(cache) > 8:
+                cache.clear()
+            arrays = tuple(np.tile(v.reshape(-1), reps) for v in self.rows(F))
+            for a in arrays:
+                a.flags.writeable = False
+            cache[key] = arrays
+        return cache[key]
 
     def cone_limits(self, problem) -> tuple[np.ndarray, np.ndarray]:
         """The norm set's ``(v_lim, rate)`` per input pair of z (one per robot and step)."""
@@ -276,6 +286,10 @@ class InputLimits(Constraint):
         scale, and the usual ones at 1e-6 relative)."""
         z = np.asarray(z, dtype=float).reshape(-1)
         inc = input_increments(problem, z)
+        if self.set == "box" and self._uniform:
+            v, rho = self._v, self._rho
+            return bool(np.abs(z).max(initial=0.0) - v <= atol + rtol * v
+                        and np.abs(inc).max(initial=0.0) - rho <= atol + rtol * rho)
         if self.set == "box":
             lo, hi, rho = self.tiled(problem)
             return bool(np.all(z - hi <= atol + rtol * np.abs(hi)) and np.all(lo - z <= atol + rtol * np.abs(lo))
