@@ -60,9 +60,10 @@ class BlockMatrix:
         return sp.csc_matrix((data, indices, indptr), shape=(self.n, self.n))
 
     def sparse(self) -> sp.csc_matrix:
-        """The full symmetric matrix as CSC."""
-        upper = self.sparse_upper()
-        return sp.csc_matrix(upper + sp.triu(upper, 1).T)
+        """The full symmetric matrix as CSC (its pattern kept per layout: one gather per call)."""
+        (indices, indptr), gather = _full_pattern(self.layout)
+        data = np.concatenate([self.diag.reshape(-1), self.off.reshape(-1)])[gather]
+        return sp.csc_matrix((data, indices, indptr), shape=(self.n, self.n))
 
     def dense(self) -> np.ndarray:
         """The full matrix as a dense array (z order)."""
@@ -79,6 +80,30 @@ class BlockMatrix:
 
 
 _PATTERNS: dict = {}
+_FULL_PATTERNS: dict = {}
+
+
+def _full_pattern(layout):
+    """The full symmetric pattern of a layout's matrices: ``((indices, indptr), gather)`` as in
+    :func:`_pattern`, mirrored below the diagonal."""
+    key = id(layout)
+    hit = _FULL_PATTERNS.get(key)
+    if hit is None or hit[0] is not layout:
+        if len(_FULL_PATTERNS) > 64:
+            _FULL_PATTERNS.clear()
+        (indices, indptr), gather = _pattern(layout)
+        n = layout.n
+        cols = np.repeat(np.arange(n), np.diff(indptr))
+        below = indices != cols
+        rows_all = np.concatenate([indices, cols[below]])
+        cols_all = np.concatenate([cols, indices[below]])
+        gather_all = np.concatenate([gather, gather[below]])
+        order = np.lexsort((rows_all, cols_all))  # CSC: by column, then row
+        full_indptr = np.concatenate([[0], np.cumsum(np.bincount(cols_all, minlength=n))])
+        hit = (layout, ((rows_all[order].astype(indices.dtype), full_indptr.astype(indptr.dtype)),
+                        gather_all[order]))
+        _FULL_PATTERNS[key] = hit
+    return hit[1]
 
 
 def _pattern(layout):
@@ -90,6 +115,21 @@ def _pattern(layout):
         hit = (layout, layout.sparse_upper())
         _PATTERNS[key] = hit
     return hit[1]
+
+
+_INCREMENTS: dict = {}
+
+
+def _increment_matrix(n: int, width: int) -> sp.csr_matrix:
+    """D (``(Dx)_i = x_i - x_{i-width}``) as CSR, kept per size (do not modify)."""
+    key = (n, width)
+    D = _INCREMENTS.get(key)
+    if D is None:
+        if len(_INCREMENTS) > 64:
+            _INCREMENTS.clear()
+        D = sp.csr_matrix(sp.eye(n, format="csr") - sp.eye(n, k=-width, format="csr"))
+        _INCREMENTS[key] = D
+    return D
 
 
 @dataclass
@@ -184,9 +224,7 @@ class StepQP:
     # ---------------------------------------------------------------- library forms
     def increment_matrix(self) -> sp.csr_matrix:
         """D as CSR (n x n)."""
-        n, w = self.n, self.width
-        D = sp.eye(n, format="csr") - sp.eye(n, k=-w, format="csr")
-        return sp.csr_matrix(D)
+        return _increment_matrix(self.n, self.width).copy()
 
     def library_form(self, dense: bool = False) -> QP:
         """The QP over ``x = (δ, s)`` (slack variables for soft rows) as a :class:`QP`, dense or
@@ -204,28 +242,45 @@ class StepQP:
         ``n`` (δ's size)."""
         n, m = self.n, self.n_rows
         slacks = m if self.soft else 0
-        P = self.H.sparse()
         q = self.g
-        blocks_A, lows, ups = [], [], []
-        if self.dlo is not None:
-            blocks_A.append(self.increment_matrix())
-            lows.append(self.dlo)
-            ups.append(self.dhi)
-        if m:
-            R = sp.csr_matrix(self.rows)
-            blocks_A.append(R)
-            lows.append(np.full(m, -np.inf))
-            ups.append(self.upper)
-        A = sp.vstack(blocks_A, format="csc") if blocks_A else sp.csc_matrix((0, n))
-        lb, ub = self.lo, self.hi
+        # every matrix assembled once from triplets (a stack of SciPy operations cost ~1 ms per
+        # QP here, more than the solve on small problems)
+        P = self.H.sparse()
         if slacks:
             eps = self.slack_curvature
-            P = sp.block_diag([P, eps * sp.eye(slacks)], format="csc")
+            P = sp.csc_matrix((np.concatenate([P.data, np.full(slacks, eps)]),
+                               np.concatenate([P.indices, np.arange(n, n + slacks, dtype=P.indices.dtype)]),
+                               np.concatenate([P.indptr, P.indptr[-1] + np.arange(1, slacks + 1,
+                                                                                  dtype=P.indptr.dtype)])),
+                              shape=(n + slacks, n + slacks))
             q = np.concatenate([q, np.full(slacks, self.penalty)])
-            S = sp.csc_matrix((A.shape[0], slacks))
-            if m:
-                S = sp.vstack([sp.csc_matrix((A.shape[0] - m, slacks)), -sp.eye(slacks)], format="csc")
-            A = sp.hstack([A, S], format="csc")
+        r_parts, c_parts, v_parts, lows, ups = [], [], [], [], []
+        offset = 0
+        if self.dlo is not None:
+            D = _increment_matrix(n, self.width).tocoo()
+            r_parts.append(D.row)
+            c_parts.append(D.col)
+            v_parts.append(D.data)
+            lows.append(self.dlo)
+            ups.append(self.dhi)
+            offset = n
+        if m:
+            R = sp.coo_matrix(self.rows)
+            r_parts.append(R.row + offset)
+            c_parts.append(R.col)
+            v_parts.append(R.data)
+            lows.append(np.full(m, -np.inf))
+            ups.append(self.upper)
+            if slacks:
+                r_parts.append(offset + np.arange(m))
+                c_parts.append(n + np.arange(m))
+                v_parts.append(-np.ones(m))
+        n_a = offset + m
+        cat = lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)  # noqa: E731
+        A = sp.csc_matrix((cat(v_parts, float), (cat(r_parts, np.int64), cat(c_parts, np.int64))),
+                          shape=(n_a, n + slacks))
+        lb, ub = self.lo, self.hi
+        if slacks:
             lb = np.concatenate([lb, np.zeros(slacks)])
             ub = np.concatenate([ub, np.full(slacks, np.inf)])
         cones = None
