@@ -38,6 +38,7 @@ from .layout import block_layout
 
 _COST_METHODS = ("residuals", "jacobian", "value", "gradient", "curvature")
 _CON_METHODS = ("values", "jacobian", "rows", "_pairs")
+DENSE_USER_MODEL = 256  # a user least-squares term's model is formed densely up to this many inputs
 _LINEAR_METHODS = ("values", "jacobian")  # a linear constraint's data is its rows(), which subclasses may build
 
 
@@ -469,14 +470,25 @@ class LeastSquaresPart:
         r = self.term.residuals(t)
         constant = self.term.affine and self.term.needs <= {"inputs"}  # J_z is the same at every point
         if constant and self._model is not None:
-            JzT, GN = self._model
+            JzT, (rows, cols, data) = self._model
         else:
-            Jz = sp.csr_matrix(p.chain(t, self.term.jacobian(t)))
-            JzT, GN = Jz.T.tocsr(), (2.0 * w * (Jz.T @ Jz)).tocoo()
+            Jz = p.chain(t, self.term.jacobian(t))
+            if p.n_vars <= DENSE_USER_MODEL:
+                # small problems: NumPy's dense product beats SciPy's sparse one (whose per-call
+                # overhead was most of an N = 3 step); entries of followers no residual couples
+                # are exact zeros, so the nonzeros stay in the block pattern
+                JzT = np.ascontiguousarray((Jz.toarray() if sp.issparse(Jz) else np.asarray(Jz, dtype=float)).T)
+                GN = 2.0 * w * (JzT @ JzT.T)
+                rows, cols = np.nonzero(GN)
+                data = GN[rows, cols]
+            else:
+                Jz = sp.csr_matrix(Jz)
+                JzT, GN = Jz.T.tocsr(), (2.0 * w * (Jz.T @ Jz)).tocoo()
+                rows, cols, data = GN.row, GN.col, GN.data
             if constant:
-                self._model = (JzT, GN)
+                self._model = (JzT, (rows, cols, data))
         g += 2.0 * w * (JzT @ r)
-        _block_scatter(H.layout, GN.row, GN.col, GN.data, H)
+        _block_scatter(H.layout, rows, cols, data, H)
 
 
 class PairPart:
