@@ -131,6 +131,9 @@ def test_messages_round_trip_and_bad_bytes_are_refused():
             Message.decode(bad)
     share = Message(1, 0, 0, "share", 0.0, {"to2": np.zeros((3, 2)), "to4": np.ones((3, 2))})
     assert set(share.for_recipient(4).arrays) == {"to4"}
+    # a message's size does not depend on the residual's digits (byte counts stay reproducible)
+    sizes = {len(Message(3, 17, 4, "plan", r, m.arrays).encode()) for r in (0.0, 0.1, 1 / 3, -2.5e-300, np.inf)}
+    assert len(sizes) == 1 and Message.decode(Message(3, 17, 4, "plan", 1 / 3).encode()).residual == 1 / 3
 
 
 def test_link_losses_are_seeded_per_message_and_at_the_given_rate():

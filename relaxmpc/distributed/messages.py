@@ -1,8 +1,10 @@
 """What the robots send each other, and how it is put on the wire.
 
-A :class:`Message` is a small JSON header (sender, sample, round, phase, residual, array shapes)
-followed by the arrays' float64 bytes. Decoding is bounded and checks every shape: a message from
-the network is data, never code (no pickle).
+A :class:`Message` is the header's length (uint32), the residual (float64), a small JSON header
+(sender, sample, round, phase, array shapes), then the arrays' float64 bytes, all little-endian.
+The residual travels as 8 bytes, not as text, so that a message's size does not depend on its
+digits (the byte counts of a run are then the same whatever the floating-point noise). Decoding
+is bounded and checks every shape: a message from the network is data, never code (no pickle).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from ..errors import InvalidInputError
 
 MAX_MESSAGE_BYTES = 1 << 22
 """The largest message accepted from a transport (4 MiB)."""
-_HEADER = struct.Struct("<I")
+_HEADER = struct.Struct("<Id")  # the JSON header's length, the residual
 
 
 @dataclass(frozen=True)
@@ -61,9 +63,8 @@ class Message:
         """The bytes sent on the wire."""
         arrays = {k: np.ascontiguousarray(v, dtype="<f8") for k, v in self.arrays.items()}
         header = json.dumps({"sender": self.sender, "sample": self.sample, "round": self.round, "phase": self.phase,
-                             "residual": float(self.residual),
                              "arrays": [[k, list(a.shape)] for k, a in arrays.items()]}).encode()
-        return _HEADER.pack(len(header)) + header + b"".join(a.tobytes() for a in arrays.values())
+        return _HEADER.pack(len(header), float(self.residual)) + header + b"".join(a.tobytes() for a in arrays.values())
 
     @classmethod
     def decode(cls, data: bytes) -> Message:
@@ -72,13 +73,13 @@ class Message:
         data = bytes(data)
         if len(data) > MAX_MESSAGE_BYTES or len(data) < _HEADER.size:
             raise InvalidInputError("message", f"has {len(data)} bytes (at most {MAX_MESSAGE_BYTES})")
-        (n,) = _HEADER.unpack_from(data)
+        n, residual = _HEADER.unpack_from(data)
         if n > len(data) - _HEADER.size:
             raise InvalidInputError("message", "header longer than the message")
         try:
             head = json.loads(data[_HEADER.size:_HEADER.size + n])
             sender, sample, round_ = int(head["sender"]), int(head["sample"]), int(head["round"])
-            phase, residual, shapes = str(head["phase"]), float(head["residual"]), head["arrays"]
+            phase, shapes = str(head["phase"]), head["arrays"]
         except (ValueError, KeyError, TypeError):
             raise InvalidInputError("message", "unreadable header") from None
         arrays, offset = {}, _HEADER.size + n
