@@ -34,7 +34,8 @@ _NAMES = {
     "relaxmpc.solvers": ("METHODS", "Method", "SolveRequest", "register_method", "solve"),
     "relaxmpc.solvers.result": ("STATUSES", "SolveResult"),
     "relaxmpc.modelling.terms": ("COSTS", "AbsoluteTracking", "BearingTracking", "CentroidTracking", "CostTerm",
-                                 "DistanceTracking", "InputMagnitude", "InputRate", "LeastSquaresCost",
+                                 "DistanceTracking", "InputMagnitude", "InputRate", "L1Cost", "L1Effort", "L1Term",
+                                 "LeastSquaresCost",
                                  "LeastSquaresTerm", "PairTerm", "SmoothCost", "SmoothTerm", "TermGradient",
                                  "TermJacobian"),
 }

@@ -53,8 +53,11 @@ def stationarity_residual(problem, inputs, active_tol: float = 1e-5) -> float:
     ``max(1, ||∇J||_inf)``: zero at a KKT point (the projected gradient).
 
     Constraints within ``active_tol`` of their bound count as active: solvers stop up to ~1e-6
-    inside a bound (SCP's step tolerance), where the multiplier is still needed.
+    inside a bound (SCP's step tolerance), where the multiplier is still needed. NaN for a problem
+    with an l1 term (J has no gradient where a residual is zero).
     """
+    if any(term.form == "l1" for term in problem.costs):
+        return float("nan")  # J is nonsmooth: no gradient to project
     grad = np.asarray(problem.gradient(np.asarray(inputs, dtype=float))).reshape(-1)
     G = constraint_gradients(problem, inputs, active_tol)
     if len(G) == 0:

@@ -92,6 +92,7 @@ class Program:
         entries = []  # (kind, a, b, weight, p0, p1)
         w_rate = w_mag = 0.0
         self.user_costs = []
+        self.l1_parts = []  # l1 terms: slack rows in the step QP (L1Part)
         for term in p.costs:
             base = _builtin(term, (T.DistanceTracking, T.BearingTracking, T.AbsoluteTracking, T.CentroidTracking,
                                    T.InputRate, T.InputMagnitude), _COST_METHODS)
@@ -113,6 +114,8 @@ class Program:
                 w_mag += term.weight
             elif isinstance(term, T.PairTerm) and _builtin(term, (T.PairTerm,), _COST_METHODS) is T.PairTerm:
                 self.user_costs.append(PairPart(self, term))
+            elif isinstance(term, T.L1Cost):
+                self.l1_parts.append(L1Part(self, term))
             elif isinstance(term, T.LeastSquaresCost):
                 self.user_costs.append(LeastSquaresPart(self, term))
             else:
@@ -165,7 +168,7 @@ class Program:
         self.row_width = int(max(2 * b, int(per_prow.max()) if per_prow.size else 0,
                                  int(per_irow.max()) if per_irow.size else 0))
         self.row_nnz = int(len(r) * 2 * b + per_prow.sum() + per_irow.sum())
-        self.has_rows = self.n_compiled_rows > 0 or bool(self.user_rows)
+        self.has_rows = self.n_compiled_rows > 0 or bool(self.user_rows) or bool(self.l1_parts)
         # ---------------------------------------------------------------- layout
         pairs = {(min(a, b) - 1, max(a, b) - 1) for a, b in zip(ea.tolist(), eb.tolist()) if a > 0 and b > 0}
         for part in self.user_costs:
@@ -178,7 +181,7 @@ class Program:
         self.costs = (*self._entries, slot, self.rate_weight, self.magnitude_weight)
         self.lay = (lay.zindex, lay.block_of, lay.local_of, lay.position, lay.colptr, lay.rows, lay.slot,
                     lay.structural)
-        self.compiled = not self.user_costs and not self.user_rows and kind != K.GIVEN
+        self.compiled = not self.user_costs and not self.user_rows and not self.l1_parts and kind != K.GIVEN
         self.b = nu * Nc
         self.S_shape = (Np, F, 2, self.b) if kind != K.SINGLE_INTEGRATOR else (1, 1, 2, 1)
 
@@ -255,6 +258,7 @@ class Point:
         self.P = prog.new_positions()
         self.S = prog.new_sensitivities()
         self._trajectory = None
+        self.cost_weights = np.zeros(0)  # of the last rows(): the weights of its last (l1 cost) rows
         if prog.model_kind == K.GIVEN:
             t = self.trajectory
             self.P[:] = t.positions
@@ -266,6 +270,9 @@ class Point:
         J = K.cost_value(z, self.P, prog.model, prog.costs)
         for part in prog.user_costs:
             J += part.value(self)
+        self.l1_residuals = [part.residuals(self) for part in prog.l1_parts]
+        for part, r in zip(prog.l1_parts, self.l1_residuals):
+            J += part.term.weight * float(np.sum(np.abs(r)))
         self.J = float(J)
         total, worst = 0.0, 0.0
         if prog.n_compiled_rows:
@@ -308,7 +315,10 @@ class Point:
 
     def rows(self, lo: np.ndarray, hi: np.ndarray, screen: float):
         """The constraint rows linearized at z, ``values + C δ <= 0``, leaving out those that cannot
-        come within ``screen`` of active over ``lo <= δ <= hi``: ``(C (CSR), values, origin)``."""
+        come within ``screen`` of active over ``lo <= δ <= hi``: ``(C (CSR), values, origin)``.
+
+        The l1 terms' rows come last: ``±(r + J_z δ) <= 0`` for each residual, their weights w in
+        :attr:`cost_weights` (a step QP gives their slacks the cost w, so together ``w |r + J_z δ|``)."""
         prog = self.program
         n = prog.n
         blocks_C, vals, origins = [], [], []
@@ -335,6 +345,18 @@ class Point:
             vals.append(v[keep])
             origins.append(base + np.flatnonzero(keep))
             base += v.size
+        weights = []
+        for part, r in zip(prog.l1_parts, self.l1_residuals):
+            Jr = part.jacobian(self)
+            C2 = sp.vstack([Jr, -Jr], format="csr")
+            v2 = np.concatenate([r, -r])
+            keep = _unscreened(v2, C2, lo, hi, screen)
+            blocks_C.append(C2[keep])
+            vals.append(v2[keep])
+            weights.append(np.full(int(np.count_nonzero(keep)), part.term.weight))
+            origins.append(base + np.flatnonzero(keep))
+            base += v2.size
+        self.cost_weights = np.concatenate(weights) if weights else np.zeros(0)
         if not blocks_C:
             return sp.csr_matrix((0, n)), np.zeros(0), np.zeros(0, np.int64)
         Cm = sp.vstack(blocks_C, format="csr")
@@ -602,6 +624,31 @@ class RowsPart:
         p, t = self.program.problem, point.trajectory
         Jz = sp.csr_matrix(p.chain(t, self.con.jacobian(t)))
         Jz.sum_duplicates()
+        return Jz
+
+
+class L1Part:
+    """A user or built-in l1 term: its residuals and their Jacobian chained through the
+    prediction (an affine input term's Jacobian kept)."""
+
+    def __init__(self, program: Program, term):
+        self.program, self.term = program, term
+        self._constant = None
+
+    def residuals(self, point: Point) -> np.ndarray:
+        """The residuals at the point."""
+        r = np.asarray(self.term.residuals(point.trajectory), dtype=float).reshape(-1)
+        return r
+
+    def jacobian(self, point: Point) -> sp.csr_matrix:
+        """The residuals' Jacobian in z (CSR)."""
+        if self._constant is not None:
+            return self._constant
+        p, t = self.program.problem, point.trajectory
+        Jz = sp.csr_matrix(p.chain(t, self.term.jacobian(t)))
+        Jz.sum_duplicates()
+        if self.term.affine and self.term.needs <= {"inputs"}:
+            self._constant = Jz
         return Jz
 
 

@@ -27,7 +27,8 @@ class Capabilities:
     costs : set of str, optional
         Cost-term kinds (``CostTerm.kind``); None: any term of ``forms``.
     forms : set of str
-        Term forms accepted (``"least-squares"``, ``"smooth"``).
+        Term forms accepted (``"least-squares"``, ``"smooth"``, ``"l1"``); default the two smooth
+        forms.
     constraints : set of str, optional
         Constraint kinds; None: any.
     input_sets : set of str
@@ -83,14 +84,18 @@ class Capabilities:
         if self.requires_casadi and not _has_casadi_step(model):
             out.append(f"model {model.name!r} without a CasADi step")
         for term in problem.costs:
-            if term.form not in self.forms or (self.costs is not None and term.kind not in self.costs):
+            if term.form == "l1" and "l1" not in self.forms:
+                out.append(f"{term.describe()} (nonsmooth: this method needs a smooth objective; the SCP methods "
+                           "take an l1 term exactly, by slack variables in each step QP)")
+            elif term.form not in self.forms or (self.costs is not None and term.kind not in self.costs):
                 out.append(self._because("costs", term.describe()))
         for con in problem.constraints:
             if self.constraints is not None and con.kind not in self.constraints:
                 out.append(self._because("constraints", con.describe()))
         if problem.input_set not in self.input_sets:
             out.append(self._because("input_set", f"input_set {problem.input_set!r}"))
-        if self.convex_only and not custom and not problem.is_quadratic():
+        nonsmooth = any(term.form == "l1" for term in problem.costs)
+        if self.convex_only and not custom and not nonsmooth and not problem.is_quadratic():
             out.append("a nonconvex problem (this method solves convex QPs only: affine model, affine "
                        "least-squares terms, linear constraints)")
         if self.check is not None:

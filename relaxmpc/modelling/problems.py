@@ -26,7 +26,7 @@ import scipy.sparse as sp
 
 from ..checks import array as _array
 from ..checks import positive as _positive
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, UnsupportedProblemError
 from .constraints import INPUT_SETS, Constraint, InputLimits
 from .formation import Formation, Graph
 from .models import Model, SingleIntegrator, Trajectory, applied_index, hold_matrix, integrator_sensitivity
@@ -412,6 +412,10 @@ class MPCProblem:
     def gradient(self, inputs) -> np.ndarray:
         """dJ/dU, same shape as ``inputs``."""
         shape = np.shape(inputs)
+        nonsmooth = [t.describe() for t in self.costs if t.form == "l1"]
+        if nonsmooth:
+            raise UnsupportedProblemError("gradient", [f"{d} (nonsmooth: J has no gradient where a residual is "
+                                                       "zero)" for d in nonsmooth])
         z = self._flat(inputs)
         trajectory = self.predict(z)
         g = np.zeros(self.n_vars)

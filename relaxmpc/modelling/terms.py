@@ -5,7 +5,10 @@ A term is either
 * **least-squares** (:class:`~relaxmpc.LeastSquaresCost`): ``weight * ||r(trajectory)||²`` with residuals r and
   their Jacobian. Every SCP model can use it (Gauss-Newton needs nothing more; a term may add its
   residual curvature for the Newton model), and so can IPOPT (a CasADi expression, or a callback);
-* **smooth** (:class:`~relaxmpc.SmoothCost`): a value with its gradient and, optionally, its Hessian.
+* **smooth** (:class:`~relaxmpc.SmoothCost`): a value with its gradient and, optionally, its Hessian;
+* **l1** (:class:`~relaxmpc.L1Cost`): ``weight * Σ_i |r_i(trajectory)|``, nonsmooth but convex in r. The SCP
+  methods take it exactly, by slack variables in each step QP (``s >= ±(r + J δ)``, cost
+  ``weight * Σ s``); methods that need a smooth objective refuse it by name.
 
 Derivatives are given with respect to the predicted *positions* of every robot ``(Np, N, 2)``
 (flattened ``(k, i, d)``), the follower *states* ``(Np, F, nx)`` and the *inputs* z; the problem
@@ -14,8 +17,10 @@ chains them through its prediction model (:meth:`relaxmpc.MPCProblem.position_ja
 Built in: :class:`~relaxmpc.DistanceTracking` (the paper's distance objective, SPEC §3),
 :class:`~relaxmpc.CentroidTracking` (the centroid objective), :class:`~relaxmpc.AbsoluteTracking` (Table III's
 absolute formalism: each robot at a position fixed to the leader), :class:`~relaxmpc.BearingTracking`
-(orientation of chosen edges), :class:`~relaxmpc.InputRate` and :class:`~relaxmpc.InputMagnitude`; user terms through
-:class:`~relaxmpc.LeastSquaresTerm` and :class:`~relaxmpc.SmoothTerm`, or by subclassing the two base classes.
+(orientation of chosen edges), :class:`~relaxmpc.InputRate`, :class:`~relaxmpc.InputMagnitude` and
+:class:`~relaxmpc.L1Effort` (the l1 norm of the inputs or of their changes); user terms through
+:class:`~relaxmpc.LeastSquaresTerm`, :class:`~relaxmpc.SmoothTerm` and :class:`~relaxmpc.L1Term`, or by subclassing
+the base classes.
 """
 
 from __future__ import annotations
@@ -176,6 +181,32 @@ class SmoothCost(CostTerm):
         callback).
         """
         return None
+
+
+class L1Cost(CostTerm):
+    """``weight * Σ_i |r_i(trajectory)|``; subclasses implement ``residuals`` and ``jacobian`` (as
+    :class:`LeastSquaresCost`'s).
+
+    Nonsmooth where a residual is zero, which is what makes it useful (an l1 effort leaves inputs
+    exactly at zero). The SCP methods take it exactly: each step QP gets two rows per residual,
+    ``±(r + J_z δ) <= s`` with ``s >= 0`` and cost ``weight * Σ s`` (the slack-variable form of
+    ``|r + J_z δ|``), and the trust-region test measures the true ``|r|``. Methods that need a
+    smooth objective (IPOPT, FATROP, SLSQP, the exact QP, the relaxations) refuse it by name.
+    """
+
+    form = "l1"
+
+    def residuals(self, trajectory) -> np.ndarray:
+        """The residuals r (1-D) whose absolute values the term sums."""
+        raise NotImplementedError
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        """The derivatives of ``residuals`` as a :class:`~relaxmpc.TermJacobian`."""
+        raise NotImplementedError
+
+    def value(self, trajectory) -> float:
+        """``weight * Σ |r|``."""
+        return float(self.weight * np.sum(np.abs(self.residuals(trajectory))))
 
 
 # ---------------------------------------------------------------------------- index helpers
@@ -625,6 +656,45 @@ class InputMagnitude(LeastSquaresCost):
         return params[0]
 
 
+@dataclass(frozen=True, eq=False)
+class L1Effort(L1Cost):
+    """``weight * Σ_k Σ_i |u_i(k)|`` over the control horizon (``on="inputs"``, a fuel-like effort
+    that leaves inputs exactly at zero), or the same on the increments ``Δu`` (``on="increments"``:
+    inputs that change at few steps); affine in the inputs.
+    """
+
+    weight: float = 0.01
+    on: str = "inputs"
+
+    kind = "l1-effort"
+    affine = True
+    needs = frozenset({"inputs"})
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "weight", _weight("l1-effort.weight", self.weight))
+        if self.on not in ("inputs", "increments"):
+            raise InvalidInputError("l1-effort.on", f"must be 'inputs' or 'increments', got {self.on!r}")
+
+    def structure_key(self) -> tuple:
+        return ("l1-effort", self.on)
+
+    def parameters(self) -> np.ndarray:
+        return np.array([self.weight])
+
+    def describe(self) -> str:
+        return f"cost term 'l1-effort' (on {self.on})"
+
+    def residuals(self, trajectory) -> np.ndarray:
+        source = trajectory.inputs if self.on == "inputs" else trajectory.increments
+        return np.asarray(source, dtype=float).reshape(-1).copy()
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        p = trajectory.problem
+        if self.on == "inputs":
+            return TermJacobian(inputs=sp.eye(p.n_vars, format="csr"))
+        return TermJacobian(inputs=sp.csr_matrix(p.increment_matrix))
+
+
 # ---------------------------------------------------------------------------- user terms
 @dataclass(frozen=True, eq=False)
 class LeastSquaresTerm(LeastSquaresCost):
@@ -828,8 +898,55 @@ class SmoothTerm(SmoothCost):
         return None if self.casadi_function is None else self.casadi_function(sym)
 
 
+@dataclass(frozen=True, eq=False)
+class L1Term(L1Cost):
+    """A user l1 term ``weight * Σ |r(trajectory)|`` from two functions (as
+    :class:`LeastSquaresTerm`'s): the SCP methods take it exactly by slack variables.
+
+    Parameters
+    ----------
+    residual_function : callable
+        ``residual_function(trajectory) -> r`` (1-D array).
+    jacobian_function : callable
+        ``jacobian_function(trajectory) -> TermJacobian`` (or a dict with keys ``positions``,
+        ``states``, ``inputs``).
+    weight : float
+    name : str
+        Shown in messages and results.
+    affine : bool
+        Whether the residuals are affine in positions, states and inputs.
+    """
+
+    residual_function: Callable = None  # type: ignore[assignment]
+    jacobian_function: Callable = None  # type: ignore[assignment]
+    weight: float = 1.0
+    name: str = "l1"
+    affine: bool = False
+    needs: frozenset = field(default=frozenset({"positions", "states", "inputs"}))
+
+    kind = "l1"
+
+    def __post_init__(self) -> None:
+        if not callable(self.residual_function) or not callable(self.jacobian_function):
+            raise InvalidInputError(f"{self.name}", "an l1 term needs callable residuals and jacobian")
+        object.__setattr__(self, "weight", _weight(f"{self.name}.weight", self.weight))
+
+    def describe(self) -> str:
+        return f"cost term {self.name!r} (l1)"
+
+    def parameters(self) -> np.ndarray:
+        return np.array([self.weight])
+
+    def residuals(self, trajectory) -> np.ndarray:
+        return np.asarray(self.residual_function(trajectory), dtype=float).reshape(-1)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        out = self.jacobian_function(trajectory)
+        return TermJacobian(**out) if isinstance(out, dict) else out
+
+
 COSTS: Registry = Registry("cost term")
 """Cost terms by name (configuration files build them with ``kind = NAME``)."""
 for _cls in (DistanceTracking, CentroidTracking, AbsoluteTracking, BearingTracking, InputRate, InputMagnitude,
-             LeastSquaresTerm, PairTerm, SmoothTerm):
+             LeastSquaresTerm, PairTerm, SmoothTerm, L1Effort, L1Term):
     COSTS.register(_cls.kind, _cls)

@@ -67,6 +67,8 @@ class BlockRoute:
         start = time.perf_counter()
         if qp.cones is not None:
             return self._decline(qp, start, "second-order cones")
+        if qp.cost_rows:
+            return self._decline(qp, start, "an l1 cost term's rows (never hard)")
         lay = qp.H.layout
         layt, fdiag, rdiag, kdiag, foff, roff, koff, inf, minus_inf, no_act = self._work(lay)
         H = qp.H

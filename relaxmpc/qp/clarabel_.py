@@ -25,7 +25,7 @@ def settings(clarabel):
 
 
 class ClarabelRoute:
-    """Any :class:`~relaxmpc.qp.QP` on Clarabel, on a solver built for each QP (see :meth:`solve`)."""
+    """Any :class:`~relaxmpc.qp.QP` on Clarabel, on a solver built for each QP (see its ``solve``)."""
 
     def __init__(self):
         import clarabel

@@ -1,14 +1,15 @@
 """The one QP form every route takes: the SCP step QP (and the exact QP of a convex problem) with
 its Hessian in block storage on the follower layout (``relaxmpc.evaluation.layout``)::
 
-    minimize    ½ δᵀHδ + gᵀδ  [+ Σ_r (μ s_r + ½ ε s_r²)]
+    minimize    ½ δᵀHδ + gᵀδ  [+ Σ_r (μ_r s_r + ½ ε_r s_r²)]
     subject to  lo <= δ <= hi                     (input limits ∩ trust region)
                 dlo <= Dδ <= dhi                  (rate rows; D the increment operator)
                 Cδ <= u         (hard rows), or   Cδ - s <= u,  s >= 0   (soft rows)
                 ||M_c δ + e_c|| <= ρ_c            (2-row cones: the "norm" input set)
 
-Soft rows are the linearized constraints of an SCP step with the exact (l1) penalty μ of
-:mod:`relaxmpc.solvers.step` and a slack curvature ``ε = 1e-8 max(1, μ)`` that keeps the
+Soft rows are the linearized constraints of an SCP step with the exact (l1) penalty μ_r = μ of
+:mod:`relaxmpc.solvers.step`, then the pieces ``±(r + Jδ)`` of any l1 cost term with its weight as
+μ_r (``cost_weights``), each with a slack curvature ``ε_r = 1e-8 max(1, μ_r)`` that keeps the
 problem strictly convex (every route solves this same QP). Library routes read it through
 :meth:`~relaxmpc.qp.StepQP.library_form` or :meth:`~relaxmpc.qp.StepQP.sparse_form` (with the slack
 columns); the block routes
@@ -158,6 +159,9 @@ class StepQP:
     factor : ``(diag, off)``, optional
         H's block Cholesky factor when the caller has it (the SCP model's definiteness test
         computed it): block routes then do not factor H again.
+    cost_weights : array, optional
+        The slack costs of the last rows when they are an l1 cost term's pieces (soft rows that are
+        a cost, not a constraint: never meant to hold hard); the other rows' slacks cost μ.
     """
 
     H: BlockMatrix
@@ -174,6 +178,7 @@ class StepQP:
     cones: tuple | None = None
     origin: np.ndarray | None = None
     factor: tuple | None = None
+    cost_weights: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -186,9 +191,26 @@ class StepQP:
         return 0 if self.rows is None else self.rows.shape[0]
 
     @property
+    def cost_rows(self) -> int:
+        """How many of the last rows are l1 cost rows (see ``cost_weights``)."""
+        return 0 if self.cost_weights is None else int(self.cost_weights.size)
+
+    def row_penalties(self) -> np.ndarray:
+        """Each soft row's slack cost: μ, and the l1 weights for the cost rows."""
+        m = self.n_rows
+        out = np.full(m, float(self.penalty))
+        if self.cost_rows:
+            out[m - self.cost_rows:] = self.cost_weights
+        return out
+
+    @property
     def slack_curvature(self) -> float:
-        """ε of the soft rows' slack cost."""
+        """ε of the constraint rows' slack cost."""
         return SLACK_CURVATURE * max(1.0, self.penalty)
+
+    def slack_curvatures(self) -> np.ndarray:
+        """ε of each soft row's slack: relative to its own slack cost (μ, or an l1 weight)."""
+        return SLACK_CURVATURE * np.maximum(1.0, self.row_penalties())
 
     # ---------------------------------------------------------------- evaluation
     def increments(self, x: np.ndarray) -> np.ndarray:
@@ -203,7 +225,10 @@ class StepQP:
         value = float(self.g @ x + 0.5 * x @ self.H.product(x))
         if self.n_rows and self.soft:
             s = np.maximum(0.0, self.rows @ x - self.upper)
-            value += float(self.penalty * s.sum() + 0.5 * self.slack_curvature * (s @ s))
+            if self.cost_rows:
+                value += float(self.row_penalties() @ s + 0.5 * (self.slack_curvatures() @ (s * s)))
+            else:
+                value += float(self.penalty * s.sum() + 0.5 * self.slack_curvature * (s @ s))
         return value
 
     def violation(self, x: np.ndarray) -> float:
@@ -247,13 +272,13 @@ class StepQP:
         # QP here, more than the solve on small problems)
         P = self.H.sparse()
         if slacks:
-            eps = self.slack_curvature
-            P = sp.csc_matrix((np.concatenate([P.data, np.full(slacks, eps)]),
+            eps = self.slack_curvatures()
+            P = sp.csc_matrix((np.concatenate([P.data, eps]),
                                np.concatenate([P.indices, np.arange(n, n + slacks, dtype=P.indices.dtype)]),
                                np.concatenate([P.indptr, P.indptr[-1] + np.arange(1, slacks + 1,
                                                                                   dtype=P.indptr.dtype)])),
                               shape=(n + slacks, n + slacks))
-            q = np.concatenate([q, np.full(slacks, self.penalty)])
+            q = np.concatenate([q, self.row_penalties()])
         r_parts, c_parts, v_parts, lows, ups = [], [], [], [], []
         offset = 0
         if self.dlo is not None:

@@ -61,9 +61,13 @@ class Route:
     reference: bool = False
     methods: int = 0
 
-    def unsupported(self, needs_cones: bool = False, n_vars: int = 0, has_rows: bool = False) -> list[str]:
-        """What of a problem's step QPs this route cannot solve (empty when it can)."""
+    def unsupported(self, needs_cones: bool = False, n_vars: int = 0, has_rows: bool = False,
+                    cost_rows: bool = False) -> list[str]:
+        """What of a problem's step QPs this route cannot solve (empty when it can); ``cost_rows``:
+        the problem has an l1 cost term (soft rows that are never hard)."""
         out = []
+        if cost_rows and self.soft_rows == "hard-first" and self.fallback is None:
+            out.append("an l1 cost term (its slack rows are never hard; route 'block' hands them to its fallback)")
         if needs_cones and not self.cones:
             out.append("second-order cones (input_set 'norm')")
         if has_rows and not self.general_rows:
@@ -86,10 +90,11 @@ def default_route(needs_cones: bool) -> str:
     return "clarabel" if needs_cones else "block"
 
 
-def check_route(name: str, needs_cones: bool = False, n_vars: int = 0, has_rows: bool = False) -> Route:
+def check_route(name: str, needs_cones: bool = False, n_vars: int = 0, has_rows: bool = False,
+                cost_rows: bool = False) -> Route:
     """The route called ``name``, refusing what it cannot solve."""
     route = ROUTES[name]
-    parts = route.unsupported(needs_cones, n_vars, has_rows)
+    parts = route.unsupported(needs_cones, n_vars, has_rows, cost_rows)
     if parts:
         raise UnsupportedProblemError(name, parts)
     return route

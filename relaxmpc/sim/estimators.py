@@ -92,7 +92,7 @@ class DriftEstimator(Estimator):
         d̂(t) = (1 - α) d̂(t-1) + α (p(t) - p̂(t | t-1)) / Te.
 
     The estimate enters the problem's prediction (``MPCProblem.drift``), and the leader's own
-    estimate enters the leader's roll-out (:meth:`LeaderTracker.predict`, or any leader predictor
+    estimate enters the leader's roll-out (:meth:`relaxmpc.sim.leader.LeaderTracker.predict`, or any leader predictor
     whose ``predict`` takes ``drift``), so that a constant disturbance of any robot, the leader
     included, or a constant mismatch in the leader's predicted inputs, leaves no static error: the
     disturbance-model approach of offset-free MPC (not an integral state). A leader predictor

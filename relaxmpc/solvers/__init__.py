@@ -198,7 +198,8 @@ def check_method(entry: Method, problem: MPCProblem, backend: str | None = None)
     if backend is not None:
         if not entry.uses_backend:
             raise InvalidInputError("backend", f"method {entry.name!r} does not use a QP route")
-        parts += ROUTES[backend].unsupported(problem.input_set == "norm", problem.n_vars)
+        parts += ROUTES[backend].unsupported(problem.input_set == "norm", problem.n_vars,
+                                             cost_rows=any(t.form == "l1" for t in problem.costs))
     if parts:
         raise UnsupportedProblemError(entry.name, parts)
 
@@ -309,7 +310,7 @@ def _register_builtins() -> None:
     from .scp import SCPSettings, solve_scp
     from .slsqp import SLSQPSettings, solve_slsqp
 
-    scp_caps = Capabilities()
+    scp_caps = Capabilities(forms={"least-squares", "smooth", "l1"})
     for name, preset, text in (
             ("scp", {}, "trust-region sequential convex programming (Newton QPs, convexified where indefinite), "
                         "best of 3 starts"),

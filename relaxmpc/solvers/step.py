@@ -188,14 +188,16 @@ class StructuredStep:
         lo, hi, dlo, dhi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
         evaluate.step_bounds(z, prog.previous, lb, ub, rate, radius, lo, hi, dlo, dhi)
         rows = upper = origin = None
+        cost_weights = None
         if prog.has_rows:
             rows, values, origin = point.rows(lo, hi, loop.SCREEN_TOL)
             upper = -values
+            cost_weights = point.cost_weights if point.cost_weights.size else None
             if rows.shape[0] == 0:
                 rows = upper = origin = None
         cones = cone_data(prog, z) if prog.cones else None
         return StepQP(H, g, lo, hi, dlo if prog.rate_rows else None, dhi if prog.rate_rows else None,
-                      prog.F * prog.nu, rows, upper, True, self.mu, cones, origin, factor)
+                      prog.F * prog.nu, rows, upper, True, self.mu, cones, origin, factor, cost_weights)
 
     def step(self, radius: float, feasible: bool) -> Step:
         """The step QP's solution within ``radius`` at the current point: the trial point, the
@@ -226,8 +228,13 @@ class StructuredStep:
         penalty_now = 0.0
         if qp.n_rows:
             values = -qp.upper
-            model_value += self.mu * float(np.sum(np.maximum(0.0, values + qp.rows @ delta)))
-            penalty_now = self.mu * float(np.sum(np.maximum(0.0, values)))
+            if qp.cost_rows:  # l1 cost rows: each slack at its own weight
+                weights = qp.row_penalties()
+                model_value += float(weights @ np.maximum(0.0, values + qp.rows @ delta))
+                penalty_now = float(weights @ np.maximum(0.0, values))
+            else:
+                model_value += self.mu * float(np.sum(np.maximum(0.0, values + qp.rows @ delta)))
+                penalty_now = self.mu * float(np.sum(np.maximum(0.0, values)))
         predicted = penalty_now - model_value
         self.trial, self.step0 = prog.point(z_new, self.mu, sensitivities=False), None
         return Step(z_new, float(size), predicted, self.trial.merit, out.iterations, out.solve_time)

@@ -60,7 +60,8 @@ def _copy(qp: StepQP) -> StepQP:
     arr = lambda a: None if a is None else np.array(a, dtype=float)  # noqa: E731
     cones = None if qp.cones is None else (sp.csr_matrix(qp.cones[0]).copy(), arr(qp.cones[1]), arr(qp.cones[2]))
     return StepQP(H, arr(qp.g), arr(qp.lo), arr(qp.hi), arr(qp.dlo), arr(qp.dhi), qp.width, rows, arr(qp.upper),
-                  qp.soft, qp.penalty, cones, None if qp.origin is None else np.array(qp.origin), None)
+                  qp.soft, qp.penalty, cones, None if qp.origin is None else np.array(qp.origin), None,
+                  None if getattr(qp, "cost_weights", None) is None else np.array(qp.cost_weights))
 
 
 def record(problem, family: str, source: str, method: str = "scp-local", **options) -> list[CorpusQP]:
