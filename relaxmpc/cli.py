@@ -231,12 +231,14 @@ def _sizes(text: str | None):
 
 
 def cmd_compare(args) -> int:
-    from .studies.compare import compare, parse_methods, refused, skipped, summary_table
+    from .studies.compare import compare, default_entries, parse_methods, refused, skipped, summary_table
 
-    entries = parse_methods(args.methods)
+    # no --methods: the default set, where a method that refuses an instance is left out and listed
+    entries = parse_methods(args.methods) if args.methods else None
     _check_relaxation(args.bounds)
     rows = compare(Path(args.instances), Path(args.out), entries, progress=sys.stderr.isatty(), limit=args.limit,
                    bounds=args.bounds)
+    entries = entries or default_entries()
     for t in summary_table(rows):
         print(f"{t['method']:>14} {t['backend']:>15}  reached best {t['reached_best']:6.1%}  "
               f"median gap {t['median_gap']:.1e}  time {t['sgm_time_ms']:7.2f} ms  "

@@ -101,7 +101,7 @@ def test_a_closed_loop_with_an_l1_term_runs_without_fallback_and_reports_its_j()
 
 def test_methods_that_need_a_smooth_objective_refuse_an_l1_term_by_name():
     problem = paper_problem("distance").with_costs(rm.L1Effort(weight=1.0))
-    for method in ("slsqp", "qp", "scp-relaxed", *(m for m in ("ipopt", "fatrop") if m in rm.METHODS)):
+    for method in ("slsqp", "qp", "scp-relaxed", *(m for m in ("fatrop",) if m in rm.METHODS)):
         with pytest.raises(rm.UnsupportedProblemError, match="l1-effort.*nonsmooth"):
             rm.solve(problem, method)
     with pytest.raises(rm.UnsupportedProblemError, match="l1-effort"):
@@ -115,6 +115,21 @@ def test_methods_that_need_a_smooth_objective_refuse_an_l1_term_by_name():
         rm.L1Effort(on="outputs")
     with pytest.raises(rm.InvalidInputError, match="l1-effort.weight"):
         rm.L1Effort(weight=-1)
+
+
+@pytest.mark.parametrize("kind", ["centroid", "distance"])
+def test_ipopt_takes_an_l1_term_by_slack_variables_and_agrees_with_scp(kind):
+    pytest.importorskip("casadi")
+    for on in ("inputs", "increments"):
+        problem = paper_problem(kind).with_costs(rm.L1Effort(weight=2.0, on=on))
+        scp = rm.solve(problem, "scp")
+        best = rm.solve(problem, "ipopt", starts="best")
+        here = rm.solve(problem, "ipopt", initial_guess=scp.inputs)
+        assert best.status == here.status == "optimal"
+        # the same minimum: SCP's best start is IPOPT's best of ten, and IPOPT stays at SCP's answer
+        assert best.objective == pytest.approx(scp.objective, rel=1e-8)
+        assert here.objective == pytest.approx(scp.objective, rel=1e-9)
+        assert np.allclose(here.inputs, scp.inputs, atol=1e-6)
 
 
 def test_every_library_route_gives_the_same_l1_answer():
@@ -148,6 +163,10 @@ def test_a_user_l1_term_on_positions_matches_finite_differences_and_round_trips_
     assert r.objective == pytest.approx(base.objective(z) + 0.3 * np.abs(residuals(t)).sum(), rel=1e-12)
     value, _ = _slack_reformulation_positions(base, residuals, 0.3, z)
     assert value >= r.objective - 1e-7 * abs(r.objective)
+    if "ipopt" in rm.METHODS:  # a user l1 term reaches IPOPT through a callback, with its slacks
+        here = rm.solve(problem, "ipopt", initial_guess=r.inputs)
+        assert here.status == "optimal"
+        assert here.objective == pytest.approx(r.objective, rel=1e-7)
     with pytest.raises(rm.InvalidInputError, match="costs"):
         rm.save_instance(problem, tmp_path / "x.json")
 
@@ -181,3 +200,28 @@ def test_an_l1_effort_round_trips_through_an_instance_file(tmp_path):
         (again.costs[-1].weight, again.costs[-1].on) == (2.0, "increments")
     z = np.random.default_rng(1).uniform(-1, 1, problem.n_vars)
     assert again.objective(z) == problem.objective(z)
+
+
+@pytest.mark.slow
+def test_the_default_comparison_runs_every_method_that_takes_an_l1_term_and_lists_the_rest(tmp_path, capsys):
+    import csv
+
+    from relaxmpc.cli import main
+
+    folder = tmp_path / "l1"
+    folder.mkdir()
+    problem = paper_problem("distance").with_costs(rm.L1Effort(weight=2.0))
+    rm.save_instance(problem, folder / "a.json")
+    assert main(["compare", "--instances", str(folder), "--out", str(tmp_path / "cmp")]) == 0
+    printed = capsys.readouterr().out
+    rows = list(csv.DictReader((tmp_path / "cmp" / "results.csv").open()))
+    methods = {r["method"] for r in rows}
+    takes = {m for m in rm.METHODS.names() if not rm.METHODS[m].capabilities.unsupported(problem)}
+    assert methods == takes and "scp" in methods and "slsqp" not in methods
+    for m in set(rm.METHODS.names()) - takes:
+        assert f"left out {m}:" in printed
+    for r in rows:  # every row is the problem's own J at the stored answer
+        assert r["status"] == "optimal"
+        method, _, backend = r["entry"].partition(":")
+        direct = rm.solve(problem, method, backend=backend or None)
+        assert float(r["objective"]) == pytest.approx(direct.objective, rel=1e-9)

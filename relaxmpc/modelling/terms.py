@@ -8,7 +8,8 @@ A term is either
 * **smooth** (:class:`~relaxmpc.SmoothCost`): a value with its gradient and, optionally, its Hessian;
 * **l1** (:class:`~relaxmpc.L1Cost`): ``weight * Σ_i |r_i(trajectory)|``, nonsmooth but convex in r. The SCP
   methods take it exactly, by slack variables in each step QP (``s >= ±(r + J δ)``, cost
-  ``weight * Σ s``); methods that need a smooth objective refuse it by name.
+  ``weight * Σ s``), and IPOPT by slack variables in its NLP; methods that need a smooth objective
+  refuse it by name.
 
 Derivatives are given with respect to the predicted *positions* of every robot ``(Np, N, 2)``
 (flattened ``(k, i, d)``), the follower *states* ``(Np, F, nx)`` and the *inputs* z; the problem
@@ -190,8 +191,9 @@ class L1Cost(CostTerm):
     Nonsmooth where a residual is zero, which is what makes it useful (an l1 effort leaves inputs
     exactly at zero). The SCP methods take it exactly: each step QP gets two rows per residual,
     ``±(r + J_z δ) <= s`` with ``s >= 0`` and cost ``weight * Σ s`` (the slack-variable form of
-    ``|r + J_z δ|``), and the trust-region test measures the true ``|r|``. Methods that need a
-    smooth objective (IPOPT, FATROP, SLSQP, the exact QP, the relaxations) refuse it by name.
+    ``|r + J_z δ|``), and the trust-region test measures the true ``|r|``; IPOPT takes it with
+    slack variables in its NLP. Methods that need a smooth objective (FATROP, SLSQP, the exact QP,
+    the relaxations) refuse it by name.
     """
 
     form = "l1"
@@ -199,6 +201,15 @@ class L1Cost(CostTerm):
     def residuals(self, trajectory) -> np.ndarray:
         """The residuals r (1-D) whose absolute values the term sums."""
         raise NotImplementedError
+
+    def casadi_residuals(self, sym, params):
+        """The residuals as a CasADi expression (None: IPOPT evaluates them through a callback);
+        IPOPT takes the term by slack variables too (``-s <= r <= s``, cost ``weight * Σ s``)."""
+        return None
+
+    def casadi_weight(self, params):
+        """The term's weight as read from the CasADi parameter vector (its first parameter)."""
+        return params[0]
 
     def jacobian(self, trajectory) -> TermJacobian:
         """The derivatives of ``residuals`` as a :class:`~relaxmpc.TermJacobian`."""
@@ -693,6 +704,9 @@ class L1Effort(L1Cost):
         if self.on == "inputs":
             return TermJacobian(inputs=sp.eye(p.n_vars, format="csr"))
         return TermJacobian(inputs=sp.csr_matrix(p.increment_matrix))
+
+    def casadi_residuals(self, sym, params):
+        return sym.inputs if self.on == "inputs" else sym.increments
 
 
 # ---------------------------------------------------------------------------- user terms

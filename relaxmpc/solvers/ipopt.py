@@ -41,7 +41,9 @@ def _smooth_terms_have_expressions(problem) -> list[str]:
     return out
 
 
-IPOPT_CAPABILITIES = Capabilities(requires_casadi=True, check=_smooth_terms_have_expressions)
+IPOPT_CAPABILITIES = Capabilities(requires_casadi=True, forms={"least-squares", "smooth", "l1"},
+                                  check=_smooth_terms_have_expressions)
+"""l1 terms by slack variables in the NLP (:mod:`relaxmpc.solvers.nlp`)."""
 
 
 @dataclass(frozen=True)
@@ -96,8 +98,10 @@ def raw_call(problem, z0: np.ndarray, tol: float = 1e-8, max_iterations: int = 3
     p = nlp.parameters(problem)
     solver = built.solver
 
+    x0 = nlp.start(problem, z0)
+
     def call():
-        return solver(x0=z0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        return solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
 
     call.solver = solver
     return call
@@ -106,10 +110,10 @@ def raw_call(problem, z0: np.ndarray, tol: float = 1e-8, max_iterations: int = 3
 def _one_start(built, problem, z0, p, bounds_, deadline=math.inf):
     lbx, ubx, lbg, ubg = bounds_
     start = time.perf_counter()
-    out = built.solver(x0=z0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    out = built.solver(x0=nlp.start(problem, z0), p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     elapsed = time.perf_counter() - start
     stats = built.solver.stats()
-    z = np.array(out["x"]).reshape(-1)
+    z = nlp.inputs(problem, out["x"])
     status = IPOPT_STATUS.get(stats["return_status"], "solver_error")
     message = stats["return_status"]
     if message == "User_Requested_Stop" and time.perf_counter() > deadline:  # the deadline callback

@@ -5,6 +5,9 @@ Hessian).
 
 The NLP is built once per problem structure with all data as parameters
 ``p = [P0, u_prev_F, u_L, Te, drift, follower states, term parameters..., constraint parameters...]``.
+Its variables are ``x = (z, s)``: the inputs z, then one slack per residual of each l1 term, which
+enters as ``weight * Σ s`` with the rows ``r - s <= 0`` and ``-r - s <= 0`` after the constraints
+(:func:`start` and :func:`inputs` convert between z and x).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import scipy.sparse as sp
 from ..errors import SolverNotFoundError
 from ..modelling.constraints import InputLimits
 from ..modelling.models import SingleIntegrator, applied_index, integrator_sensitivity
-from ..modelling.terms import LeastSquaresCost, SmoothCost
+from ..modelling.terms import L1Cost, LeastSquaresCost, SmoothCost
 
 
 def casadi():
@@ -246,11 +249,39 @@ def bounds(problem):
         else:
             lbg.append(np.full(n, -np.inf))
             ubg.append(np.concatenate(lim.cone_limits(problem)) ** 2)
-    for size in _constraint_sizes(problem):
+    for size in _constraint_sizes(problem) + [2 * m for m in _l1_sizes(problem)]:
         lbg.append(np.full(size, -np.inf))
         ubg.append(np.zeros(size))
+    slacks = sum(_l1_sizes(problem))
+    if slacks:
+        lbx = np.concatenate([lbx, np.zeros(slacks)])
+        ubx = np.concatenate([ubx, np.full(slacks, np.inf)])
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0)  # noqa: E731
     return lbx, ubx, cat(lbg), cat(ubg)
+
+
+def _l1_sizes(problem) -> list[int]:
+    """The number of residuals of each l1 term (one slack each)."""
+    terms = [t for t in problem.costs if isinstance(t, L1Cost)]
+    if not terms:
+        return []
+    t = problem.predict(np.zeros(problem.n_vars))
+    return [len(term.residuals(t)) for term in terms]
+
+
+def start(problem, z0: np.ndarray) -> np.ndarray:
+    """The NLP's x from inputs z0: the l1 slacks at ``|r(z0)|`` (their least feasible values)."""
+    z0 = np.asarray(z0, dtype=float).reshape(-1)
+    terms = [t for t in problem.costs if isinstance(t, L1Cost)]
+    if not terms:
+        return z0
+    t = problem.predict(z0)
+    return np.concatenate([z0] + [np.abs(np.asarray(term.residuals(t), dtype=float).reshape(-1)) for term in terms])
+
+
+def inputs(problem, x) -> np.ndarray:
+    """The inputs z of an NLP solution x."""
+    return np.array(x, dtype=float).reshape(-1)[: problem.n_vars]
 
 
 def _constraint_sizes(problem) -> list[int]:
@@ -409,11 +440,22 @@ def _formulate(problem, Sym, allow_callbacks: bool):
         return cb(z)
 
     J = 0
+    slacks, l1_rows = [], []
     for index, term in enumerate(problem.costs):
         size = len(term.parameters())
         params = p[offset:offset + size]
         offset += size
-        if isinstance(term, LeastSquaresCost):
+        if isinstance(term, L1Cost):  # by slack variables: -s <= r <= s, cost w Σ s
+            expr = term.casadi_residuals(sym, params)
+            m = len(term.residuals(problem.predict(np.zeros(n))))
+            if expr is None:
+                fn, jac = _term_residuals(term)
+                expr = callback(f"term{index}", fn, jac, m)
+            s = Sym.sym(f"s{index}", m)
+            slacks.append(s)
+            J = J + term.casadi_weight(params) * ca.sum1(s)
+            l1_rows.append(ca.vertcat(expr - s, -expr - s))
+        elif isinstance(term, LeastSquaresCost):
             expr = term.casadi_residuals(sym, params)
             weight = term.casadi_weight(params) if hasattr(term, "casadi_weight") else term.weight
             if expr is None:
@@ -441,5 +483,7 @@ def _formulate(problem, Sym, allow_callbacks: bool):
             fn, jac = _constraint_values(con)
             expr = callback(f"constraint{index}", fn, jac, len(con.values(problem.predict(np.zeros(n)))))
         g.append(expr)
-    nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g) if g else Sym(0, 1)}
+    g += l1_rows
+    x = ca.vertcat(z, *slacks) if slacks else z
+    nlp = {"x": x, "p": p, "f": J, "g": ca.vertcat(*g) if g else Sym(0, 1)}
     return nlp, callbacks

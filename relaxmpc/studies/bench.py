@@ -84,7 +84,7 @@ class _RawResult:
 
     def __init__(self, problem, out, solver):
         stats = solver.stats()
-        self.objective = problem.objective(np.array(out["x"]).reshape(-1))
+        self.objective = problem.objective(np.array(out["x"]).reshape(-1)[: problem.n_vars])
         self.iterations = int(stats["iter_count"])
         self.solver = "ipopt (raw CasADi call)"
 

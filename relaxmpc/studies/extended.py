@@ -207,7 +207,7 @@ def measure(problem, repeats: int, have_casadi: bool) -> dict:
 
         call = ipopt.raw_call(problem, z0.reshape(-1), tol=1e-8)
         t_ipopt, res = _best(call, max(1, repeats // 3))
-        z = np.array(res["x"]).reshape(-1)
+        z = np.array(res["x"]).reshape(-1)[: problem.n_vars]
         out.update(ipopt_s=t_ipopt, ipopt_J=problem.objective(z) if problem.constraint_violation(z) <= 1e-6
                    else math.nan)
     return out

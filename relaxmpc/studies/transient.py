@@ -165,7 +165,7 @@ def _measure(problem, entries, repeats: int) -> dict:
             results[name] = (math.nan, math.nan, f"refused: {exc}"[:80], 0, label)
             continue
         if name == "ipopt-raw":
-            z = np.array(out["x"]).reshape(-1)
+            z = np.array(out["x"]).reshape(-1)[: problem.n_vars]
             stats = call.solver.stats()
             status = "optimal" if stats["success"] else stats["return_status"]
             results[name] = (seconds, problem.objective(z), status, int(stats["iter_count"]), label)
