@@ -22,6 +22,8 @@ ROUTE_OF_PATH = {chain.CLOSED_FORM: "block-activeset", chain.ACTIVE_SET: "block-
                  chain.DUAL: "block-dual", chain.INTERIOR_POLISHED: "block-ipm", chain.INTERIOR: "block-ipm"}
 
 
+SKIP_AFTER = 2  # consecutive declines from violated soft rows after which the fallback goes first
+
 _NO_ROWS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
             np.zeros(0, np.int8))
 
@@ -44,11 +46,13 @@ class BlockRoute:
         self.ract_by_origin: dict = {}
         self.work = None
         self.fallback_store: dict = {}
+        self.declined = 0  # consecutive QPs with violated soft rows this route declined
 
     def reset(self) -> None:
         """Forget the previous QP's working set (a new SCP run starts without a prediction)."""
         self.act = None
         self.ract_by_origin = {}
+        self.declined = 0
 
     def _work(self, layout):
         if self.work is None or self.work[0] is not layout:
@@ -69,6 +73,13 @@ class BlockRoute:
             return self._decline(qp, start, "second-order cones")
         if qp.cost_rows:
             return self._decline(qp, start, "an l1 cost term's rows (never hard)")
+        violated = qp.n_rows > 0 and qp.soft and bool(np.any(qp.upper < 0.0))
+        if not violated:
+            self.declined = 0
+        elif self.declined >= SKIP_AFTER and self.fallback is not None:
+            # the last QPs from violated rows had no hard solution the penalty QP shares: while
+            # the rows stay violated, the fallback takes them without a compiled attempt
+            return self._decline(qp, start, "violated soft rows, as in the previous QPs", count=False)
         lay = qp.H.layout
         layt, fdiag, rdiag, kdiag, foff, roff, koff, inf, minus_inf, no_act = self._work(lay)
         H = qp.H
@@ -95,17 +106,21 @@ class BlockRoute:
             rind, ridx, rdat, ru, act, ract, has_act, rdiag, roff, kdiag, koff, self.methods, chain.DUAL_MAX_VARS,
             True)
         if path == chain.FAILED:
-            return self._decline(qp, start, "every compiled method failed", faces + its)
+            return self._decline(qp, start, "every compiled method failed", faces + its, count=violated)
         if nr and qp.soft and (path == chain.INTERIOR or np.any(rmult > qp.penalty * (1 + 1e-9))):
-            return self._decline(qp, start, "the soft rows' hard solution is not the penalty QP's", faces + its)
+            return self._decline(qp, start, "the soft rows' hard solution is not the penalty QP's", faces + its,
+                                 count=violated)
+        self.declined = 0
         self.act = None if path == chain.CLOSED_FORM else act2
         if nr:
             self.ract_by_origin = {int(o): int(a) for o, a in zip(origin, ract2) if a}
         wall = time.perf_counter() - start
         return QPResult(step, "optimal", int(faces + its), wall, wall_time=wall, route=ROUTE_OF_PATH[path])
 
-    def _decline(self, qp: StepQP, start: float, why: str, iterations: int = 0) -> QPResult:
+    def _decline(self, qp: StepQP, start: float, why: str, iterations: int = 0, count: bool = False) -> QPResult:
         self.act = None
+        if count:
+            self.declined += 1
         if self.fallback is None:
             wall = time.perf_counter() - start
             return QPResult(None, "solver_error", iterations, wall, f"{self.name} declined: {why}", wall_time=wall,
