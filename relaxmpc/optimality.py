@@ -56,7 +56,7 @@ def stationarity_residual(problem, inputs, active_tol: float = 1e-5) -> float:
     inside a bound (SCP's step tolerance), where the multiplier is still needed. NaN for a problem
     with an l1 term (J has no gradient where a residual is zero).
     """
-    if any(term.form == "l1" for term in problem.costs):
+    if problem.nonsmooth_terms():
         return float("nan")  # J is nonsmooth: no gradient to project
     grad = np.asarray(problem.gradient(np.asarray(inputs, dtype=float))).reshape(-1)
     G = constraint_gradients(problem, inputs, active_tol)

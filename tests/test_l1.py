@@ -41,7 +41,8 @@ def test_a_convex_problem_with_an_l1_term_matches_cvxpy_norm1(weight, on):
         assert r.objective == pytest.approx(ref.value, rel=1e-8)
         assert np.allclose(r.inputs.reshape(-1), z.value, atol=1e-6)
     # the l1 term leaves entries exactly at zero (a smooth stand-in would not)
-    src = r.inputs.reshape(-1) if on == "inputs" else base.increment_matrix @ r.inputs.reshape(-1) - base.increment_offset
+    z_opt = r.inputs.reshape(-1)
+    src = z_opt if on == "inputs" else base.increment_matrix @ z_opt - base.increment_offset
     assert np.sum(np.abs(src) < 1e-9) >= 4
 
 

@@ -26,12 +26,9 @@ The paper's problem is not a special case: it is the sum of its terms.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import InvalidInputError
 from ..kernels import evaluate as K
 from ..modelling import constraints as C
 from ..modelling import models as M
@@ -501,7 +498,7 @@ class LeastSquaresPart:
                 # small problems: NumPy's dense products beat SciPy's sparse ones (whose per-call
                 # overhead was most of an N = 3 step); entries of followers no residual couples
                 # are exact zeros, so the nonzeros stay in the block pattern
-                JzT = np.ascontiguousarray(_dense_chain(p, t, self.term.jacobian(t)).T)
+                JzT = np.ascontiguousarray(p.chain(t, self.term.jacobian(t), dense=True).T)
                 GN = 2.0 * w * (JzT @ JzT.T)
                 rows, cols = np.nonzero(GN)
                 data = GN[rows, cols]
@@ -513,43 +510,6 @@ class LeastSquaresPart:
                 self._model = (JzT, (rows, cols, data))
         g += 2.0 * w * (JzT @ r)
         _block_scatter(H.layout, rows, cols, data, H)
-
-
-def _dense_chain(problem, trajectory, jac) -> np.ndarray:
-    """``problem.chain`` as a dense array, for small problems: one sparse-times-dense product per
-    part (the single integrator's position Jacobian kept dense per shape)."""
-    if isinstance(jac, dict):
-        jac = T.TermJacobian(**jac)
-    out = None
-    if jac.positions is not None:
-        if type(problem.model) is M.SingleIntegrator:
-            Pz = _dense_integrator(problem.n_robots, problem.prediction_horizon, problem.control_horizon,
-                                   float(problem.sample_time))
-        else:
-            Pz = trajectory.position_jacobian().toarray()
-        out = _times(jac.positions, Pz)
-    if jac.states is not None:
-        part = _times(jac.states, trajectory.state_jacobian().toarray())
-        out = part if out is None else out + part
-    if jac.inputs is not None:
-        part = jac.inputs.toarray() if sp.issparse(jac.inputs) else np.asarray(jac.inputs, dtype=float)
-        out = part if out is None else out + part
-    if out is None:
-        raise InvalidInputError("jacobian", "a term returned an empty Jacobian")
-    return np.asarray(out, dtype=float)
-
-
-def _times(A, B: np.ndarray) -> np.ndarray:
-    return np.asarray(A @ B) if sp.issparse(A) else np.asarray(A, dtype=float) @ B
-
-
-@lru_cache(maxsize=64)
-def _dense_integrator(N: int, Np: int, Nc: int, Te: float) -> np.ndarray:
-    from ..modelling.problems import _integrator_positions
-
-    out = _integrator_positions(N, Np, Nc, Te).toarray()
-    out.flags.writeable = False
-    return out
 
 
 class PairPart:
@@ -660,10 +620,14 @@ class RowsPart:
 
     def jacobian(self, point: Point) -> sp.csr_matrix:
         """The values' Jacobian in z (CSR)."""
-        p, t = self.program.problem, point.trajectory
-        Jz = sp.csr_matrix(p.chain(t, self.con.jacobian(t)))
-        Jz.sum_duplicates()
-        return Jz
+        return _chained(self.program.problem, point.trajectory, self.con.jacobian)
+
+
+def _chained(problem, trajectory, jacobian) -> sp.csr_matrix:
+    """``jacobian(trajectory)`` chained to d / dz, as CSR without duplicate entries."""
+    Jz = problem.chain(trajectory, jacobian(trajectory))
+    Jz.sum_duplicates()
+    return Jz
 
 
 class L1Part:
@@ -676,16 +640,13 @@ class L1Part:
 
     def residuals(self, point: Point) -> np.ndarray:
         """The residuals at the point."""
-        r = np.asarray(self.term.residuals(point.trajectory), dtype=float).reshape(-1)
-        return r
+        return np.asarray(self.term.residuals(point.trajectory), dtype=float).reshape(-1)
 
     def jacobian(self, point: Point) -> sp.csr_matrix:
         """The residuals' Jacobian in z (CSR)."""
         if self._constant is not None:
             return self._constant
-        p, t = self.program.problem, point.trajectory
-        Jz = sp.csr_matrix(p.chain(t, self.term.jacobian(t)))
-        Jz.sum_duplicates()
+        Jz = _chained(self.program.problem, point.trajectory, self.term.jacobian)
         if self.term.affine and self.term.needs <= {"inputs"}:
             self._constant = Jz
         return Jz

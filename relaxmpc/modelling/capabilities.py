@@ -94,8 +94,7 @@ class Capabilities:
                 out.append(self._because("constraints", con.describe()))
         if problem.input_set not in self.input_sets:
             out.append(self._because("input_set", f"input_set {problem.input_set!r}"))
-        nonsmooth = any(term.form == "l1" for term in problem.costs)
-        if self.convex_only and not custom and not nonsmooth and not problem.is_quadratic():
+        if self.convex_only and not custom and not problem.nonsmooth_terms() and not problem.is_quadratic():
             out.append("a nonconvex problem (this method solves convex QPs only: affine model, affine "
                        "least-squares terms, linear constraints)")
         if self.check is not None:

@@ -376,20 +376,42 @@ class MPCProblem:
         E = _follower_rows(self.n_robots, self.prediction_horizon, self.model.state_dim)
         return sp.csr_matrix(E @ trajectory.state_jacobian())
 
-    def chain(self, trajectory: Trajectory, jac: TermJacobian):
-        """A :class:`~relaxmpc.modelling.terms.TermJacobian` as ``d / dz`` (CSR)."""
+    def chain(self, trajectory: Trajectory, jac: TermJacobian, dense: bool = False):
+        """A :class:`~relaxmpc.modelling.terms.TermJacobian` as ``d / dz``: CSR, or with ``dense`` a
+        NumPy array from one sparse-times-dense product per part (small problems: SciPy's per-call
+        overhead then dominates; the single integrator's position Jacobian is kept dense per shape)."""
+        if dense:
+            def times(A, B):
+                return np.asarray(A @ B) if sp.issparse(A) else np.asarray(A, dtype=float) @ B
+
+            def positions():
+                if isinstance(self.model, SingleIntegrator):
+                    return _dense_integrator_positions(self.n_robots, self.prediction_horizon,
+                                                       self.control_horizon, self.sample_time)
+                return trajectory.position_jacobian().toarray()
+
+            def states():
+                return trajectory.state_jacobian().toarray()
+
+            def own(A):
+                return A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)
+        else:
+            def times(A, B):
+                return sp.csr_matrix(A) @ B
+
+            positions, states, own = trajectory.position_jacobian, trajectory.state_jacobian, sp.csr_matrix
         out = None
         if jac.positions is not None:
-            out = sp.csr_matrix(jac.positions) @ trajectory.position_jacobian()
+            out = times(jac.positions, positions())
         if jac.states is not None:
-            part = sp.csr_matrix(jac.states) @ trajectory.state_jacobian()
+            part = times(jac.states, states())
             out = part if out is None else out + part
         if jac.inputs is not None:
-            part = sp.csr_matrix(jac.inputs)
+            part = own(jac.inputs)
             out = part if out is None else out + part
         if out is None:
             raise InvalidInputError("jacobian", "a term returned an empty Jacobian")
-        return sp.csr_matrix(out)
+        return np.asarray(out, dtype=float) if dense else sp.csr_matrix(out)
 
     # ------------------------------------------------------------------ objective
     def residual_blocks(self, trajectory: Trajectory, jacobians: bool = True) -> list:
@@ -412,10 +434,9 @@ class MPCProblem:
     def gradient(self, inputs) -> np.ndarray:
         """dJ/dU, same shape as ``inputs``."""
         shape = np.shape(inputs)
-        nonsmooth = [t.describe() for t in self.costs if t.form == "l1"]
-        if nonsmooth:
-            raise UnsupportedProblemError("gradient", [f"{d} (nonsmooth: J has no gradient where a residual is "
-                                                       "zero)" for d in nonsmooth])
+        if self.nonsmooth_terms():
+            raise UnsupportedProblemError("gradient", [f"{t.describe()} (nonsmooth: J has no gradient where a "
+                                                       "residual is zero)" for t in self.nonsmooth_terms()])
         z = self._flat(inputs)
         trajectory = self.predict(z)
         g = np.zeros(self.n_vars)
@@ -565,6 +586,10 @@ class MPCProblem:
         """Everything that fixes the structure of the optimization problem (not its data)."""
         return self._shape_key
 
+    def nonsmooth_terms(self) -> tuple:
+        """The cost terms of form ``"l1"`` (J has no gradient where one of their residuals is zero)."""
+        return tuple(t for t in self.costs if t.form == "l1")
+
     def is_quadratic(self) -> bool:
         """Whether the problem is a convex QP: affine model, affine least-squares terms and
         constraints linear in the inputs."""
@@ -618,6 +643,13 @@ def _overridden(cls) -> tuple:
 def _integrator_positions(N: int, Np: int, Nc: int, sample_time: float) -> sp.csr_matrix:
     out = sp.csr_matrix(_follower_rows(N, Np, 2) @ integrator_sensitivity(Np, Nc, N - 1, sample_time))
     out.sort_indices()
+    return out
+
+
+@lru_cache(maxsize=64)
+def _dense_integrator_positions(N: int, Np: int, Nc: int, sample_time: float) -> np.ndarray:
+    out = _integrator_positions(N, Np, Nc, sample_time).toarray()
+    out.flags.writeable = False
     return out
 
 

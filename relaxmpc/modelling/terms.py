@@ -710,8 +710,28 @@ class L1Effort(L1Cost):
 
 
 # ---------------------------------------------------------------------------- user terms
+class _FromFunctions:
+    """What a user term given by ``residual_function`` and ``jacobian_function`` shares (the
+    least-squares and the l1 one): their check, the weight's check, and their evaluation."""
+
+    def _check_functions(self, what: str) -> None:
+        if not callable(self.residual_function) or not callable(self.jacobian_function):
+            raise InvalidInputError(f"{self.name}", f"{what} needs callable residuals and jacobian")
+        object.__setattr__(self, "weight", _weight(f"{self.name}.weight", self.weight))
+
+    def parameters(self) -> np.ndarray:
+        return np.array([self.weight])
+
+    def residuals(self, trajectory) -> np.ndarray:
+        return np.asarray(self.residual_function(trajectory), dtype=float).reshape(-1)
+
+    def jacobian(self, trajectory) -> TermJacobian:
+        out = self.jacobian_function(trajectory)
+        return TermJacobian(**out) if isinstance(out, dict) else out
+
+
 @dataclass(frozen=True, eq=False)
-class LeastSquaresTerm(LeastSquaresCost):
+class LeastSquaresTerm(_FromFunctions, LeastSquaresCost):
     """A user least-squares term from two functions.
 
     Parameters
@@ -743,25 +763,13 @@ class LeastSquaresTerm(LeastSquaresCost):
     kind = "least-squares"
 
     def __post_init__(self) -> None:
-        if not callable(self.residual_function) or not callable(self.jacobian_function):
-            raise InvalidInputError(f"{self.name}", "a least-squares term needs callable residuals and jacobian")
-        object.__setattr__(self, "weight", _weight(f"{self.name}.weight", self.weight))
+        self._check_functions("a least-squares term")
 
     def describe(self) -> str:
         return f"cost term {self.name!r}"
 
     def structure_key(self) -> tuple:
         return ("least-squares", id(self))
-
-    def parameters(self) -> np.ndarray:
-        return np.array([self.weight])
-
-    def residuals(self, trajectory) -> np.ndarray:
-        return np.asarray(self.residual_function(trajectory), dtype=float).reshape(-1)
-
-    def jacobian(self, trajectory) -> TermJacobian:
-        out = self.jacobian_function(trajectory)
-        return TermJacobian(**out) if isinstance(out, dict) else out
 
     def casadi_residuals(self, sym, params):
         return None if self.casadi_function is None else self.casadi_function(sym)
@@ -913,7 +921,7 @@ class SmoothTerm(SmoothCost):
 
 
 @dataclass(frozen=True, eq=False)
-class L1Term(L1Cost):
+class L1Term(_FromFunctions, L1Cost):
     """A user l1 term ``weight * Σ |r(trajectory)|`` from two functions (as
     :class:`LeastSquaresTerm`'s): the SCP methods take it exactly by slack variables.
 
@@ -941,22 +949,10 @@ class L1Term(L1Cost):
     kind = "l1"
 
     def __post_init__(self) -> None:
-        if not callable(self.residual_function) or not callable(self.jacobian_function):
-            raise InvalidInputError(f"{self.name}", "an l1 term needs callable residuals and jacobian")
-        object.__setattr__(self, "weight", _weight(f"{self.name}.weight", self.weight))
+        self._check_functions("an l1 term")
 
     def describe(self) -> str:
         return f"cost term {self.name!r} (l1)"
-
-    def parameters(self) -> np.ndarray:
-        return np.array([self.weight])
-
-    def residuals(self, trajectory) -> np.ndarray:
-        return np.asarray(self.residual_function(trajectory), dtype=float).reshape(-1)
-
-    def jacobian(self, trajectory) -> TermJacobian:
-        out = self.jacobian_function(trajectory)
-        return TermJacobian(**out) if isinstance(out, dict) else out
 
 
 COSTS: Registry = Registry("cost term")

@@ -212,6 +212,15 @@ class StepQP:
         """ε of each soft row's slack: relative to its own slack cost (μ, or an l1 weight)."""
         return SLACK_CURVATURE * np.maximum(1.0, self.row_penalties())
 
+    def slack_cost(self, s: np.ndarray, curvature: bool = False) -> float:
+        """``Σ_r μ_r s_r`` of the soft rows' slacks ``s >= 0`` (with ``curvature``, plus
+        ``½ Σ_r ε_r s_r²``); without cost rows as ``μ Σ s``, the same rounding as a scalar penalty."""
+        if self.cost_rows:
+            value = float(self.row_penalties() @ s)
+            return value + (0.5 * float(self.slack_curvatures() @ (s * s)) if curvature else 0.0)
+        value = float(self.penalty * s.sum())
+        return value + (0.5 * self.slack_curvature * float(s @ s) if curvature else 0.0)
+
     # ---------------------------------------------------------------- evaluation
     def increments(self, x: np.ndarray) -> np.ndarray:
         """``D x``."""
@@ -224,11 +233,7 @@ class StepQP:
         x = np.asarray(x, dtype=float)[: self.n]
         value = float(self.g @ x + 0.5 * x @ self.H.product(x))
         if self.n_rows and self.soft:
-            s = np.maximum(0.0, self.rows @ x - self.upper)
-            if self.cost_rows:
-                value += float(self.row_penalties() @ s + 0.5 * (self.slack_curvatures() @ (s * s)))
-            else:
-                value += float(self.penalty * s.sum() + 0.5 * self.slack_curvature * (s @ s))
+            value += self.slack_cost(np.maximum(0.0, self.rows @ x - self.upper), curvature=True)
         return value
 
     def violation(self, x: np.ndarray) -> float:

@@ -199,7 +199,7 @@ def check_method(entry: Method, problem: MPCProblem, backend: str | None = None)
         if not entry.uses_backend:
             raise InvalidInputError("backend", f"method {entry.name!r} does not use a QP route")
         parts += ROUTES[backend].unsupported(problem.input_set == "norm", problem.n_vars,
-                                             cost_rows=any(t.form == "l1" for t in problem.costs))
+                                             cost_rows=bool(problem.nonsmooth_terms()))
     if parts:
         raise UnsupportedProblemError(entry.name, parts)
 

@@ -249,10 +249,11 @@ def bounds(problem):
         else:
             lbg.append(np.full(n, -np.inf))
             ubg.append(np.concatenate(lim.cone_limits(problem)) ** 2)
-    for size in _constraint_sizes(problem) + [2 * m for m in _l1_sizes(problem)]:
+    l1 = _l1_sizes(problem)
+    for size in _constraint_sizes(problem) + [2 * m for m in l1]:
         lbg.append(np.full(size, -np.inf))
         ubg.append(np.zeros(size))
-    slacks = sum(_l1_sizes(problem))
+    slacks = sum(l1)
     if slacks:
         lbx = np.concatenate([lbx, np.zeros(slacks)])
         ubx = np.concatenate([ubx, np.full(slacks, np.inf)])

@@ -228,13 +228,8 @@ class StructuredStep:
         penalty_now = 0.0
         if qp.n_rows:
             values = -qp.upper
-            if qp.cost_rows:  # l1 cost rows: each slack at its own weight
-                weights = qp.row_penalties()
-                model_value += float(weights @ np.maximum(0.0, values + qp.rows @ delta))
-                penalty_now = float(weights @ np.maximum(0.0, values))
-            else:
-                model_value += self.mu * float(np.sum(np.maximum(0.0, values + qp.rows @ delta)))
-                penalty_now = self.mu * float(np.sum(np.maximum(0.0, values)))
+            model_value += qp.slack_cost(np.maximum(0.0, values + qp.rows @ delta))
+            penalty_now = qp.slack_cost(np.maximum(0.0, values))
         predicted = penalty_now - model_value
         self.trial, self.step0 = prog.point(z_new, self.mu, sensitivities=False), None
         return Step(z_new, float(size), predicted, self.trial.merit, out.iterations, out.solve_time)
