@@ -69,6 +69,8 @@ KINDS = {
     "subclass": lambda: PenalizedSpeeds.from_formation(FORMATION, **{k: getattr(base(), k) for k in (
         "positions", "previous_inputs", "leader_inputs", "prediction_horizon", "control_horizon")}),
     "distance+drift": lambda: base(drift=np.array([[0.1, 0.0], [0.2, -0.1], [0.0, 0.3]])),
+    "distance+l1": lambda: base(extra_costs=(rm.L1Effort(weight=0.5),)),
+    "centroid+l1-increments": lambda: base("centroid", extra_costs=(rm.L1Effort(weight=0.5, on="increments"),)),
     "centroid+linear": lambda: base("centroid", extra_constraints=(
         rm.LinearInputConstraint(np.eye(12)[:2], upper=np.array([0.1, 0.1])),)),
 }
