@@ -710,28 +710,34 @@ class L1Effort(L1Cost):
 
 
 # ---------------------------------------------------------------------------- user terms
-class _FromFunctions:
-    """What a user term given by ``residual_function`` and ``jacobian_function`` shares (the
-    least-squares and the l1 one): their check, the weight's check, and their evaluation."""
+# what a term given by residual_function and jacobian_function shares (the least-squares and the
+# l1 one), assigned as methods of both classes
 
-    def _check_functions(self, what: str) -> None:
-        if not callable(self.residual_function) or not callable(self.jacobian_function):
-            raise InvalidInputError(f"{self.name}", f"{what} needs callable residuals and jacobian")
-        object.__setattr__(self, "weight", _weight(f"{self.name}.weight", self.weight))
 
-    def parameters(self) -> np.ndarray:
-        return np.array([self.weight])
+def _check_functions(term, what: str) -> None:
+    if not callable(term.residual_function) or not callable(term.jacobian_function):
+        raise InvalidInputError(f"{term.name}", f"{what} needs callable residuals and jacobian")
+    object.__setattr__(term, "weight", _weight(f"{term.name}.weight", term.weight))
 
-    def residuals(self, trajectory) -> np.ndarray:
-        return np.asarray(self.residual_function(trajectory), dtype=float).reshape(-1)
 
-    def jacobian(self, trajectory) -> TermJacobian:
-        out = self.jacobian_function(trajectory)
-        return TermJacobian(**out) if isinstance(out, dict) else out
+def _weight_parameters(self) -> np.ndarray:
+    """The term's data for the CasADi reference: its weight."""
+    return np.array([self.weight])
+
+
+def _function_residuals(self, trajectory) -> np.ndarray:
+    """The residuals ``residual_function(trajectory)``, as a 1-D float array."""
+    return np.asarray(self.residual_function(trajectory), dtype=float).reshape(-1)
+
+
+def _function_jacobian(self, trajectory) -> TermJacobian:
+    """``jacobian_function(trajectory)`` as a :class:`~relaxmpc.TermJacobian`."""
+    out = self.jacobian_function(trajectory)
+    return TermJacobian(**out) if isinstance(out, dict) else out
 
 
 @dataclass(frozen=True, eq=False)
-class LeastSquaresTerm(_FromFunctions, LeastSquaresCost):
+class LeastSquaresTerm(LeastSquaresCost):
     """A user least-squares term from two functions.
 
     Parameters
@@ -761,9 +767,12 @@ class LeastSquaresTerm(_FromFunctions, LeastSquaresCost):
     needs: frozenset = field(default=frozenset({"positions", "states", "inputs"}))
 
     kind = "least-squares"
+    parameters = _weight_parameters
+    residuals = _function_residuals
+    jacobian = _function_jacobian
 
     def __post_init__(self) -> None:
-        self._check_functions("a least-squares term")
+        _check_functions(self, "a least-squares term")
 
     def describe(self) -> str:
         return f"cost term {self.name!r}"
@@ -921,7 +930,7 @@ class SmoothTerm(SmoothCost):
 
 
 @dataclass(frozen=True, eq=False)
-class L1Term(_FromFunctions, L1Cost):
+class L1Term(L1Cost):
     """A user l1 term ``weight * Σ |r(trajectory)|`` from two functions (as
     :class:`LeastSquaresTerm`'s): the SCP methods take it exactly by slack variables.
 
@@ -947,9 +956,12 @@ class L1Term(_FromFunctions, L1Cost):
     needs: frozenset = field(default=frozenset({"positions", "states", "inputs"}))
 
     kind = "l1"
+    parameters = _weight_parameters
+    residuals = _function_residuals
+    jacobian = _function_jacobian
 
     def __post_init__(self) -> None:
-        self._check_functions("an l1 term")
+        _check_functions(self, "an l1 term")
 
     def describe(self) -> str:
         return f"cost term {self.name!r} (l1)"
