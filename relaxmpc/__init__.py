@@ -33,6 +33,7 @@ _NAMES = {
                      "paper_scenario", "simulate"),
     "relaxmpc.solvers": ("METHODS", "Method", "SolveRequest", "register_method", "solve"),
     "relaxmpc.solvers.result": ("STATUSES", "SolveResult"),
+    "relaxmpc.solvers.branch_bound": ("certify",),
     "relaxmpc.modelling.terms": ("COSTS", "AbsoluteTracking", "BearingTracking", "CentroidTracking", "CostTerm",
                                  "DistanceTracking", "InputMagnitude", "InputRate", "L1Cost", "L1Effort", "L1Term",
                                  "LeastSquaresCost",

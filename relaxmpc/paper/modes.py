@@ -1,8 +1,8 @@
 """Table II by solve mode: the closed loop from its warm start alone (``warm-start``), from the
 method's default starts at every sample (``multi-start``), and the multi-start run certified
 sample by sample (``certified``): a lower bound at every sample (Shor-RLT), moment2 on the
-transient where Shor-RLT does not certify, and the samples whose J is within ``GAP`` (relative to
-J itself, ``(J - LB) / |J|``) of that bound counted.
+transient where Shor-RLT does not certify, and the samples whose J that bound certifies counted
+(:func:`relaxmpc.relaxations.result.certifies`: ``J - LB <= 1e-4 |J|`` or ``J - LB <= 1e-6``).
 
 Every bound counted is computed by the run that counts it (``relaxmpc reproduce``: Shor-RLT, ~0.1 s a
 sample; ``relaxmpc reproduce --certify``: also moment2, ~40 s a sample with Clarabel). They are
@@ -106,7 +106,7 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
     then NaN); the gap is relative (:func:`relaxmpc.relaxations.result.relative_gap`)."""
     from ..metrics import convergence_index
     from ..pool import run_parallel
-    from ..relaxations.result import relative_gap
+    from ..relaxations.result import certifies, relative_gap
 
     samples = []
     for v, log in logs.items():
@@ -159,7 +159,7 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
     run_jobs(list(range(len(samples))), "shor-rlt", "Shor-RLT bounds")
     if compute_moment2:
         wanted = [i for i, s in enumerate(samples)
-                  if s[4] and not (relative_gap(s[5], _lb(s[3], ("shor-rlt",))) <= GAP)]
+                  if s[4] and not certifies(s[5], _lb(s[3], ("shor-rlt",)))]
         run_jobs(wanted, "moment2", "moment2 bounds")
     save_certificates(path, {_key(v, k): entry for v, k, _, entry, _, _ in samples})
     rows = []
@@ -168,7 +168,7 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
         gap = relative_gap(J, lb)
         rows.append({"v_lim": v, "k": k, "t": data[1], "transient": transient, "objective": J,
                      "shor_rlt_bound": _lb(entry, ("shor-rlt",)), "moment2_bound": _lb(entry, ("moment2",)),
-                     "lower_bound": lb, "certified_gap": gap, "certified": bool(gap <= GAP)})
+                     "lower_bound": lb, "certified_gap": gap, "certified": certifies(J, lb)})
     return rows
 
 

@@ -162,6 +162,8 @@ def _register_global() -> None:
     import importlib.util
 
     from ..modelling.capabilities import GLOBAL_QCQP as capabilities
+    register_relaxation("global", _global("global"), capabilities,
+                        "relaxmpc's branch and bound: the exact lower bound it proves", solvers=("branch-and-bound",))
     for method, package, text in (("gurobi", "gurobipy", "Gurobi's dual bound (spatial branch and bound, NonConvex=2)"),
                                   ("scip", "pyscipopt", "SCIP's dual bound (spatial branch and bound)")):
         if importlib.util.find_spec(package) is not None:

@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 GAP_FLOOR = 1e-8  # the denominator of a relative gap never goes below this (J = 0 is the only case)
-CERTIFY_GAP = 1e-4  # an answer is certified globally optimal when its relative gap is at most this
+CERTIFY_GAP = 1e-4  # an answer is certified globally optimal when J - LB <= CERTIFY_GAP |J| ...
+CERTIFY_ABS_GAP = 1e-6  # ... or when J - LB <= CERTIFY_ABS_GAP (the rule of :func:`certifies`)
 
 
 def relative_gap(objective: float, lower_bound: float) -> float:
@@ -24,11 +25,14 @@ def relative_gap(objective: float, lower_bound: float) -> float:
     return max(0.0, (J - lb) / scale)
 
 
-def certifies(objective: float, lower_bound: float, gap: float = CERTIFY_GAP) -> bool:
-    """Whether a valid lower bound proves an answer of objective J optimal to the relative
-    ``gap`` (:func:`~relaxmpc.relaxations.result.relative_gap`; a bound above J proves nothing)."""
+def certifies(objective: float, lower_bound: float, gap: float = CERTIFY_GAP,
+              abs_gap: float = CERTIFY_ABS_GAP) -> bool:
+    """Whether a valid lower bound proves an answer of objective J optimal: ``J - LB <= gap |J|``
+    or ``J - LB <= abs_gap`` (a bound above J beyond rounding proves nothing)."""
     value = relative_gap(objective, lower_bound)
-    return bool(np.isfinite(value) and value <= gap)
+    if not np.isfinite(value):
+        return False
+    return bool(value <= gap or float(objective) - float(lower_bound) <= abs_gap)
 
 
 @dataclass

@@ -353,6 +353,11 @@ def _register_builtins() -> None:
         register_method("scip", solve_scip, GlobalSettings, GLOBAL_CAPABILITIES,
                         "SCIP (spatial branch and bound) on the distance MPC as a QCQP: proven global optimum or "
                         "time_limit (reference)", memory="nlp")
+    from .branch_bound import BranchBoundSettings, solve_global
+
+    register_method("global", solve_global, BranchBoundSettings, GLOBAL_CAPABILITIES,
+                    "relaxmpc's spatial branch and bound (convex underestimators, bound tightening, SCP "
+                    "heuristic): proven global optimum with an exact bound, or time_limit", memory="dense")
     from .relaxed import RELAXED_CAPABILITIES, RelaxedSCPSettings, solve_scp_relaxed
 
     register_method("scp-relaxed", solve_scp_relaxed, RelaxedSCPSettings, RELAXED_CAPABILITIES,

@@ -357,7 +357,8 @@ def bound_with(method: str):
                                                         "nodes": result.stats.get("nodes", 0)},
                            candidate=result.inputs if np.all(np.isfinite(result.inputs)) else None,
                            candidate_objective=result.objective,
-                           message="a floating-point dual bound of a spatial branch and bound (feasibility "
-                                   "tolerance 1e-9), not an exact certificate")
+                           message="an exact lower bound (rational arithmetic) of relaxmpc's branch and bound"
+                           if result.stats.get("exact") else "a floating-point dual bound of a spatial branch and "
+                           "bound (feasibility tolerance 1e-9), not an exact certificate")
 
     return bound

@@ -20,7 +20,7 @@ from ..errors import InvalidInputError, RelaxmpcError, UnsupportedProblemError
 from ..instances import load_instance
 from ..io import atomic_write_text, output_folder, parse_json, read_text
 from ..optimality import stationarity_residual
-from ..relaxations.result import relative_gap
+from ..relaxations.result import CERTIFY_ABS_GAP, CERTIFY_GAP, certifies, relative_gap
 from ..results import ResultsTable, lock_folder, numeric, read_table, write_table
 from ..solvers import METHODS, solve
 from .instance_sets import read_manifest
@@ -30,7 +30,7 @@ RESULT_COLUMNS = ["instance", "source", "n_robots", "entry", "method", "backend"
 RUN_COLUMNS = [c for c in RESULT_COLUMNS if c not in ("best_known", "gap")]
 REACHED = 1e-6  # gap below which an answer "reaches the best known value"
 SHIFT = 0.010  # shifted geometric mean shift (s)
-CERTIFIED = 1e-4  # certified gap below which an answer is certified globally optimal
+CERTIFIED = CERTIFY_GAP  # relative certified gap below which an answer is certified (or J - LB <= 1e-6)
 
 
 @dataclass(frozen=True)
@@ -301,13 +301,14 @@ def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None
 def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
     """Certified answers per method, and the relaxation's tightness by fleet size."""
     lines = ["", f"## Certificates ({relaxation})", "",
-             f"An answer is *certified globally optimal* when its relative certified gap `(J - LB) / |J|` is at most "
-             f"{CERTIFIED:g} and the bound's solve passed the accuracy check.", "",
+             f"An answer is *certified globally optimal* when `J - LB <= {CERTIFIED:g} |J|` or `J - LB <= "
+             f"{CERTIFY_ABS_GAP:g}` and the bound's solve passed the accuracy check.", "",
              "| method | backend | certified optimal | median certified gap |", "|---|---|---|---|"]
     for entry in dict.fromkeys(r["entry"] for r in rows):
         rs = [r for r in rows if r["entry"] == entry]
         gaps = [float(r["certified_gap"]) for r in rs if r.get("certified_gap") not in ("", None)]
-        cert = sum(g <= CERTIFIED for g in gaps)  # NaN (a bound above J) certifies nothing
+        cert = sum(certifies(float(r["objective"]), float(r["lower_bound"])) for r in rs
+                   if r.get("certified_gap") not in ("", None))  # a bound above J certifies nothing
         lines.append(f"| {rs[0]['method']} | {rs[0]['backend']} | {cert}/{len(rs)} "
                      f"| {np.median(gaps) if gaps else float('nan'):.2e} |")
     star = {r["instance"]: float(r["best_known"]) for r in rows}

@@ -1,0 +1,142 @@
+"""relaxmpc's own global method (``global``, :func:`relaxmpc.certify`): each ingredient against an
+independent computation (the problem's own J at sampled points, finite-difference convexity,
+rational arithmetic), and the proven optimum against SCIP's on small held-out states."""
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+import relaxmpc as rm
+from relaxmpc.modelling.problems import DistanceMPC
+from relaxmpc.relaxations.result import certifies
+from relaxmpc.solvers import branch_bound as bb
+from relaxmpc.solvers.branch_bound import Node, Quartic, evaluate_node, exact_bound, under_value, underestimator
+
+
+def small_problem(seed: int, Np: int = 6, Nc: int = 1) -> DistanceMPC:
+    """A three-robot distance MPC from a random state (followers scattered around the leader,
+    random previous inputs and leader motion): a family the method was not tuned on."""
+    rng = np.random.default_rng(seed)
+    positions = np.vstack([[0.0, 0.0], rng.uniform(-2.5, 2.5, (2, 2))])
+    previous = rng.uniform(-1.5, 1.5, (3, 2))
+    leader = np.tile(rng.uniform(-1, 1, 2), (Np, 1))
+    return DistanceMPC(positions=positions, previous_inputs=previous, leader_inputs=leader, prediction_horizon=Np,
+                       control_horizon=Nc, sample_time=0.05, edges=((0, 1), (0, 2), (1, 2)),
+                       desired_distances=(1.0, 1.0, 1.0), v_lim=2.0, a_lim=15.0)
+
+
+def feasible_points(q: Quartic, rng, count: int, lower=None, upper=None):
+    """Points meeting the rate rows (increments drawn inside their limits), kept when inside the box."""
+    lower = q.lower if lower is None else lower
+    upper = q.upper if upper is None else upper
+    steps = rng.uniform(-q.rate, q.rate, (count, q.n))
+    z = np.linalg.solve(q.D, (q.d0 + steps).T).T
+    return z[np.all((z >= lower) & (z <= upper), axis=1)]
+
+
+def random_box(q: Quartic, rng, scale=0.3):
+    centre = rng.uniform(q.lower, q.upper)
+    half = scale * (q.upper - q.lower) * rng.uniform(0.05, 1.0, q.n) / 2
+    return np.maximum(q.lower, centre - half), np.minimum(q.upper, centre + half)
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_the_underestimator_is_below_J_and_convex_on_its_box(seed):
+    problem = small_problem(seed, Np=8, Nc=2)
+    q = Quartic(problem)
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        lower, upper = random_box(q, rng)
+        u = underestimator(q, lower, upper)
+        zs = rng.uniform(lower, upper, (40, q.n))
+        for z in zs:
+            assert under_value(q, u, z, False)[0] <= problem.objective(z) + 1e-9 * (1 + problem.objective(z))
+        for a, b in zip(zs[:20], zs[20:]):  # convexity along chords, from values alone
+            ga, gb = under_value(q, u, a, False)[0], under_value(q, u, b, False)[0]
+            gm = under_value(q, u, (a + b) / 2, False)[0]
+            assert gm <= (ga + gb) / 2 + 1e-9 * (1 + abs(ga) + abs(gb))
+        z = zs[0]  # its gradient against central differences
+        _, grad, _ = under_value(q, u, z)
+        h = 1e-6
+        fd = [(under_value(q, u, z + h * e, False)[0] - under_value(q, u, z - h * e, False)[0]) / (2 * h)
+              for e in np.eye(q.n)]
+        np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_a_node_bound_is_below_every_feasible_point_of_its_box(seed):
+    problem = small_problem(seed, Np=8, Nc=2)
+    q = Quartic(problem)
+    rng = np.random.default_rng(seed)
+    for _ in range(4):
+        centre = feasible_points(q, rng, 1)
+        while not len(centre):
+            centre = feasible_points(q, rng, 1)
+        half = 0.25 * (q.upper - q.lower) * rng.uniform(0.2, 1.0, q.n)
+        lower, upper = np.maximum(q.lower, centre[0] - half), np.minimum(q.upper, centre[0] + half)
+        node = evaluate_node(q, Node(lower.copy(), upper.copy()), (lower + upper) / 2, 12)
+        feasible = [centre[0], *feasible_points(q, rng, 20000, lower, upper)]
+        assert node.bound < np.inf  # the box holds a feasible point
+        least = min((problem.objective(z) for z in feasible), default=np.inf)
+        assert node.bound <= least + 1e-9 * (1 + least)
+        # the same bound in rational arithmetic, from the same point and multipliers
+        exact = exact_bound(q, node)
+        assert isinstance(exact, Fraction)
+        float_bound = bb._bound_at(q, node.under, node.lower, node.upper, node.point, node.nu)
+        assert float(exact) == pytest.approx(float_bound, rel=1e-9, abs=1e-9)
+
+
+def test_the_cutoff_tightening_keeps_every_point_below_the_cutoff():
+    problem = small_problem(31, Np=8, Nc=2)
+    q = Quartic(problem)
+    rng = np.random.default_rng(31)
+    points = feasible_points(q, rng, 3000)
+    assert len(points) > 100
+    values = np.array([problem.objective(z) for z in points])
+    cutoff = float(np.quantile(values, 0.05))
+    tight = q.tighten(q.lower, q.upper, cutoff)
+    assert tight is not None
+    lower, upper = tight
+    kept = points[values <= cutoff]
+    assert np.all(kept >= lower) and np.all(kept <= upper)
+    assert np.sum(upper - lower) < np.sum(q.upper - q.lower)  # and it does tighten
+
+
+@pytest.mark.parametrize("seed,Np,Nc", [(41, 6, 1), (42, 6, 1), (43, 8, 2)])
+def test_the_proven_optimum_matches_scips(seed, Np, Nc):
+    pytest.importorskip("pyscipopt")
+    problem = small_problem(seed, Np, Nc)
+    result = rm.certify(problem, time_limit=120)
+    assert result.status == "optimal", result.message
+    assert result.method == "global" and result.stats["exact"]
+    lb, J = result.stats["lower_bound"], result.objective
+    assert J == pytest.approx(problem.objective(result.inputs), rel=1e-12)
+    assert certifies(J, lb)
+    scip = rm.solve(problem, method="scip", time_limit=120)
+    assert scip.status == "optimal", scip.message
+    tol = max(1e-6, 1e-4 * abs(scip.objective))
+    assert lb <= scip.objective + 1e-9 * (1 + scip.objective)  # never a bound above the global optimum
+    assert J <= scip.objective + tol and scip.objective <= J + tol
+    assert scip.stats["lower_bound"] <= J + 1e-9 * (1 + J)
+
+
+def test_a_time_limited_certificate_is_not_optimal_and_keeps_its_bound():
+    problem = rm.paper.paper_problem("distance")
+    result = rm.certify(problem, time_limit=0.3)
+    assert result.status in ("time_limit", "optimal")
+    if result.status == "time_limit":
+        assert not certifies(result.objective, result.stats["lower_bound"])
+    assert result.stats["lower_bound"] <= 49.0153372  # the proven optimum (Gurobi, SCIP, moment2)
+
+
+def test_what_the_branch_and_bound_cannot_hold_is_refused_by_name():
+    problem = rm.paper.paper_problem("distance").with_constraints(rm.MinimumDistance(0.5))
+    with pytest.raises(rm.UnsupportedProblemError, match="minimum-distance"):
+        rm.certify(problem)
+
+
+def test_the_certificate_rule_is_relative_or_absolute():
+    assert certifies(1.0, 1.0 - 0.9e-4) and not certifies(1.0, 1.0 - 1.1e-4)
+    assert certifies(1e-3, 1e-3 - 0.9e-6)  # the absolute 1e-6 decides where J is small
+    assert not certifies(1.80e-4, 9.9e-5)  # the 45 % gap the old rule called certified
+    assert not certifies(1.0, 1.0 + 1e-6)  # a bound above J proves nothing
