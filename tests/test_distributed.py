@@ -111,6 +111,31 @@ def test_converged_plan_is_a_stationary_point_of_the_centralized_problem(coordin
         rm.solve(P, method="scp-local", initial_guess=P.default_guess()).objective, rel=1e-12)
 
 
+def test_the_stall_watch_fires_when_the_residual_has_not_fallen_ten_percent_in_ten_rounds():
+    from relaxmpc.distributed.controller import StallWatch
+
+    watch = StallWatch(10, 0.9)
+    falling = [watch.stalled(0.8**k) for k in range(30)]  # falls 20 % a round: never stalls
+    assert not any(falling)
+    watch = StallWatch(10, 0.9)
+    flat = [watch.stalled(1.0 - 0.005 * k) for k in range(25)]  # 5 % in 10 rounds: stalls at round 10, 21
+    assert [k for k, s in enumerate(flat) if s] == [10, 21]
+
+
+@pytest.mark.parametrize("seed", [41, 52])
+def test_admm_raises_the_penalty_only_when_it_stalls_and_converges(seed):
+    """From a penalty too small for the nonconvex local problems, ADMM still converges to a plan
+    the centralized SCP cannot improve (restarted there it stays)."""
+    P = random_problem(seed, n=5, complete=True)
+    settings = DistributedSettings(coordination="admm", penalty=0.5, tolerance=1e-6, max_rounds=3000)
+    controller = DistributedController(settings)
+    result = controller(P)
+    assert result.status == "optimal", result.message
+    polished = rm.solve(P, method="scp-local", initial_guess=result.inputs)
+    assert polished.objective >= result.objective * (1 - 1e-6)
+    np.testing.assert_allclose(polished.inputs, result.inputs, atol=1e-3)
+
+
 def test_fixed_rounds_report_max_iterations_not_optimal():
     P = random_problem(8)
     result = DistributedController(DistributedSettings(coordination="jacobi", rounds=1))(P)

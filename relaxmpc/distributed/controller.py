@@ -83,6 +83,8 @@ class DistributedController:
         fleet.begin(data)
         schedule = phases(s, parts)
         residual, rounds = np.inf, 0
+        stall = StallWatch(STALL_WINDOW, STALL_FACTOR)
+        floor = 0.0  # ADMM: a penalty that stalled this sample is not returned to
         for r in range(s.round_cap):
             reports: dict = {}
             for phase, robots in schedule:
@@ -92,8 +94,11 @@ class DistributedController:
             if s.rounds == "converged" and residual < s.tolerance:
                 break
             if s.coordination == "admm" and s.adaptive_penalty and reports:
-                self._rho = balanced_penalty(self._rho, max(v[1] for v in reports.values()),
-                                             max(v[2] for v in reports.values()), s.penalty)
+                primal, dual = max(v[1] for v in reports.values()), max(v[2] for v in reports.values())
+                if stall.stalled(max(primal, dual / self._rho)) and primal >= dual / self._rho:
+                    self._rho = floor = min(2.0 * self._rho, 1e3 * s.penalty)  # too small to converge
+                else:
+                    self._rho = max(floor, balanced_penalty(self._rho, primal, dual, s.penalty))
         plans = fleet.finish()
         traffic = fleet.traffic
         U = problem.default_guess()
@@ -117,6 +122,27 @@ class DistributedController:
         return SolveResult(status, float(J), U, rounds, elapsed, method=f"distributed-{s.coordination}",
                            solver=f"{s.local_method} over {s.transport}", message=message,
                            stats={"distributed": stats})
+
+
+# ADMM: ρ doubles when the residual has not fallen 10 % in 10 rounds while the primal part dominates,
+# and residual balancing does not take it below that value again within the sample
+STALL_WINDOW, STALL_FACTOR = 10, 0.9
+
+
+class StallWatch:
+    """Whether a residual has failed to fall below ``factor`` times its value ``window`` rounds
+    earlier (then the window restarts)."""
+
+    def __init__(self, window: int, factor: float):
+        self.window, self.factor, self.values = window, factor, []
+
+    def stalled(self, value: float) -> bool:
+        """Record this round's residual; whether it has stalled (the window then restarts)."""
+        self.values.append(value)
+        if len(self.values) > self.window and value > self.factor * self.values[-1 - self.window]:
+            self.values = []
+            return True
+        return False
 
 
 def balanced_penalty(rho: float, primal: float, dual: float, initial: float, mu: float = 10.0,

@@ -35,7 +35,9 @@ class DistributedSettings:
     penalty : float
         ADMM's initial ρ.
     adaptive_penalty : bool
-        ADMM: balance ρ between rounds from the fleet's largest primal and dual residuals
+        ADMM: balance ρ between rounds from the fleet's largest primal and dual residuals, and
+        double it when the residual stalls (never balancing below a stalled value again within the
+        sample; docs: distributed.md)
         (Boyd et al. 2011, §3.4.1; the leader broadcasts it with each round).
     relaxation : float
         ADMM's over-relaxation α in (0, 2): the copies enter the consensus and the dual step as

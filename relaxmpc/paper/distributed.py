@@ -226,11 +226,14 @@ def reading(table: list[dict]) -> list[str]:
         f"while J is still above the stationary value ({g['j_gap_within_1e-4']:.0%} within 1e-4); damped Jacobi "
         f"lands on other stationary points, often lower ones (Σ J {j['closed_loop_cost']:.1f}: the region of the "
         "multi-start centralized loop of Table II's modes).",
-        f"- Not met: the five-robot scenario (complete graph, three follower neighbours per robot) has "
-        f"{five['j_gap_within_1e-4']:.0%} of its samples within 1e-4 and the transient N = 20 grid "
-        f"{n20['j_gap_within_1e-4']:.0%} (ADMM, mean {n20['mean_rounds']:.0f} rounds): the samples far from "
-        f"formation reach the {300}-round cap first. The N = 20 runs last {DURATIONS['transient-N20']:g} s to keep "
-        "`relaxmpc reproduce` bounded, so none of them converges in formation.",
+        f"- The 95 % target elsewhere: the five-robot scenario (complete graph, three follower neighbours per "
+        f"robot) has {five['j_gap_within_1e-4']:.0%} of its samples within 1e-4 "
+        f"({'met' if five['j_gap_within_1e-4'] >= 0.95 else 'not met'}) and the transient N = 20 grid "
+        f"{n20['j_gap_within_1e-4']:.0%} ({'met' if n20['j_gap_within_1e-4'] >= 0.95 else 'not met'}; ADMM, "
+        f"mean {n20['mean_rounds']:.0f} rounds, gap p95 {n20['j_gap_p95']:.1e}): the samples far from formation "
+        f"reach the {rm.DistributedSettings().max_rounds}-round cap first. The N = 20 runs last "
+        f"{DURATIONS['transient-N20']:g} s to keep `relaxmpc reproduce` bounded, so none of them converges in "
+        "formation.",
         "- Three rounds per sample, against the centralized " + run(c) + ": "
         + ", ".join(f"{s} {run(three[s])}" for s in SCHEMES) + ".",
         f"- A one-sample delay of the robot-to-robot messages breaks the coordination: a message of this sample's "
