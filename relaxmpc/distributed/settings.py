@@ -28,7 +28,8 @@ class DistributedSettings:
         The residual (largest input change, m/s; for ADMM also the largest disagreement of a
         copy with its owner's plan) below which the rounds stop.
     max_rounds : int
-        The cap of ``rounds = "converged"``.
+        The cap of ``rounds = "converged"`` (default 1000: ADMM's transient samples of a 20-robot
+        grid take 700-1,000 rounds).
     damping : float or None
         Jacobi / Gauss–Seidel: the new plan is ``(1 - θ) old + θ best response``; default 0.5
         for Jacobi, 1 for Gauss–Seidel.
@@ -68,7 +69,7 @@ class DistributedSettings:
     coordination: str = "admm"
     rounds: int | str = "converged"
     tolerance: float = 1e-5
-    max_rounds: int = 300
+    max_rounds: int = 1000
     damping: float | None = None
     penalty: float = 2.0
     adaptive_penalty: bool = True

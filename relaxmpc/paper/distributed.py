@@ -230,10 +230,9 @@ def reading(table: list[dict]) -> list[str]:
         f"robot) has {five['j_gap_within_1e-4']:.0%} of its samples within 1e-4 "
         f"({'met' if five['j_gap_within_1e-4'] >= 0.95 else 'not met'}) and the transient N = 20 grid "
         f"{n20['j_gap_within_1e-4']:.0%} ({'met' if n20['j_gap_within_1e-4'] >= 0.95 else 'not met'}; ADMM, "
-        f"mean {n20['mean_rounds']:.0f} rounds, gap p95 {n20['j_gap_p95']:.1e}): the samples far from formation "
-        f"reach the {rm.DistributedSettings().max_rounds}-round cap first. The N = 20 runs last "
-        f"{DURATIONS['transient-N20']:g} s to keep `relaxmpc reproduce` bounded, so none of them converges in "
-        "formation.",
+        f"mean {n20['mean_rounds']:.0f} rounds of at most {rm.DistributedSettings().max_rounds}, gap p95 "
+        f"{n20['j_gap_p95']:.1e}). The N = 20 runs last {DURATIONS['transient-N20']:g} s to keep `relaxmpc "
+        "reproduce` bounded: every sample is a transient one.",
         "- Three rounds per sample, against the centralized " + run(c) + ": "
         + ", ".join(f"{s} {run(three[s])}" for s in SCHEMES) + ".",
         f"- A one-sample delay of the robot-to-robot messages breaks the coordination: a message of this sample's "
