@@ -434,9 +434,10 @@ class MPCProblem:
     def gradient(self, inputs) -> np.ndarray:
         """dJ/dU, same shape as ``inputs``."""
         shape = np.shape(inputs)
-        if self.nonsmooth_terms():
+        nonsmooth = self.nonsmooth_terms()
+        if nonsmooth:
             raise UnsupportedProblemError("gradient", [f"{t.describe()} (nonsmooth: J has no gradient where a "
-                                                       "residual is zero)" for t in self.nonsmooth_terms()])
+                                                       "residual is zero)" for t in nonsmooth])
         z = self._flat(inputs)
         trajectory = self.predict(z)
         g = np.zeros(self.n_vars)

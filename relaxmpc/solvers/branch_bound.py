@@ -61,14 +61,12 @@ import math
 import time
 from dataclasses import dataclass
 from fractions import Fraction
+from functools import cached_property
 
 import numpy as np
 
-from ..modelling.capabilities import GLOBAL_QCQP
 from ..relaxations.result import CERTIFY_ABS_GAP, CERTIFY_GAP, certifies, relative_gap
 from .result import SolveResult
-
-CAPABILITIES = GLOBAL_QCQP
 
 
 @dataclass(frozen=True)
@@ -126,7 +124,11 @@ class Quartic:
         self.MtM = np.einsum("tin,tim->tnm", self.M, self.M)
         self.R = 2 * self.rho * self.D.T @ self.D + 2 * self.mu * np.eye(self.n)  # Hessian of the quadratic part
         self.absM = np.abs(self.M)
-        self.absD = np.abs(self.D)
+        T = len(self.w)
+        # the rows interval propagation reads, rows @ z + offset: the rate increments, then the edge vectors
+        self.rows = np.vstack([self.D, self.M.reshape(2 * T, self.n)])
+        self.abs_rows = np.abs(self.rows)
+        self.offset = np.concatenate([-self.d0, self.C.reshape(-1)])
 
     def objective(self, z) -> float:
         """J at z (checked against the problem's own objective in the tests)."""
@@ -141,27 +143,23 @@ class Quartic:
         share of it (``w s_t² <= cutoff - Σ_{t' != t} min w s_t'²``), which bounds each edge
         vector to an annulus and, through its bounding box, the inputs."""
         n, T = self.n, len(self.w)
-        rows = np.vstack([self.D, self.M.reshape(2 * T, n)])
-        absrows = np.abs(rows)
-        row_lo = np.concatenate([-self.rate, np.full(2 * T, -np.inf)])  # rows @ z + offset: the increments,
-        row_hi = np.concatenate([self.rate, np.full(2 * T, np.inf)])  # then the edge vectors
-        offset = np.concatenate([-self.d0, self.C.reshape(-1)])
+        rows, offset = self.rows, self.offset
+        row_lo = np.concatenate([-self.rate, np.full(2 * T, -np.inf)])
+        row_hi = np.concatenate([self.rate, np.full(2 * T, np.inf)])
         lower, upper = lower.copy(), upper.copy()
         for _ in range(passes):
             before = float(np.sum(upper - lower))
             if math.isfinite(cutoff):
                 mid, rad = (lower + upper) / 2, (upper - lower) / 2
-                centre, reach = rows @ mid + offset, absrows @ rad
+                centre, reach = rows @ mid + offset, self.abs_rows @ rad
                 lo, hi = centre - reach, centre + reach  # rate increments, then the edge vectors
-                near = np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))
-                far = np.maximum(np.abs(lo), np.abs(hi))
+                near, far = _nearest_zero(lo, hi), np.maximum(np.abs(lo), np.abs(hi))
                 xs_near, xs_far = near[n:].reshape(T, 2) ** 2, far[n:].reshape(T, 2) ** 2
                 s_lo = xs_near.sum(axis=1) - self.d2
                 s_hi = xs_far.sum(axis=1) - self.d2
-                gap = np.where(s_lo > 0, s_lo, np.where(s_hi < 0, -s_hi, 0.0))
+                gap = _nearest_zero(s_lo, s_hi)
                 least = self.w * gap * gap  # each residual's least value on the box
-                quad = self.rho * near[:n] @ near[:n] + self.mu * float(np.sum(np.where(
-                    lower > 0, lower, np.where(upper < 0, -upper, 0.0)) ** 2))
+                quad = self.rho * near[:n] @ near[:n] + self.mu * float(np.sum(_nearest_zero(lower, upper) ** 2))
                 spare = cutoff * (1 + 1e-9) + 1e-12 - (least.sum() + quad)
                 if spare < 0:
                     return None
@@ -199,6 +197,17 @@ class Quartic:
                 break
         return lower, upper
 
+    @cached_property
+    def rational(self) -> dict:
+        """The problem's data as exact rationals (sparse rows of M and D), for :func:`exact_bound`."""
+        F = Fraction
+        return {"C": [[F(v) for v in c] for c in self.C], "d2": [F(v) for v in self.d2],
+                "w": [F(v) for v in self.w],
+                "M": [[{j: F(m[i, j]) for j in np.flatnonzero(m[i])} for i in range(2)] for m in self.M],
+                "D": [{j: F(self.D[r, j]) for j in np.flatnonzero(self.D[r])} for r in range(self.n)],
+                "d0": [F(v) for v in self.d0], "rate": [F(v) for v in self.rate], "rho": F(self.rho),
+                "mu": F(self.mu)}
+
     def intervals(self, lower, upper):
         """``lo, hi`` (T, 2) of the edge vectors and ``s_lo, s_hi`` (T,) over the box."""
         mid, rad = (lower + upper) / 2, (upper - lower) / 2
@@ -207,9 +216,13 @@ class Quartic:
         lo, hi = centre - reach, centre + reach
         lo -= 1e-12 * (1 + np.abs(lo))  # outward by more than the rounding of the sums above
         hi += 1e-12 * (1 + np.abs(hi))
-        near = np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))
-        far = np.maximum(np.abs(lo), np.abs(hi))
+        near, far = _nearest_zero(lo, hi), np.maximum(np.abs(lo), np.abs(hi))
         return lo, hi, np.einsum("ti,ti->t", near, near) - self.d2, np.einsum("ti,ti->t", far, far) - self.d2
+
+
+def _nearest_zero(lo, hi):
+    """The smallest ``|v|`` over each interval ``[lo, hi]``."""
+    return np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))
 
 
 @dataclass
@@ -291,7 +304,6 @@ class Node:
     point: np.ndarray | None = None  # the underestimator's approximate minimizer (feasible)
     nu: np.ndarray | None = None  # row multipliers at it
     under: Under | None = None
-    depth: int = 0
     floored: bool = False  # the bound is J's own floor, 0 (exact without recomputation)
 
     def __lt__(self, other):
@@ -300,6 +312,12 @@ class Node:
 
 def _bound_at(q: Quartic, u: Under, lower, upper, z, nu) -> float:
     g, grad, _ = under_value(q, u, z)
+    return _dual_bound(q, lower, upper, z, g, grad, nu)
+
+
+def _dual_bound(q: Quartic, lower, upper, z, g, grad, nu) -> float:
+    """The weak-duality bound of the module docstring from the underestimator's value g and
+    gradient at z and the row multipliers ν."""
     qv = grad + q.D.T @ nu
     box = np.minimum(qv * lower, qv * upper).sum()
     return float(g - grad @ z - nu @ q.d0 - np.abs(nu) @ q.rate + box)
@@ -356,8 +374,9 @@ def evaluate_node(q: Quartic, node: Node, start, steps: int, cutoff: float = mat
     z = np.clip(start, node.lower, node.upper)
     z, nu = _minimize_under(q, u, node.lower, node.upper, z, steps)
     node.point, node.under = z, u
-    with_rows = _bound_at(q, u, node.lower, node.upper, z, nu)
-    without = _bound_at(q, u, node.lower, node.upper, z, np.zeros_like(nu))
+    g, grad, _ = under_value(q, u, z)
+    with_rows = _dual_bound(q, node.lower, node.upper, z, g, grad, nu)
+    without = _dual_bound(q, node.lower, node.upper, z, g, grad, np.zeros_like(nu))
     node.nu = nu if with_rows >= without else np.zeros_like(nu)
     node.bound = max(0.0, with_rows, without)  # J >= 0: a sum of squares with nonnegative weights
     node.floored = node.bound == 0.0
@@ -387,12 +406,12 @@ def exact_bound(q: Quartic, node: Node) -> Fraction:
     upper = [F(v) for v in node.upper]
     z = [F(v) for v in node.point]
     nu = [F(v) for v in node.nu]
-    rho, mu = F(q.rho), F(q.mu)
+    data = q.rational
+    rho, mu = data["rho"], data["mu"]
     grad = [F(0)] * n
     g = F(0)
     for t in range(len(q.w)):
-        c, d2, w = [F(v) for v in q.C[t]], F(q.d2[t]), F(q.w[t])
-        M = [{j: F(q.M[t, i, j]) for j in np.flatnonzero(q.M[t, i])} for i in range(2)]
+        c, d2, w, M = data["C"][t], data["d2"][t], data["w"][t], data["M"][t]
         x = [c[i] + sum(m * z[j] for j, m in M[i].items()) for i in range(2)]
         s = x[0] ** 2 + x[1] ** 2 - d2
         if u.convex or (not u.secant[t] and u.a[t] == 0.0):
@@ -414,8 +433,7 @@ def exact_bound(q: Quartic, node: Node) -> Fraction:
         for i in range(2):
             for j, m in M[i].items():
                 grad[j] += coef[i] * m
-    D = [{j: F(q.D[r, j]) for j in np.flatnonzero(q.D[r])} for r in range(n)]
-    d0 = [F(v) for v in q.d0]
+    D, d0 = data["D"], data["d0"]
     inc = [sum(m * z[j] for j, m in D[r].items()) - d0[r] for r in range(n)]
     g += rho * sum(v * v for v in inc) + mu * sum(v * v for v in z)
     qv = list(grad)
@@ -427,7 +445,7 @@ def exact_bound(q: Quartic, node: Node) -> Fraction:
         grad[j] += 2 * mu * z[j]
         qv[j] += 2 * mu * z[j]
     value = g - sum(grad[j] * z[j] for j in range(n)) - sum(nu[r] * d0[r] for r in range(n)) \
-        - sum(abs(nu[r]) * F(q.rate[r]) for r in range(n))
+        - sum(abs(nu[r]) * data["rate"][r] for r in range(n))
     return value + sum(min(qv[j] * lower[j], qv[j] * upper[j]) for j in range(n))
 
 
@@ -470,17 +488,25 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
             candidates.append(given)
     best_z, best_J = None, math.inf
     calls = 0
-    for z in candidates:
-        refined = _heuristic(problem, settings.root_heuristic, z)
+
+    def improve(start, method):
+        """The start and the heuristic's answer from it, kept when feasible and better."""
+        nonlocal best_z, best_J, calls
         calls += 1
-        for point in (z, refined):
+        for point in (start, _heuristic(problem, method, start)):
             if point is not None and problem.constraint_violation(point) <= 1e-9:
                 J = q.objective(point)
                 if J < best_J:
                     best_z, best_J = point, J
 
+    def tolerance():
+        return max(settings.abs_gap, settings.gap * abs(best_J))
+
     def closed(bound):
-        return best_J - bound <= max(settings.abs_gap, settings.gap * abs(best_J))
+        return best_J - bound <= tolerance()
+
+    for z in candidates:
+        improve(z, settings.root_heuristic)
 
     root = evaluate_node(q, Node(q.lower.copy(), q.upper.copy()), best_z, settings.newton_steps, best_J)
     heap, leaves, nodes, convex = [root], [], 1, 0
@@ -505,20 +531,13 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
         for side in (0, 1):
             lower, upper = node.lower.copy(), node.upper.copy()
             (upper if side == 0 else lower)[j] = cut
-            child = evaluate_node(q, Node(lower, upper, depth=node.depth + 1), node.point, settings.newton_steps,
+            child = evaluate_node(q, Node(lower, upper), node.point, settings.newton_steps,
                                   best_J)
             nodes += 1
             if child.bound == math.inf:
                 continue
-            J = q.objective(child.point)
-            if J < best_J - max(settings.abs_gap, settings.gap * abs(best_J)) / 10:
-                refined = _heuristic(problem, settings.heuristic, child.point)
-                calls += 1
-                for point in (child.point, refined):
-                    if point is not None and problem.constraint_violation(point) <= 1e-9:
-                        Jp = q.objective(point)
-                        if Jp < best_J:
-                            best_z, best_J = point, Jp
+            if q.objective(child.point) < best_J - tolerance() / 10:
+                improve(child.point, settings.heuristic)
             if closed(child.bound):
                 leaves.append(child)
                 convex += child.under is not None and child.under.convex

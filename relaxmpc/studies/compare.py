@@ -30,7 +30,6 @@ RESULT_COLUMNS = ["instance", "source", "n_robots", "entry", "method", "backend"
 RUN_COLUMNS = [c for c in RESULT_COLUMNS if c not in ("best_known", "gap")]
 REACHED = 1e-6  # gap below which an answer "reaches the best known value"
 SHIFT = 0.010  # shifted geometric mean shift (s)
-CERTIFIED = CERTIFY_GAP  # relative certified gap below which an answer is certified (or J - LB <= 1e-6)
 
 
 @dataclass(frozen=True)
@@ -301,7 +300,7 @@ def finalize(rows: list[dict], best: dict[str, float], lower: dict | None = None
 def bounds_markdown(rows: list[dict], lower: dict, relaxation: str) -> str:
     """Certified answers per method, and the relaxation's tightness by fleet size."""
     lines = ["", f"## Certificates ({relaxation})", "",
-             f"An answer is *certified globally optimal* when `J - LB <= {CERTIFIED:g} |J|` or `J - LB <= "
+             f"An answer is *certified globally optimal* when `J - LB <= {CERTIFY_GAP:g} |J|` or `J - LB <= "
              f"{CERTIFY_ABS_GAP:g}` and the bound's solve passed the accuracy check.", "",
              "| method | backend | certified optimal | median certified gap |", "|---|---|---|---|"]
     for entry in dict.fromkeys(r["entry"] for r in rows):
