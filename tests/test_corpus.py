@@ -64,3 +64,50 @@ def test_every_compiled_route_agrees_with_clarabel_on_the_full_corpus():
     # DAQP is dense: large QPs go to the others. Measured: 28 of the 714 real-run QPs (3.9 %; 26 of
     # them minimum-distance steps with thousands of rows) fall back to PIQP
     check(corpus, max_vars={"daqp": 200}, max_rows={"daqp": 400}, real_fallback=0.05)
+
+
+def _one_follower_qp(g, row, upper, penalty):
+    """A two-variable soft-row step QP (one follower, one step): H = I, |δ| <= 0.5."""
+    import numpy as np
+    import scipy.sparse as sp
+
+    from relaxmpc.evaluation.layout import block_layout
+    from relaxmpc.qp import BlockMatrix, StepQP
+
+    lay = block_layout(1, 2, 1, ())
+    H = BlockMatrix(lay, np.eye(2)[None].copy(), np.zeros((0, 2, 2)))
+    return StepQP(H, np.array(g, float), np.full(2, -0.5), np.full(2, 0.5), None, None, 2,
+                  sp.csr_matrix(np.array([row], float)), np.array([upper], float), True, penalty)
+
+
+@pytest.mark.parametrize("route", ["block", "block-ipm"])
+def test_the_block_routes_solve_the_penalty_qp_of_rows_they_cannot_meet(route):
+    """Hand-worked: δ1 <= -1 cannot hold within |δ| <= 0.5, so the row's penalty is linear and
+    min ½|δ|² + μ (δ1 + 1) + ½ ε (δ1 + 1)² puts δ1 on its bound -0.5 (the derivative 0.5 + μ + ε/2
+    is positive there); and δ1 >= 0.4 with g = (1, 0), μ = 0.5 holds only at a multiplier of 1.4 >
+    μ, so the penalty QP leaves it: δ1 + 0.5 - ε (0.4 - δ1) = 0."""
+    import numpy as np
+
+    from relaxmpc.qp import get_solver
+
+    solver = get_solver(route, ("penalty-test", route), {})
+    out = solver.solve(_one_follower_qp([0.0, 0.0], [1.0, 0.0], -1.0, 1.0))
+    assert out.success and out.route == "block-ipm"
+    assert np.allclose(out.z[:2], [-0.5, 0.0], atol=1e-12)
+    eps = 1e-8 * max(1.0, 0.5)
+    out = solver.solve(_one_follower_qp([1.0, 0.0], [-1.0, 0.0], -0.4, 0.5))
+    assert out.success and out.route == "block-ipm"
+    assert np.allclose(out.z[:2], [(-0.5 + 0.4 * eps) / (1.0 + eps), 0.0], atol=1e-12)
+
+
+def test_the_chain_solves_the_tiny_corpus_penalty_qps_itself():
+    """Every step QP of the tiny corpus whose soft rows are violated at δ = 0 (trust-region
+    infeasible, degenerate, real minimum-distance and bearing-cone steps) is solved by a compiled
+    method, at Clarabel's optimum and a KKT residual of 1e-8."""
+    import numpy as np
+
+    corpus = [c for c in standard_corpus("tiny") if c.qp.soft and c.qp.n_rows and np.any(c.qp.upper < 0)]
+    assert len(corpus) >= 10
+    rows = solve_all(corpus, ["block"], kkt_max_vars=200)
+    assert all(r["solved_by"] in MEMBERS for r in rows), [r["solved_by"] for r in rows]
+    assert all(abs(r["objective_gap"]) <= 1e-6 and r["kkt"] <= 1e-8 for r in rows)

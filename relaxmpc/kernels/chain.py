@@ -13,6 +13,9 @@ In order (each tried only when the ones before fail and its bit is in ``methods`
   tolerance, its active set checked exactly as above, or the same at the tight tolerance (up to
   ``INTERIOR_MAX_ROWS`` general rows, which it takes by Woodbury);
 * INTERIOR: the tight interior-point solution itself;
+* PENALTY: with a finite penalty μ (soft rows), when the hard QP has no solution the penalty QP
+  shares (infeasible, or a row's multiplier above μ): the interior-point method on the soft rows,
+  then the exact solution from its classification (:func:`polish_soft`);
 * FAILED: none of these (the caller solves the QP another way).
 """
 
@@ -23,8 +26,8 @@ import numpy as np
 from . import activeset, blocks, dual, interior
 from .jit import njit
 
-CLOSED_FORM, ACTIVE_SET, DUAL, INTERIOR_POLISHED, INTERIOR, FAILED = 0, 1, 2, 3, 4, 5
-PATHS = ("closed_form", "active_set", "dual", "interior_polished", "interior")
+CLOSED_FORM, ACTIVE_SET, DUAL, INTERIOR_POLISHED, INTERIOR, PENALTY, FAILED = 0, 1, 2, 3, 4, 5, 6
+PATHS = ("closed_form", "active_set", "dual", "interior_polished", "interior", "penalty")
 USE_ACTIVE_SET, USE_DUAL, USE_INTERIOR = 1, 2, 4
 FEASIBILITY_TOL = 1e-12  # the unconstrained minimizer is the QP's solution within this
 SMALL_CORRECTIONS = 2  # corrections of a predicted set before the dual method takes over
@@ -92,10 +95,11 @@ def _subset(rind, ridx, rdat, ru, keep):
 
 @njit
 def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act,
-            rdiag, roff, kdiag, koff, methods, dual_max, generate):
+            rdiag, roff, kdiag, koff, methods, dual_max, generate, penalty):
     """``(path, step, act, ract, row multipliers, face solves, interior-point iterations)``
     (see the module docstring); ``generate`` False: every row given is in the QP from the start
-    (the caller did the generation).
+    (the caller did the generation); ``penalty`` finite: the rows are soft at that exact penalty
+    (the answer is the penalty QP's), infinite: hard.
 
     General rows enter by constraint generation: the QP is solved with the rows of a working
     subset (those active in the previous QP and those violated at δ = 0), and the rows its
@@ -105,7 +109,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
     nr = ru.size
     if nr == 0 or not generate:
         return _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract,
-                        has_act, rdiag, roff, kdiag, koff, methods, dual_max)
+                        has_act, rdiag, roff, kdiag, koff, methods, dual_max, penalty)
     keep = np.zeros(nr, np.bool_)
     for r in range(nr):
         keep[r] = ract[r] != 0 or ru[r] < 0.0
@@ -121,7 +125,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
             sact[q] = ract[index[q]]
         path, step, act2, sract, srm, f, i = _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, sind,
                                                       sidx, sdat, su, act, sact, has_act, rdiag, roff, kdiag, koff,
-                                                      methods, dual_max)
+                                                      methods, dual_max, penalty)
         faces += f
         its += i
         if path == FAILED:
@@ -145,8 +149,93 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
 
 @njit
 def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act,
-             rdiag, roff, kdiag, koff, methods, dual_max):
-    """:func:`step_qp` on all the rows given."""
+             rdiag, roff, kdiag, koff, methods, dual_max, penalty):
+    """:func:`step_qp` on all the rows given: the hard methods, then (soft rows) the penalty QP."""
+    nr = ru.size
+    soft = penalty < np.inf and nr > 0
+    path, step, act2, ract2, rmult, faces, its = _hard_step_qp(
+        diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act, rdiag,
+        roff, kdiag, koff, methods, dual_max, not soft)
+    if not soft:
+        return path, step, act2, ract2, rmult, faces, its
+    if path != FAILED and path != INTERIOR:
+        shared = True
+        for r in range(nr):
+            if rmult[r] > penalty * (1.0 + 1e-9):
+                shared = False
+                break
+        if shared:  # the hard QP's solution is the penalty QP's
+            return path, step, act2, ract2, rmult, faces, its
+    if not (methods & USE_INTERIOR) or nr > (INTERIOR_MAX_ROWS_ALONE if methods == USE_INTERIOR else INTERIOR_MAX_ROWS):
+        return FAILED, step, act, ract, rmult, faces, its
+    for tol in (interior.LOOSE, interior.TIGHT):
+        status, xi, guess, rguess, more = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
+                                                            rdat, ru, kdiag, koff, tol,
+                                                            np.int64(interior.MAX_ITERATIONS), penalty)
+        its += more
+        if status != 1 and status != 2:
+            continue
+        ok, step2, act3, ract3, rm3, f = polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru,
+                                                     guess, rguess, rdiag, roff, penalty, xi)
+        faces += f
+        if ok:
+            return PENALTY, step2, act3, ract3, rm3, faces, its
+    return FAILED, step, act, ract, rmult, faces, its
+
+
+@njit
+def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty, x):
+    """The penalty QP's exact solution from an interior-point classification of its soft rows
+    (``ract``: 0 inactive, 1 active, ``interior.VIOLATED``) near ``x``: the violated rows' cost
+    ``μ r + ½ ε r²`` enters the gradient linearly at x's violation (exact to ε times x's error),
+    the others stay hard rows of a QP solved from the predicted working set; accepted when its
+    row multipliers are at most μ and the violated rows are not satisfied strictly, which are the
+    penalty QP's optimality conditions. ``(ok, step, act, ract, row multipliers, face solves)``."""
+    n = g.size
+    nr = ru.size
+    eps = interior.SLACK_CURVATURE * max(1.0, penalty)
+    keep = np.empty(nr, np.bool_)
+    g2 = g.copy()
+    for r in range(nr):
+        keep[r] = ract[r] != interior.VIOLATED
+        if not keep[r]:
+            excess = max(0.0, activeset.row_value(r, x, rind, ridx, rdat) - ru[r])
+            coef = penalty + eps * excess
+            for t in range(rind[r], rind[r + 1]):
+                g2[ridx[t]] += coef * rdat[t]
+    sind, sidx, sdat, su, index = _subset(rind, ridx, rdat, ru, keep)
+    sract = np.empty(su.size, np.int8)
+    for q in range(su.size):
+        sract[q] = ract[index[q]]
+    ok, step, act2, sract2, srm, faces = activeset.solve_predicted(
+        diag, off, lay, g2, lo, hi, dlo, dhi, act, width, sind, sidx, sdat, su, sract, rdiag, roff,
+        np.int64(POLISH_CORRECTIONS), np.bool_(False))
+    ract_out = np.zeros(nr, np.int8)
+    rmult = np.zeros(nr)
+    if not ok:
+        return False, step, act2, ract_out, rmult, faces
+    scale = 1.0
+    for i in range(n):
+        scale = max(scale, abs(g2[i]))
+    for q in range(su.size):
+        if srm[q] > penalty * (1.0 + 1e-9):
+            return False, step, act2, ract_out, rmult, faces
+        ract_out[index[q]] = sract2[q]
+        rmult[index[q]] = srm[q]
+    for r in range(nr):
+        if not keep[r]:
+            if activeset.row_value(r, step, rind, ridx, rdat) < ru[r] - activeset.PRIMAL_TOL * scale * max(1.0,
+                                                                                                          abs(ru[r])):
+                return False, step, act2, ract_out, rmult, faces
+            ract_out[r] = 1
+            rmult[r] = penalty
+    return True, step, act2, ract_out, rmult, faces
+
+
+@njit
+def _hard_step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act,
+                  rdiag, roff, kdiag, koff, methods, dual_max, with_interior):
+    """The hard rows' methods of :func:`step_qp` (the interior-point method if ``with_interior``)."""
     zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     n = g.size
     nr = ru.size
@@ -230,11 +319,12 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
     iterations = 0
     # the general rows enter the interior-point method by Woodbury (a dense matrix of their
     # count): beyond a few hundred, a sparse solver does better (the chain's fallback)
-    if methods & USE_INTERIOR and nr <= (INTERIOR_MAX_ROWS_ALONE if methods == USE_INTERIOR else INTERIOR_MAX_ROWS):
+    if with_interior and methods & USE_INTERIOR and \
+            nr <= (INTERIOR_MAX_ROWS_ALONE if methods == USE_INTERIOR else INTERIOR_MAX_ROWS):
         for tol in (interior.LOOSE, interior.TIGHT):
             status, xi, guess, rguess, its = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind,
                                                                ridx, rdat, ru, kdiag, koff, tol,
-                                                               np.int64(interior.MAX_ITERATIONS))
+                                                               np.int64(interior.MAX_ITERATIONS), np.inf)
             iterations += its
             if status != 1 and status != 2:
                 continue

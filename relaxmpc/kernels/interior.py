@@ -3,12 +3,16 @@ in block storage (:mod:`relaxmpc.evaluation.layout`):
 
     min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi,  Cδ <= u        (H positive definite)
 
-with D the increment operator and C general rows. Every finite bound is a one-sided row
+with D the increment operator and C general rows; or, with a finite penalty μ, the rows soft:
+``Cδ - t <= u``, ``t >= 0`` at the cost ``Σ μ t + ½ ε t²`` (``ε = SLACK_CURVATURE max(1, μ)``, the
+step QP of :mod:`relaxmpc.qp.form`). Every finite bound is a one-sided row
 ``aᵀδ >= l`` with a slack and a multiplier. Each iteration solves
 ``(H + AᵀΣA) Δδ = r``: the bounds and the rate rows only add to the diagonal blocks (D links an
 input to the same input one step before), so that part is one block Cholesky on H's pattern;
 the general rows enter by the Woodbury identity, one block solve per row and a small dense
-Cholesky, so they never change the pattern.
+Cholesky, so they never change the pattern. A soft row's slack t is eliminated per row: its two
+one-sided rows (weights σ, σ_t) and its curvature ε act on δ as one row of weight
+``σ (σ_t + ε) / (σ + σ_t + ε)``.
 
 Why not PIQP (which the default route falls back to when the compiled methods fail): on the
 transient family's step QPs PIQP takes 11-15 iterations at 0.5-0.75 ms each for N = 50 (its
@@ -28,6 +32,8 @@ TOL = 1e-9  # residuals and complementarity, relative to the data's scale
 MAX_ITERATIONS = 60
 STALL = 1e-7  # below this error, three iterations without halving it end the method (rounding level)
 LOOSE, TIGHT = 1e-6, 1e-9  # the tolerances of the polished and the plain solution
+SLACK_CURVATURE = 1e-8  # a soft row's slack curvature, relative to max(1, μ) (the step QP's own)
+VIOLATED = 2  # ract of a soft row whose slack is positive at the solution (1: active, 0: inactive)
 
 
 @njit
@@ -62,6 +68,15 @@ def _add_transpose(kind, index, coef, width, rind, ridx, rdat, out):
 
 
 @njit
+def _t_coef(p, st, w, rpt, dst_a, dw_a, sigma, mu, phase):
+    """``(cc_t - w rpt) / st`` of a soft row's ``t >= 0`` (its dw = this - (w / st) dt)."""
+    cc = -st[p] * w[p]
+    if phase == 1:
+        cc += sigma * mu - dst_a[p] * dw_a[p]
+    return (cc - w[p] * rpt[p]) / st[p]
+
+
+@njit
 def _max_step(s, ds, fraction):
     a = 1.0
     for i in range(s.size):
@@ -71,17 +86,21 @@ def _max_step(s, ds, fraction):
 
 
 @njit
-def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, kdiag, koff, tol, max_iterations):
+def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, kdiag, koff, tol, max_iterations,
+             penalty):
     """Returns ``(status, δ, act, ract, iterations)``: status 1 solved to ``tol`` (the largest of
     the residuals and the mean complementarity, relative to the data's scale), 2 stalled at
     rounding level before ``tol``, 0 iteration limit, -1 a failed factorization. ``act`` (2n:
     +1 upper, -1 lower; bounds then rate rows) and ``ract`` (general rows) mark the rows whose
-    slack is below their multiplier: the active set the iterate points to. ``kdiag``, ``koff``
+    slack is below their multiplier: the active set the iterate points to; a soft row
+    (``penalty`` finite) whose t is above its multiplier is ``VIOLATED``. ``kdiag``, ``koff``
     are work arrays shaped like ``diag``, ``off``."""
+    soft = penalty < np.inf
+    eps = SLACK_CURVATURE * max(1.0, penalty) if soft else 0.0
     zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     n = g.size
     F, b = diag.shape[0], diag.shape[1]
-    w = width
+    wd = width
     nr = ru.size
     size = np.full(F, b, np.int64)
     # the one-sided rows with a finite bound
@@ -105,6 +124,19 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
             rkind[m], rindex[m], low[m], floor[m] = 4, q, -ru[q], 1e-2
             m += 1
     ng = m - first_general
+    # a soft row's slack t (row r = first_general + p), the slack and multiplier of t >= 0
+    ns = ng if soft else 0
+    tv = np.zeros(ns)
+    st = np.empty(ns)
+    w = np.empty(ns)
+    rt = np.empty(ns)  # t's stationarity residual: μ + ε t - y - w
+    rpt = np.empty(ns)  # t - st
+    sgt = np.empty(ns)
+    dt = np.empty(ns)
+    dst = np.empty(ns)
+    dw = np.empty(ns)
+    dst_a = np.empty(ns)
+    dw_a = np.empty(ns)
     x = np.zeros(n)
     act = np.zeros(2 * n, np.int8)
     ract = np.zeros(nr, np.int8)
@@ -132,6 +164,14 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
     y = np.ones(m)
     for r in range(m):
         s[r] = max(-low[r], floor[r])  # x = 0: slack a·0 - l, kept away from zero
+    for p in range(ns):  # t starts where the row holds with room; y + w = μ
+        r = first_general + p
+        tv[p] = max(0.0, low[r]) + floor[r]
+        s[r] = max(tv[p] - low[r], floor[r])
+        st[p] = tv[p]
+        y[r] = min(1.0, 0.5 * penalty)
+        w[p] = max(penalty - y[r], 0.5 * penalty)
+        scale_g = max(scale_g, penalty)
     xb = np.empty((F, b))
     Hx = np.empty((F, b))
     rd = np.empty(n)
@@ -161,7 +201,7 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         blocks.product(diag, off, colptr, rows, structural, xb, Hx)
         At[:] = 0.0
         for r in range(m):
-            _add_transpose(rkind[r], rindex[r], y[r], w, rind, ridx, rdat, At)
+            _add_transpose(rkind[r], rindex[r], y[r], wd, rind, ridx, rdat, At)
         res_d = 0.0
         for k in range(F):
             for l in range(b):
@@ -171,10 +211,19 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         res_p = 0.0
         mu = 0.0
         for r in range(m):
-            rp[r] = _row_value(rkind[r], rindex[r], x, w, rind, ridx, rdat) - low[r] - s[r]
-            res_p = max(res_p, abs(rp[r]))
+            rp[r] = _row_value(rkind[r], rindex[r], x, wd, rind, ridx, rdat) - low[r] - s[r]
             mu += s[r] * y[r]
-        mu /= m
+        for p in range(ns):
+            r = first_general + p
+            rp[r] += tv[p]
+            rpt[p] = tv[p] - st[p]
+            rt[p] = penalty + eps * tv[p] - y[r] - w[p]
+            res_p = max(res_p, abs(rpt[p]))
+            res_d = max(res_d, abs(rt[p]))
+            mu += st[p] * w[p]
+        for r in range(m):
+            res_p = max(res_p, abs(rp[r]))
+        mu /= m + ns
         err = max(res_d / scale_g, res_p / scale_b, mu / scale_g)
         if err <= tol:
             status = 1
@@ -188,14 +237,18 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
             break
         for r in range(m):
             sig[r] = y[r] / s[r]
+        for p in range(ns):  # the row's weight on δ once t is eliminated
+            r = first_general + p
+            sgt[p] = w[p] / st[p] + eps
+            sig[r] = sig[r] * sgt[p] / (sig[r] + sgt[p])
         kdiag[:] = diag
         koff[:] = off
         for r in range(first_general):
             kind, i = rkind[r], rindex[r]
             kk, a = block_of[i], local_of[i]
             kdiag[kk, a, a] += sig[r]
-            if kind >= 2 and i >= w:
-                a2 = local_of[i - w]
+            if kind >= 2 and i >= wd:
+                a2 = local_of[i - wd]
                 kdiag[kk, a2, a2] += sig[r]
                 kdiag[kk, a, a2] -= sig[r]
                 kdiag[kk, a2, a] -= sig[r]
@@ -231,7 +284,13 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
                 if phase == 1:
                     cc += sigma * mu - ds_a[r] * dy_a[r]
                 # dy = (cc - y (dAx + rp)) / s; stationarity: (H + AᵀΣA) dx = -rd + Aᵀ(cc/s - y rp / s)
-                _add_transpose(rkind[r], rindex[r], (cc - y[r] * rp[r]) / s[r], w, rind, ridx, rdat, At)
+                h = (cc - y[r] * rp[r]) / s[r]
+                if r >= first_general and soft:
+                    p = r - first_general
+                    sy = y[r] / s[r]
+                    h = (sgt[p] * h - sy * (_t_coef(p, st, w, rpt, dst_a, dw_a, sigma, mu, phase) - rt[p])) / \
+                        (sy + sgt[p])
+                _add_transpose(rkind[r], rindex[r], h, wd, rind, ridx, rdat, At)
             for k in range(F):
                 for l in range(b):
                     i = zindex[k, l]
@@ -257,28 +316,47 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
                 cc = -s[r] * y[r]
                 if phase == 1:
                     cc += sigma * mu - ds_a[r] * dy_a[r]
-                dAx[r] = _row_value(rkind[r], rindex[r], dx, w, rind, ridx, rdat)
+                dAx[r] = _row_value(rkind[r], rindex[r], dx, wd, rind, ridx, rdat)
+                if r >= first_general and soft:
+                    p = r - first_general
+                    sy = y[r] / s[r]
+                    h = (cc - y[r] * rp[r]) / s[r]
+                    ht = _t_coef(p, st, w, rpt, dst_a, dw_a, sigma, mu, phase)
+                    dt[p] = (h + ht - rt[p] - sy * dAx[r]) / (sy + sgt[p])
+                    dAx[r] += dt[p]
+                    dst[p] = dt[p] + rpt[p]
+                    dw[p] = ht - (w[p] / st[p]) * dt[p]
                 ds[r] = dAx[r] + rp[r]
                 dy[r] = (cc - y[r] * ds[r]) / s[r]
-            a_p = _max_step(s, ds, 1.0)
-            a_d = _max_step(y, dy, 1.0)
+            a_p = min(_max_step(s, ds, 1.0), _max_step(st, dst, 1.0))
+            a_d = min(_max_step(y, dy, 1.0), _max_step(w, dw, 1.0))
             if phase == 0:
                 mu_aff = 0.0
                 for r in range(m):
                     mu_aff += (s[r] + a_p * ds[r]) * (y[r] + a_d * dy[r])
-                mu_aff /= m
+                for p in range(ns):
+                    mu_aff += (st[p] + a_p * dst[p]) * (w[p] + a_d * dw[p])
+                mu_aff /= m + ns
                 sigma = (mu_aff / mu) ** 3 if mu > 0 else 0.0
                 for r in range(m):
                     ds_a[r], dy_a[r] = ds[r], dy[r]
-        a_p = _max_step(s, ds, 0.995)
-        a_d = _max_step(y, dy, 0.995)
+                for p in range(ns):
+                    dst_a[p], dw_a[p] = dst[p], dw[p]
+        a_p = min(_max_step(s, ds, 0.995), _max_step(st, dst, 0.995))
+        a_d = min(_max_step(y, dy, 0.995), _max_step(w, dw, 0.995))
         for i in range(n):
             x[i] += a_p * dx[i]
         for r in range(m):
             s[r] += a_p * ds[r]
             y[r] += a_d * dy[r]
+        for p in range(ns):
+            tv[p] += a_p * dt[p]
+            st[p] += a_p * dst[p]
+            w[p] += a_d * dw[p]
     for r in range(m):
-        if s[r] < y[r]:
+        if r >= first_general and soft and st[r - first_general] > w[r - first_general]:
+            ract[rindex[r]] = VIOLATED
+        elif s[r] < y[r]:
             kind, i = rkind[r], rindex[r]
             if kind == 4:
                 ract[i] = 1

@@ -4,9 +4,11 @@
 It is :func:`relaxmpc.solvers.trust_region.run` over :class:`relaxmpc.solvers.step.StructuredStep`
 without the Python round trips (at N = 3 the Python loop's bookkeeping is most of an
 iteration's cost): the same model choice, step QP, trial point, extension and rules, so the same
-iterates (a test). Where a step needs what only the Python loop has (a QP that every compiled
-method failed, a row multiplier above the penalty, a trial point outside the limits beyond
-rounding) the loop hands over: the Python loop continues from that point on the route's fallback.
+iterates (a test). Soft rows are the chain's own (a step whose
+linearized rows the trust region cannot meet takes the chain's penalty path). Where a step needs
+what only the Python loop has (a QP that every compiled method failed, a trial point outside the
+limits beyond rounding) the loop hands over: the Python loop continues from that point on the
+route's fallback.
 A finite deadline (the clock of ``time.perf_counter``) is checked before every iteration, as the
 Python loop does, so a time limit does not send the solve to the slower loop.
 """
@@ -169,8 +171,8 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
     tol_decrease, tol_step, max_iterations)``; ``work = (diag, off, fdiag, foff, rdiag, roff, kdiag,
     koff, g, P, S)``; ``user`` the (empty) user-part addend of :func:`choose_model`. ``history``
     (max_iterations + 1, 7) receives (iteration, merit, predicted,
-    actual, radius, step, accepted) rows; ``counts`` (8) the steps per path of
-    :func:`~relaxmpc.kernels.chain.step_qp` (5), face solves, interior-point iterations and
+    actual, radius, step, accepted) rows; ``counts`` (9) the steps per path of
+    :func:`~relaxmpc.kernels.chain.step_qp` (6), face solves, interior-point iterations and
     convexified models.
 
     End state HANDOVER: the next step needs the Python loop (module docstring); DOMINATED
@@ -216,7 +218,7 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
         if not definite:
             return HANDOVER, z, J, M, it - 1, radius
         if kind == 2:
-            counts[7] += 1
+            counts[8] += 1
         # the rows by constraint generation: the step QP with the rows active in the previous QP
         # and those violated at z; the rows its solution violates (evaluated without building
         # them, through the predicted displacement) join, until it violates none
@@ -243,9 +245,9 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
                     ract[r] = ract_all[origin[r]]
             path, step, new_act, new_ract, rmult, faces, its = chain.step_qp(
                 diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind[:nr + 1], ridx, rdat, ru, act, ract,
-                has_act, rdiag, roff, kdiag, koff, methods, dual_max, np.bool_(False))
-            counts[5] += faces
-            counts[6] += its
+                has_act, rdiag, roff, kdiag, koff, methods, dual_max, np.bool_(False), mu if has_rows else np.inf)
+            counts[6] += faces
+            counts[7] += its
             if path == chain.FAILED or not has_rows:
                 settled = True
                 break

@@ -56,7 +56,7 @@ def _block(name: str):
 
 ROUTES.register("block", Route(
     "block", _block("block"), "compiled chain on the block layout: closed form, predicted active set, dual method "
-    "(small QPs), interior point with an exact polish; PIQP when all decline", soft_rows="hard-first",
+    "(small QPs), interior point with an exact polish; PIQP when all decline", soft_rows="penalty",
     needs_definite=True, compiled=True, fallback="piqp", methods=7))
 ROUTES.register("block-activeset", Route(
     "block-activeset", _block("block-activeset"), "compiled: closed form, then the working set predicted from "
@@ -67,7 +67,7 @@ ROUTES.register("block-dual", Route(
     "(small QPs)", soft_rows="hard-first", needs_definite=True, compiled=True, max_vars=64, methods=2))
 ROUTES.register("block-ipm", Route(
     "block-ipm", _block("block-ipm"), "compiled Mehrotra interior point on the block factor (general rows by "
-    "Woodbury), its active set polished exactly", soft_rows="hard-first", needs_definite=True, compiled=True,
+    "Woodbury), its active set polished exactly", soft_rows="penalty", needs_definite=True, compiled=True,
     methods=4))
 ROUTES.register("daqp", Route("daqp", _daqp, "DAQP, dense dual active set (small QPs)"))
 ROUTES.register("piqp", Route("piqp", _piqp, "PIQP proximal interior point, dense or sparse"))

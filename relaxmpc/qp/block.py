@@ -3,9 +3,12 @@ and their chain ``block`` (``relaxmpc.kernels.chain``), exact or polished to exa
 step QP's block Hessian.
 
 They take soft rows "hard first": the rows' hard solution is the penalty QP's solution exactly when
-it exists with every row multiplier at most the penalty μ (the slack's cost slope at zero); when
-it does not, or when the Hessian is not positive definite, the route declines and the chain hands
-the QP to its fallback (PIQP), which solves the penalty QP with slack variables.
+it exists with every row multiplier at most the penalty μ (the slack's cost slope at zero). When
+it does not (a linearization the trust region cannot meet, or a row not worth its penalty), the
+routes with the interior-point method (``block``, ``block-ipm``) solve the penalty QP itself
+(``relaxmpc.kernels.chain``, path PENALTY); where that fails too, or the Hessian is not positive
+definite, the route declines and the chain hands the QP to its fallback (PIQP), which solves the
+penalty QP with slack variables.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ from .form import QPResult, StepQP
 from .routes import ROUTES, get_solver
 
 ROUTE_OF_PATH = {chain.CLOSED_FORM: "block-activeset", chain.ACTIVE_SET: "block-activeset",
-                 chain.DUAL: "block-dual", chain.INTERIOR_POLISHED: "block-ipm", chain.INTERIOR: "block-ipm"}
+                 chain.DUAL: "block-dual", chain.INTERIOR_POLISHED: "block-ipm", chain.INTERIOR: "block-ipm",
+                 chain.PENALTY: "block-ipm"}
 
 
 SKIP_AFTER = 2  # consecutive declines from violated soft rows after which the fallback goes first
@@ -104,7 +108,7 @@ class BlockRoute:
         path, step, act2, ract2, rmult, faces, its = chain.step_qp(
             H.diag, H.off, fdiag, foff, layt, _f64(qp.g), _f64(qp.lo), _f64(qp.hi), _f64(dlo), _f64(dhi), qp.width,
             rind, ridx, rdat, ru, act, ract, has_act, rdiag, roff, kdiag, koff, self.methods, chain.DUAL_MAX_VARS,
-            True)
+            True, float(qp.penalty) if nr and qp.soft else np.inf)
         if path == chain.FAILED:
             return self._decline(qp, start, "every compiled method failed", faces + its, count=violated)
         if nr and qp.soft and (path == chain.INTERIOR or np.any(rmult > qp.penalty * (1 + 1e-9))):

@@ -35,7 +35,10 @@ class Route:
         ``"slack"``: solves the soft rows' penalty QP exactly (slack variables);
         ``"hard-first"``: solves it when the hard rows have a solution with multipliers below the
         penalty (the common case from a feasible iterate), and otherwise reports the QP as not
-        solved so that the caller's fallback takes it.
+        solved so that the caller's fallback takes it;
+        ``"penalty"``: hard first, then the penalty QP of the constraint rows exactly (an
+        interior-point method on the soft rows, polished); an l1 cost term's rows as
+        ``"hard-first"``.
     max_vars : int or None
         The largest number of variables it accepts.
     needs_definite : bool
@@ -66,7 +69,7 @@ class Route:
         """What of a problem's step QPs this route cannot solve (empty when it can); ``cost_rows``:
         the problem has an l1 cost term (soft rows that are never hard)."""
         out = []
-        if cost_rows and self.soft_rows == "hard-first" and self.fallback is None:
+        if cost_rows and self.soft_rows != "slack" and self.fallback is None:
             out.append("an l1 cost term (its slack rows are never hard; route 'block' hands them to its fallback)")
         if needs_cones and not self.cones:
             out.append("second-order cones (input_set 'norm')")

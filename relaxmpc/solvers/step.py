@@ -34,7 +34,8 @@ from .trust_region import Step
 CURVATURE = {"gauss-newton": GAUSS_NEWTON, "convexified": CONVEXIFIED, "newton": NEWTON}
 ROUNDING_TOL = loop.ROUNDING_TOL
 DOMINATED = ("dominated", "stopped: this start cannot end below a better start's value")
-PATH_KEYS = ("closed_form_steps", "active_set_steps", "dual_steps", "interior_polished_steps", "interior_steps")
+PATH_KEYS = ("closed_form_steps", "active_set_steps", "dual_steps", "interior_polished_steps", "interior_steps",
+             "penalty_steps")
 
 
 def cone_data(program, z: np.ndarray):
@@ -66,7 +67,7 @@ class StructuredStep:
         self.route_steps: dict = {}
         self.last_route = ""
         self.compiled_iterations = 0
-        self.path_counts = np.zeros(8, dtype=np.int64)
+        self.path_counts = np.zeros(9, dtype=np.int64)
         self._solver = None
         self._work = None
         jit.announce("scp", "the SCP kernels", "1-2 minutes of CPU")
@@ -250,14 +251,14 @@ class StructuredStep:
         prog = self.program
         lay = prog.layout
         z0 = np.ascontiguousarray(z0, dtype=float).reshape(-1)
-        merit0, _ = self.start(z0)
+        self.start(z0)
         F, b, m = lay.n_followers, lay.block, lay.n_off
         work = (np.zeros((F, b, b)), np.zeros((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
                 np.empty((F, b, b)), np.empty((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
                 np.zeros(prog.n), prog.new_positions(), prog.new_sensitivities())
         user = self._buffers()[4]
         history = np.empty((settings.max_iterations + 1, 7))
-        counts = np.zeros(8, dtype=np.int64)
+        counts = np.zeros(9, dtype=np.int64)
         tr = (float(settings.min_radius), float(settings.rho0), float(settings.rho1), float(settings.rho2),
               float(settings.shrink), float(settings.grow), float(settings.tol_decrease), float(settings.tol_step),
               int(settings.max_iterations))
@@ -267,15 +268,7 @@ class StructuredStep:
             float(self.mu), tr, work, user, float(radius), float(max_radius), history, counts,
             np.ascontiguousarray(inc_z, dtype=float), float(inc_J), self.route_entry.methods, chain.DUAL_MAX_VARS,
             prog.n_compiled_rows, prog.row_nnz, prog.row_width, float(deadline))
-        self.path_counts += counts
-        self.compiled_iterations += its
-        steps = counts[:5]
-        for path, route in ((0, "block-activeset"), (1, "block-activeset"), (2, "block-dual"), (3, "block-ipm"),
-                            (4, "block-ipm")):
-            if steps[path]:
-                self.route_steps[route] = self.route_steps.get(route, 0) + int(steps[path])
-                self.last_route = route
-        self.model_counts["convexified"] += int(counts[7])
+        self._count_compiled(counts, its)
         records = [trust_region.record(int(h[0]), h[1], h[4], h[5], h[2], h[3], h[6] > 0.5)
                    for h in history[:its + 1].tolist()]
         if end == loop.HANDOVER:
@@ -291,6 +284,17 @@ class StructuredStep:
                            loop.TIME_LIMIT: trust_region.timed_out(settings)}[end]
         self.current = prog.point(z, self.mu, sensitivities=False)
         return trust_region.LoopOutcome(z, float(M), status, message, records, 0, 0.0, True, objective=float(J))
+
+    def _count_compiled(self, counts, its: int) -> None:
+        """Add one compiled run's steps per path (and so per block route) to the statistics."""
+        self.path_counts += counts
+        self.compiled_iterations += its
+        for path, route in ((0, "block-activeset"), (1, "block-activeset"), (2, "block-dual"), (3, "block-ipm"),
+                            (4, "block-ipm"), (5, "block-ipm")):
+            if counts[path]:
+                self.route_steps[route] = self.route_steps.get(route, 0) + int(counts[path])
+                self.last_route = route
+        self.model_counts["convexified"] += int(counts[8])
 
     def _unbounded(self, z) -> float:
         lim = self.program.problem.input_limits
