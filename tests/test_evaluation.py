@@ -164,8 +164,10 @@ def test_every_part_kind_matches_the_problems_own_evaluation_and_finite_differen
     assert np.linalg.eigvalsh(dense).min() >= -1e-9 * max(1.0, abs(dense).max())  # Gauss-Newton is PSD
 
 
-@pytest.mark.parametrize("kind", ["bearing", "centroid", "absolute", "magnitude", "drift"])
-def test_exact_model_of_affine_prediction_is_the_hessian(kind):
+@pytest.mark.parametrize("kind", ["bearing", "centroid", "absolute", "magnitude", "drift", "unicycle"])
+def test_exact_model_is_the_hessian(kind):
+    """The Newton model against central differences of the gradient: for the affine predictions,
+    and for the unicycle, whose prediction's own second derivatives the model includes."""
     problem = KINDS[kind]()
     z = np.random.default_rng(5).uniform(-0.8, 0.8, problem.n_vars)
     _, H = program_of(problem).model_at(z, "newton", 1.0)

@@ -310,6 +310,8 @@ def model_blocks(z, P, S, model, costs, lay, curvature, alpha, diag, off, g):
     Gam = np.empty((Np, 2, 2))
     W = np.empty((Nc, 2))
     C = np.empty((Nc, Nc, 3))
+    curved = kind == UNICYCLE and curvature == NEWTON  # the prediction's own curvature joins the model
+    Gp = np.zeros((Np, p0.shape[0], 2) if curved else (1, 1, 2))  # ∂J/∂p_f(k)
     for e in range(ekind.size):
         a, b_ = ea[e], eb[e]
         for k in range(Np):
@@ -319,7 +321,60 @@ def model_blocks(z, P, S, model, costs, lay, curvature, alpha, diag, off, g):
                                              np.bool_(True))
             gam[k, 0], gam[k, 1] = g0, g1
             Gam[k, 0, 0], Gam[k, 0, 1], Gam[k, 1, 0], Gam[k, 1, 1] = h00, h01, h01, h11
+            if curved:
+                if b_ > 0:
+                    Gp[k, b_ - 1, 0] += g0
+                    Gp[k, b_ - 1, 1] += g1
+                if a > 0:
+                    Gp[k, a - 1, 0] -= g0
+                    Gp[k, a - 1, 1] -= g1
         _scatter_entry(a, b_, eslot[e], gam, Gam, S, model, position, zindex, diag, off, g, W, C)
+    if curved:
+        _unicycle_curvature(z, model, Gp, alpha, block_of, local_of, diag)
+
+
+@njit
+def _unicycle_curvature(z, model, Gp, alpha, block_of, local_of, diag):
+    """Add ``alpha Σ_k γ_f(k)ᵀ ∂²p_f(k)/∂u_f²`` to each follower's diagonal block: the unicycle
+    prediction's second derivatives (``Gp (Np, F, 2)`` the compiled parts' ``γ_f(k) = ∂J/∂p_f(k)``).
+    With ``p_x(k) = x0 + Te Σ_{i<=k} v_j(i) cos θ_i`` and ``θ_i = θ0 + Te Σ_{m<i} ω_j(m)``, the
+    sums over k become suffix sums of γ: ``∂²/∂v_a∂ω_c`` gathers ``Te² n_i(c) (-Γx sin θ_i + Γy
+    cos θ_i)`` over the steps i applying input a, ``∂²/∂ω_c∂ω_d`` gathers ``Te³ v n_i(c) n_i(d)
+    (-Γx cos θ_i - Γy sin θ_i)``, ``n_i(c)`` the earlier steps applying input c."""
+    kind, Te, hold, applied, p0, theta0, leader, drift, previous, nu = model
+    Np, Nc = hold.shape
+    F = p0.shape[0]
+    width = F * nu
+    count = np.zeros(Nc)
+    suffix = np.empty((Np, 2))
+    for f in range(F):
+        gx = gy = 0.0
+        for i in range(Np - 1, -1, -1):
+            gx += Gp[i, f, 0]
+            gy += Gp[i, f, 1]
+            suffix[i, 0], suffix[i, 1] = gx, gy
+        th = theta0[f]
+        count[:] = 0.0
+        base = f * nu
+        for i in range(Np):
+            j = applied[i]
+            iv = j * width + base
+            v = z[iv]
+            c, s = np.cos(th), np.sin(th)
+            A = alpha * Te * Te * (-suffix[i, 0] * s + suffix[i, 1] * c)
+            B = alpha * Te * Te * Te * v * (-suffix[i, 0] * c - suffix[i, 1] * s)
+            kb, lv = block_of[iv], local_of[iv]
+            for cc in range(Nc):
+                if count[cc] == 0.0:
+                    continue
+                lw = local_of[cc * width + base + 1]
+                diag[kb, lv, lw] += A * count[cc]
+                diag[kb, lw, lv] += A * count[cc]
+                for d in range(Nc):
+                    if count[d] != 0.0:
+                        diag[kb, lw, local_of[d * width + base + 1]] += B * count[cc] * count[d]
+            th += Te * z[iv + 1]
+            count[j] += 1.0
 
 
 @njit
