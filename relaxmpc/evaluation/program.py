@@ -182,6 +182,7 @@ class Program:
         self.lay = (lay.zindex, lay.block_of, lay.local_of, lay.position, lay.colptr, lay.rows, lay.slot,
                     lay.structural)
         self.compiled = not self.user_costs and not self.user_rows and not self.l1_parts and kind != K.GIVEN
+        self._scratch = None
         self.b = nu * Nc
         self.S_shape = (Np, F, 2, self.b) if kind != K.SINGLE_INTEGRATOR else (1, 1, 2, 1)
 
@@ -212,6 +213,18 @@ class Program:
                        H.off, g)
         point.user_model(H, g)
         return g, H
+
+    def compiled_values(self, z: np.ndarray) -> tuple[float, float]:
+        """``(J, largest constraint-row violation)`` at z for a program whose parts are all
+        compiled (the compiled loop's start and end; no :class:`Point`)."""
+        if self._scratch is None:
+            self._scratch = (self.new_positions(), np.zeros((1, 1, 2, 1)))
+        P, S = self._scratch
+        K.predict(z, self.model, P, S, False)
+        J = K.cost_value(z, P, self.model, self.costs)
+        worst = K.row_violation(z, P, self.model, self.rows, self.prows, self.irows)[1] if self.n_compiled_rows \
+            else 0.0
+        return float(J), float(worst)
 
     def objective(self, z: np.ndarray) -> float:
         """J at z through the structured evaluation."""

@@ -24,36 +24,35 @@ MAX_ITERATIONS_PER_ROW = 4
 
 
 @njit
-def _normal(r, n, width, at, rind, ridx, rdat, out):
-    """The normal of one-sided row r (δ·normal >= bound): rows 0..n-1 δ_i >= lo_i, n..2n-1
-    -δ_i >= -hi_i, 2n..3n-1 (Dδ)_i >= dlo_i, 3n..4n-1 -(Dδ)_i >= -dhi_i, 4n.. -C_q δ >= -u_q
-    (i in z order; the solver's coordinates are ``at[i]``)."""
-    out[:] = 0.0
-    if r >= 4 * n:
-        q = r - 4 * n
-        for t in range(rind[q], rind[q + 1]):
-            out[at[ridx[t]]] -= rdat[t]
-        return
-    kind, i = r // n, r % n
-    sign = 1.0 if kind % 2 == 0 else -1.0
-    out[at[i]] = sign
-    if kind >= 2 and i >= width:
-        out[at[i - width]] = -sign
-
-
-@njit
-def _value(r, x, n, width, at, rind, ridx, rdat):
-    if r >= 4 * n:
-        q = r - 4 * n
-        v = 0.0
-        for t in range(rind[q], rind[q + 1]):
-            v -= rdat[t] * x[at[ridx[t]]]
-        return v
-    kind, i = r // n, r % n
-    v = x[at[i]]
-    if kind >= 2 and i >= width:
-        v -= x[at[i - width]]
-    return v if kind % 2 == 0 else -v
+def _normals(n, width, at, rind, ridx, rdat):
+    """Every one-sided row's normal (δ·normal >= bound) as CSR in the solver's coordinates:
+    rows 0..n-1 δ_i >= lo_i, n..2n-1 -δ_i >= -hi_i, 2n..3n-1 (Dδ)_i >= dlo_i, 3n..4n-1
+    -(Dδ)_i >= -dhi_i, 4n.. -C_q δ >= -u_q (i in z order, at solver coordinate ``at[i]``). Built
+    once per QP so that the scans below read rows inline: a call per row, with its array
+    arguments' reference counts, cost 70 ns, ten times the row's arithmetic."""
+    nr = rind.size - 1
+    m = 4 * n + nr
+    nind = np.empty(m + 1, np.int64)
+    nidx = np.empty(8 * n + rind[nr], np.int64)
+    ndat = np.empty(8 * n + rind[nr])
+    t = 0
+    for r in range(m):
+        nind[r] = t
+        if r >= 4 * n:
+            q = r - 4 * n
+            for k in range(rind[q], rind[q + 1]):
+                nidx[t], ndat[t] = at[ridx[k]], -rdat[k]
+                t += 1
+            continue
+        kind, i = r // n, r % n
+        sign = 1.0 if kind % 2 == 0 else -1.0
+        nidx[t], ndat[t] = at[i], sign
+        t += 1
+        if kind >= 2 and i >= width:
+            nidx[t], ndat[t] = at[i - width], -sign
+            t += 1
+    nind[m] = t
+    return nind, nidx, ndat
 
 
 @njit
@@ -89,6 +88,7 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at, rind, ridx, rdat, ru):
         if np.isfinite(bound[r]):
             scale = max(scale, abs(bound[r]))
     tol = TOL * scale
+    nind, nidx, ndat = _normals(n, width, at, rind, ridx, rdat)
     # J = L⁻ᵀ, kept transposed (row k of JT is column k of J): JT = L⁻¹, lower triangular
     JT = np.zeros((n, n))
     for c in range(n):
@@ -124,7 +124,9 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at, rind, ridx, rdat, ru):
         for r in range(m):
             if is_active[r] or not np.isfinite(bound[r]):
                 continue
-            s = _value(r, x, n, width, at, rind, ridx, rdat) - bound[r]
+            s = -bound[r]
+            for k in range(nind[r], nind[r + 1]):
+                s += ndat[k] * x[nidx[k]]
             if s < worst:
                 p, worst = r, s
         if p < 0:
@@ -137,15 +139,16 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at, rind, ridx, rdat, ru):
             for i in range(n):
                 out[i] = x[at[i]]
             return True, out, flags, mult
-        _normal(p, n, width, at, rind, ridx, rdat, normal)
+        normal[:] = 0.0
+        for k in range(nind[p], nind[p + 1]):
+            normal[nidx[k]] += ndat[k]
         u[q] = 0.0
         while True:
             # d = Jᵀ n_p; z = J[:, q:] d[q:]; rr = R⁻¹ d[:q]
             for k in range(n):
                 acc = 0.0
-                for i in range(n):
-                    if normal[i] != 0.0:
-                        acc += JT[k, i] * normal[i]
+                for j in range(nind[p], nind[p + 1]):
+                    acc += JT[k, nidx[j]] * ndat[j]
                 d[k] = acc
             z[:] = 0.0
             for k in range(q, n):
@@ -167,7 +170,9 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at, rind, ridx, rdat, ru):
             for i in range(n):
                 zn += z[i] * normal[i]
                 dn += d[i] * d[i]
-            s_p = _value(p, x, n, width, at, rind, ridx, rdat) - bound[p]
+            s_p = -bound[p]
+            for k in range(nind[p], nind[p + 1]):
+                s_p += ndat[k] * x[nidx[k]]
             t2 = -s_p / zn if zn > 1e-12 * dn else np.inf
             if t1 == np.inf and t2 == np.inf:
                 return False, x, np.zeros(m, np.int8), np.zeros(m)  # an infeasible QP

@@ -37,34 +37,33 @@ VIOLATED = 2  # ract of a soft row whose slack is positive at the solution (1: a
 
 
 @njit
-def _row_value(kind, index, x, width, rind, ridx, rdat):
-    """aᵀx of a one-sided row: kinds 0/1 bound (δ_i, -δ_i), 2/3 rate ((Dδ)_i, -(Dδ)_i), 4 general
-    (-C_q δ)."""
-    if kind <= 1:
-        v = x[index]
-    elif kind <= 3:
-        v = x[index] - (x[index - width] if index >= width else 0.0)
-    else:
-        v = 0.0
-        for t in range(rind[index], rind[index + 1]):
-            v += rdat[t] * x[ridx[t]]
-        return -v
-    return v if kind % 2 == 0 else -v
-
-
-@njit
-def _add_transpose(kind, index, coef, width, rind, ridx, rdat, out):
-    """``out += coef * a`` for a one-sided row."""
-    if kind <= 1:
-        out[index] += coef if kind == 0 else -coef
-    elif kind <= 3:
-        c = coef if kind == 2 else -coef
-        out[index] += c
-        if index >= width:
-            out[index - width] -= c
-    else:
-        for t in range(rind[index], rind[index + 1]):
-            out[ridx[t]] -= coef * rdat[t]
+def _row_table(rkind, rindex, m, width, rind, ridx, rdat):
+    """The one-sided rows ``aᵀδ >= l`` as CSR (kinds 0/1 bound ``±δ_i``, 2/3 rate ``±(Dδ)_i``, 4
+    general ``-C_q δ``), built once per QP so that the iterations read rows inline: a call per
+    row, with its array arguments' reference counts, cost 70 ns, ten times the row's arithmetic."""
+    nnz = 0
+    for r in range(m):
+        nnz += 2 if rkind[r] <= 3 else rind[rindex[r] + 1] - rind[rindex[r]]
+    aind = np.empty(m + 1, np.int64)
+    aidx = np.empty(nnz, np.int64)
+    adat = np.empty(nnz)
+    t = 0
+    for r in range(m):
+        aind[r] = t
+        kind, i = rkind[r], rindex[r]
+        if kind == 4:
+            for k in range(rind[i], rind[i + 1]):
+                aidx[t], adat[t] = ridx[k], -rdat[k]
+                t += 1
+            continue
+        sign = 1.0 if kind % 2 == 0 else -1.0
+        aidx[t], adat[t] = i, sign
+        t += 1
+        if kind >= 2 and i >= width:
+            aidx[t], adat[t] = i - width, -sign
+            t += 1
+    aind[m] = t
+    return aind, aidx, adat
 
 
 @njit
@@ -124,6 +123,7 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
             rkind[m], rindex[m], low[m], floor[m] = 4, q, -ru[q], 1e-2
             m += 1
     ng = m - first_general
+    aind, aidx, adat = _row_table(rkind, rindex, m, width, rind, ridx, rdat)
     # a soft row's slack t (row r = first_general + p), the slack and multiplier of t >= 0
     ns = ng if soft else 0
     tv = np.zeros(ns)
@@ -201,7 +201,8 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         blocks.product(diag, off, colptr, rows, structural, xb, Hx)
         At[:] = 0.0
         for r in range(m):
-            _add_transpose(rkind[r], rindex[r], y[r], wd, rind, ridx, rdat, At)
+            for t in range(aind[r], aind[r + 1]):
+                At[aidx[t]] += y[r] * adat[t]
         res_d = 0.0
         for k in range(F):
             for l in range(b):
@@ -211,7 +212,10 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         res_p = 0.0
         mu = 0.0
         for r in range(m):
-            rp[r] = _row_value(rkind[r], rindex[r], x, wd, rind, ridx, rdat) - low[r] - s[r]
+            v = 0.0
+            for t in range(aind[r], aind[r + 1]):
+                v += adat[t] * x[aidx[t]]
+            rp[r] = v - low[r] - s[r]
             mu += s[r] * y[r]
         for p in range(ns):
             r = first_general + p
@@ -290,7 +294,8 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
                     sy = y[r] / s[r]
                     h = (sgt[p] * h - sy * (_t_coef(p, st, w, rpt, dst_a, dw_a, sigma, mu, phase) - rt[p])) / \
                         (sy + sgt[p])
-                _add_transpose(rkind[r], rindex[r], h, wd, rind, ridx, rdat, At)
+                for t in range(aind[r], aind[r + 1]):
+                    At[aidx[t]] += h * adat[t]
             for k in range(F):
                 for l in range(b):
                     i = zindex[k, l]
@@ -316,7 +321,10 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
                 cc = -s[r] * y[r]
                 if phase == 1:
                     cc += sigma * mu - ds_a[r] * dy_a[r]
-                dAx[r] = _row_value(rkind[r], rindex[r], dx, wd, rind, ridx, rdat)
+                v = 0.0
+                for t in range(aind[r], aind[r + 1]):
+                    v += adat[t] * dx[aidx[t]]
+                dAx[r] = v
                 if r >= first_general and soft:
                     p = r - first_general
                     sy = y[r] / s[r]

@@ -19,6 +19,7 @@ class drives it from Python with the same rules.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -48,6 +49,15 @@ def cone_data(program, z: np.ndarray):
     M = sp.vstack([sp.eye(n, format="csr"), D], format="csr")
     rho = np.concatenate(lim.cone_limits(p))
     return M, np.concatenate([z, inc]), rho
+
+
+class Settled(NamedTuple):
+    """Where the compiled loop ended: the point's J, constraint violation and merit."""
+
+    z: np.ndarray
+    J: float
+    violation: float
+    merit: float
 
 
 class StructuredStep:
@@ -251,7 +261,8 @@ class StructuredStep:
         prog = self.program
         lay = prog.layout
         z0 = np.ascontiguousarray(z0, dtype=float).reshape(-1)
-        self.start(z0)
+        J0, _ = prog.compiled_values(z0)
+        self.mu = self.relative_penalty * max(1.0, abs(J0))  # as start() sets it
         F, b, m = lay.n_followers, lay.block, lay.n_off
         work = (np.zeros((F, b, b)), np.zeros((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
                 np.empty((F, b, b)), np.empty((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
@@ -272,6 +283,9 @@ class StructuredStep:
         records = [trust_region.record(int(h[0]), h[1], h[4], h[5], h[2], h[3], h[6] > 0.5)
                    for h in history[:its + 1].tolist()]
         if end == loop.HANDOVER:
+            reset = getattr(self.solver, "reset", None)
+            if reset is not None:  # the Python loop's route stands alone for this run, as after start()
+                reset()
             self.current = prog.point(np.ascontiguousarray(z), self.mu)
             rest = replace(settings, max_iterations=max(1, settings.max_iterations - its))
             outcome = trust_region.run(self, z, rest, radius, max_radius, self._unbounded, deadline, resume=(M, True))
@@ -282,7 +296,7 @@ class StructuredStep:
         status, message = {loop.CONVERGED: trust_region.CONVERGED, loop.COLLAPSED: trust_region.COLLAPSED,
                            loop.ITERATION_LIMIT: trust_region.unfinished(settings), loop.DOMINATED: DOMINATED,
                            loop.TIME_LIMIT: trust_region.timed_out(settings)}[end]
-        self.current = prog.point(z, self.mu, sensitivities=False)
+        self.current = Settled(z, float(J), prog.compiled_values(z)[1] if prog.n_compiled_rows else 0.0, float(M))
         return trust_region.LoopOutcome(z, float(M), status, message, records, 0, 0.0, True, objective=float(J))
 
     def _count_compiled(self, counts, its: int) -> None:
