@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..evaluation.program import program_of
+from ..kernels import chain
 from ..qp import BlockMatrix, StepQP, get_solver
 
 PROJECTION_TOL = 1e-12
@@ -21,7 +22,7 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
     if prog.limits is None or prog.limits_violation(z0) <= PROJECTION_TOL:
         return z0, False
     n = prog.n
-    H = BlockMatrix.identity(prog.layout)
+    identity = BlockMatrix.identity  # H = I
     lb, ub, rate = prog.lim
     inc = problem.increment_matrix @ z0 - problem.increment_offset
     cones = None
@@ -29,11 +30,14 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
         from .step import cone_data
 
         cones = cone_data(prog, z0)
-        qp = StepQP(H, np.zeros(n), np.full(n, -np.inf), np.full(n, np.inf), None, None, prog.F * prog.nu,
-                    cones=cones)
+        qp = StepQP(identity(prog.layout), np.zeros(n), np.full(n, -np.inf), np.full(n, np.inf), None, None,
+                    prog.F * prog.nu, cones=cones)
         route = "clarabel"
     else:
-        qp = StepQP(H, np.zeros(n), lb - z0, ub - z0, -rate - inc, rate - inc, prog.F * prog.nu)
+        z = _compiled_projection(prog, z0, inc)
+        if z is not None:
+            return z, True
+        qp = StepQP(identity(prog.layout), np.zeros(n), lb - z0, ub - z0, -rate - inc, rate - inc, prog.F * prog.nu)
         route = "block"
     out = get_solver(route, ("projection", problem.shape_key()), workspace).solve(qp)
     if out.success:
@@ -45,3 +49,26 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
     if prog.limits_violation(z) > 1e-9:  # never start outside the limits
         z = problem.interior_point()
     return z, True
+
+
+def _compiled_projection(prog, z0: np.ndarray, inc: np.ndarray) -> np.ndarray | None:
+    """The box-and-rate projection by the compiled chain called directly (H = I is its own
+    factor), without the route's Python set-up (two thirds of a projection's 70 us at N = 3);
+    None when the chain declines or the clipped answer leaves the limits."""
+    lay = prog.layout
+    if prog.projection_work is None:
+        F, b, m = lay.n_followers, lay.block, lay.n_off
+        eye = np.ascontiguousarray(np.broadcast_to(np.eye(b), (F, b, b)))
+        prog.projection_work = (eye, np.zeros((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
+                                np.empty((F, b, b)), np.empty((m, b, b)), np.zeros(2 * prog.n, np.int8),
+                                np.zeros(prog.n), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0),
+                                np.zeros(0, np.int8))
+    eye, zero, rdiag, roff, kdiag, koff, act, g, rind, ridx, rdat, ract = prog.projection_work
+    lb, ub, rate = prog.lim
+    path, step, *_ = chain.step_qp(eye, zero, eye, zero, prog.lay, g, lb - z0, ub - z0, -rate - inc, rate - inc,
+                                   prog.F * prog.nu, rind, ridx, rdat, rdat, act, ract, False, rdiag, roff,
+                                   kdiag, koff, 7, chain.DUAL_MAX_VARS, False, np.inf)
+    if path == chain.FAILED:
+        return None
+    z = np.clip(z0 + step, lb, ub)
+    return z if prog.limits_violation(z) <= PROJECTION_TOL else None
