@@ -380,7 +380,9 @@ def readme(tables: dict, verdict: dict) -> str:
     lines += ["", f"- Claim: the unicycle MPC (SCP) converges at every omega_max tried: "
               f"**{'holds' if verdict['unicycle_mpc_converges_everywhere'] else 'fails'}**. The holonomic MPC on "
               "look-ahead points regulates the look-ahead points, not the robots' bodies; the unicycle MPC "
-              "predicts the headings and respects omega_max in the prediction (energy: the sum of |v|).", "",
+              "predicts the headings and respects omega_max in the prediction (energy: the sum of |v|). SCP and "
+              "IPOPT, each from its own warm starts, can settle in different local minima of an early sample, "
+              "after which their closed loops part: the rows compare controllers, not solvers.", "",
               "## The absolute-position formalism (`absolute.csv`, `absolute.png`)", "",
               "| strategy | v_lim | conv. time [s] | energy | final error [m] | orientation error [deg] "
               "| orientation range [deg] | shape error | scale error | centroid spread [m] |",
