@@ -95,11 +95,11 @@ def _subset(rind, ridx, rdat, ru, keep):
 
 @njit
 def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act,
-            rdiag, roff, kdiag, koff, methods, dual_max, generate, penalty):
+            rdiag, roff, kdiag, koff, methods, dual_max, generate, penalty, eps):
     """``(path, step, act, ract, row multipliers, face solves, interior-point iterations)``
     (see the module docstring); ``generate`` False: every row given is in the QP from the start
-    (the caller did the generation); ``penalty`` finite: the rows are soft at that exact penalty
-    (the answer is the penalty QP's), infinite: hard.
+    (the caller did the generation); ``penalty`` finite: the rows are soft at that exact penalty,
+    their slacks' curvature ``eps`` (the answer is the penalty QP's), infinite: hard.
 
     General rows enter by constraint generation: the QP is solved with the rows of a working
     subset (those active in the previous QP and those violated at δ = 0), and the rows its
@@ -109,7 +109,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
     nr = ru.size
     if nr == 0 or not generate:
         return _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract,
-                        has_act, rdiag, roff, kdiag, koff, methods, dual_max, penalty)
+                        has_act, rdiag, roff, kdiag, koff, methods, dual_max, penalty, eps)
     keep = np.zeros(nr, np.bool_)
     for r in range(nr):
         keep[r] = ract[r] != 0 or ru[r] < 0.0
@@ -125,7 +125,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
             sact[q] = ract[index[q]]
         path, step, act2, sract, srm, f, i = _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, sind,
                                                       sidx, sdat, su, act, sact, has_act, rdiag, roff, kdiag, koff,
-                                                      methods, dual_max, penalty)
+                                                      methods, dual_max, penalty, eps)
         faces += f
         its += i
         if path == FAILED:
@@ -149,7 +149,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
 
 @njit
 def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act,
-             rdiag, roff, kdiag, koff, methods, dual_max, penalty):
+             rdiag, roff, kdiag, koff, methods, dual_max, penalty, eps):
     """:func:`step_qp` on all the rows given: the hard methods, then (soft rows) the penalty QP."""
     nr = ru.size
     soft = penalty < np.inf and nr > 0
@@ -171,12 +171,12 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
     for tol in (interior.LOOSE, interior.TIGHT):
         status, xi, guess, rguess, more = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
                                                             rdat, ru, kdiag, koff, tol,
-                                                            np.int64(interior.MAX_ITERATIONS), penalty)
+                                                            np.int64(interior.MAX_ITERATIONS), penalty, eps)
         its += more
         if status != 1 and status != 2:
             continue
         ok, step2, act3, ract3, rm3, f = polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru,
-                                                     guess, rguess, rdiag, roff, penalty, xi)
+                                                     guess, rguess, rdiag, roff, penalty, eps, xi)
         faces += f
         if ok:
             return PENALTY, step2, act3, ract3, rm3, faces, its
@@ -184,7 +184,8 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
 
 
 @njit
-def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty, x):
+def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty, eps,
+                x):
     """The penalty QP's exact solution from an interior-point classification of its soft rows
     (``ract``: 0 inactive, 1 active, ``interior.VIOLATED``) near ``x``: the violated rows' cost
     ``μ r + ½ ε r²`` enters the gradient linearly at x's violation (exact to ε times x's error),
@@ -193,7 +194,6 @@ def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru
     penalty QP's optimality conditions. ``(ok, step, act, ract, row multipliers, face solves)``."""
     n = g.size
     nr = ru.size
-    eps = interior.SLACK_CURVATURE * max(1.0, penalty)
     keep = np.empty(nr, np.bool_)
     g2 = g.copy()
     for r in range(nr):
@@ -324,7 +324,7 @@ def _hard_step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind,
         for tol in (interior.LOOSE, interior.TIGHT):
             status, xi, guess, rguess, its = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind,
                                                                ridx, rdat, ru, kdiag, koff, tol,
-                                                               np.int64(interior.MAX_ITERATIONS), np.inf)
+                                                               np.int64(interior.MAX_ITERATIONS), np.inf, 0.0)
             iterations += its
             if status != 1 and status != 2:
                 continue

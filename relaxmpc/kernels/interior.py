@@ -4,8 +4,8 @@ in block storage (:mod:`relaxmpc.evaluation.layout`):
     min gᵀδ + ½ δᵀHδ   s.t.  lo <= δ <= hi,  dlo <= Dδ <= dhi,  Cδ <= u        (H positive definite)
 
 with D the increment operator and C general rows; or, with a finite penalty μ, the rows soft:
-``Cδ - t <= u``, ``t >= 0`` at the cost ``Σ μ t + ½ ε t²`` (``ε = SLACK_CURVATURE max(1, μ)``, the
-step QP of :mod:`relaxmpc.qp.form`). Every finite bound is a one-sided row
+``Cδ - t <= u``, ``t >= 0`` at the cost ``Σ μ t + ½ ε t²`` (ε the step QP's slack curvature,
+:attr:`relaxmpc.qp.StepQP.slack_curvature`). Every finite bound is a one-sided row
 ``aᵀδ >= l`` with a slack and a multiplier. Each iteration solves
 ``(H + AᵀΣA) Δδ = r``: the bounds and the rate rows only add to the diagonal blocks (D links an
 input to the same input one step before), so that part is one block Cholesky on H's pattern;
@@ -32,7 +32,6 @@ TOL = 1e-9  # residuals and complementarity, relative to the data's scale
 MAX_ITERATIONS = 60
 STALL = 1e-7  # below this error, three iterations without halving it end the method (rounding level)
 LOOSE, TIGHT = 1e-6, 1e-9  # the tolerances of the polished and the plain solution
-SLACK_CURVATURE = 1e-8  # a soft row's slack curvature, relative to max(1, μ) (the step QP's own)
 VIOLATED = 2  # ract of a soft row whose slack is positive at the solution (1: active, 0: inactive)
 
 
@@ -86,16 +85,17 @@ def _max_step(s, ds, fraction):
 
 @njit
 def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, kdiag, koff, tol, max_iterations,
-             penalty):
+             penalty, eps):
     """Returns ``(status, δ, act, ract, iterations)``: status 1 solved to ``tol`` (the largest of
     the residuals and the mean complementarity, relative to the data's scale), 2 stalled at
     rounding level before ``tol``, 0 iteration limit, -1 a failed factorization. ``act`` (2n:
     +1 upper, -1 lower; bounds then rate rows) and ``ract`` (general rows) mark the rows whose
     slack is below their multiplier: the active set the iterate points to; a soft row
-    (``penalty`` finite) whose t is above its multiplier is ``VIOLATED``. ``kdiag``, ``koff``
+    (``penalty`` finite, slack curvature ``eps``) whose t is above its multiplier is ``VIOLATED``. ``kdiag``, ``koff``
     are work arrays shaped like ``diag``, ``off``."""
     soft = penalty < np.inf
-    eps = SLACK_CURVATURE * max(1.0, penalty) if soft else 0.0
+    if not soft:
+        eps = 0.0
     zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     n = g.size
     F, b = diag.shape[0], diag.shape[1]

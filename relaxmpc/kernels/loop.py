@@ -165,7 +165,7 @@ def merit(z, P, S, model, costs, rows, prows, irows, mu, has_rows):
 @njit
 def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, settings, work, user, radius, max_radius,
              history, counts, incumbent_z, incumbent_J, methods, dual_max, row_capacity, row_nnz, row_width,
-             deadline):
+             deadline, slack_curvature):
     """The trust-region iteration from a z within the input limits: ``(end state, z, J, merit,
     iterations, radius)``. ``settings = (min_radius, rho0, rho1, rho2, shrink, grow,
     tol_decrease, tol_step, max_iterations)``; ``work = (diag, off, fdiag, foff, rdiag, roff, kdiag,
@@ -173,7 +173,8 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
     (max_iterations + 1, 7) receives (iteration, merit, predicted,
     actual, radius, step, accepted) rows; ``counts`` (9) the steps per path of
     :func:`~relaxmpc.kernels.chain.step_qp` (6), face solves, interior-point iterations and
-    convexified models.
+    convexified models; ``slack_curvature`` the soft rows' slack curvature ε (the step QP's,
+    :attr:`relaxmpc.qp.StepQP.slack_curvature` at the penalty mu).
 
     End state HANDOVER: the next step needs the Python loop (module docstring); DOMINATED
     (multi-start, with an incumbent solution ``incumbent_z`` of value ``incumbent_J``; ``inf``
@@ -245,7 +246,8 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
                     ract[r] = ract_all[origin[r]]
             path, step, new_act, new_ract, rmult, faces, its = chain.step_qp(
                 diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind[:nr + 1], ridx, rdat, ru, act, ract,
-                has_act, rdiag, roff, kdiag, koff, methods, dual_max, np.bool_(False), mu if has_rows else np.inf)
+                has_act, rdiag, roff, kdiag, koff, methods, dual_max, np.bool_(False), mu if has_rows else np.inf,
+                slack_curvature)
             counts[6] += faces
             counts[7] += its
             if path == chain.FAILED or not has_rows:

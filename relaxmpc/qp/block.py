@@ -108,7 +108,7 @@ class BlockRoute:
         path, step, act2, ract2, rmult, faces, its = chain.step_qp(
             H.diag, H.off, fdiag, foff, layt, _f64(qp.g), _f64(qp.lo), _f64(qp.hi), _f64(dlo), _f64(dhi), qp.width,
             rind, ridx, rdat, ru, act, ract, has_act, rdiag, roff, kdiag, koff, self.methods, chain.DUAL_MAX_VARS,
-            True, float(qp.penalty) if nr and qp.soft else np.inf)
+            True, float(qp.penalty) if nr and qp.soft else np.inf, float(qp.slack_curvature))
         if path == chain.FAILED:
             return self._decline(qp, start, "every compiled method failed", faces + its, count=violated)
         if nr and qp.soft and (path == chain.INTERIOR or np.any(rmult > qp.penalty * (1 + 1e-9))):

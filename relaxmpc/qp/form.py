@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..kernels.interior import SLACK_CURVATURE  # the block routes' interior-point method takes the same
+SLACK_CURVATURE = 1e-8
 
 
 @dataclass

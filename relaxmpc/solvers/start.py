@@ -67,7 +67,7 @@ def _compiled_projection(prog, z0: np.ndarray, inc: np.ndarray) -> np.ndarray | 
     lb, ub, rate = prog.lim
     path, step, *_ = chain.step_qp(eye, zero, eye, zero, prog.lay, g, lb - z0, ub - z0, -rate - inc, rate - inc,
                                    prog.F * prog.nu, rind, ridx, rdat, rdat, act, ract, False, rdiag, roff,
-                                   kdiag, koff, 7, chain.DUAL_MAX_VARS, False, np.inf)
+                                   kdiag, koff, 7, chain.DUAL_MAX_VARS, False, np.inf, 0.0)
     if path == chain.FAILED:
         return None
     z = np.clip(z0 + step, lb, ub)

@@ -28,6 +28,7 @@ from ..evaluation.program import LayoutChanged, program_of
 from ..kernels import chain, evaluate, jit, loop
 from ..kernels.evaluate import CONVEXIFIED, GAUSS_NEWTON, NEWTON
 from ..qp import BlockMatrix, StepQP, get_solver
+from ..qp.form import SLACK_CURVATURE
 from ..qp.routes import ROUTES
 from . import trust_region
 from .trust_region import Step
@@ -278,7 +279,8 @@ class StructuredStep:
             z0, prog.model, prog.costs, prog.rows, prog.prows, prog.irows, prog.lim, prog.lay, self.curvature,
             float(self.mu), tr, work, user, float(radius), float(max_radius), history, counts,
             np.ascontiguousarray(inc_z, dtype=float), float(inc_J), self.route_entry.methods, chain.DUAL_MAX_VARS,
-            prog.n_compiled_rows, prog.row_nnz, prog.row_width, float(deadline))
+            prog.n_compiled_rows, prog.row_nnz, prog.row_width, float(deadline),
+            float(SLACK_CURVATURE * max(1.0, self.mu)))
         self._count_compiled(counts, its)
         records = [trust_region.record(int(h[0]), h[1], h[4], h[5], h[2], h[3], h[6] > 0.5)
                    for h in history[:its + 1].tolist()]
