@@ -351,6 +351,37 @@ def face_step(diag, off, lay, g, lo, hi, dlo, dhi, act, width, rind, ridx, rdat,
 
 
 @njit
+def one_sided_rows(rkind, rindex, m, width, at, rind, ridx, rdat):
+    """The one-sided rows ``aᵀδ >= l`` as CSR with columns ``at[i]`` (kinds 0/1 bound ``±δ_i``, 2/3
+    rate ``±(Dδ)_i``, 4 general ``-C_q δ``; row r is of kind ``rkind[r]`` on input or row
+    ``rindex[r]``), built once per QP so that the QP methods read rows inline: a call per row, with
+    its array arguments' reference counts, cost 70 ns, ten times the row's arithmetic."""
+    nnz = 0
+    for r in range(m):
+        nnz += 2 if rkind[r] <= 3 else rind[rindex[r] + 1] - rind[rindex[r]]
+    aind = np.empty(m + 1, np.int64)
+    aidx = np.empty(nnz, np.int64)
+    adat = np.empty(nnz)
+    t = 0
+    for r in range(m):
+        aind[r] = t
+        kind, i = rkind[r], rindex[r]
+        if kind == 4:
+            for k in range(rind[i], rind[i + 1]):
+                aidx[t], adat[t] = at[ridx[k]], -rdat[k]
+                t += 1
+            continue
+        sign = 1.0 if kind % 2 == 0 else -1.0
+        aidx[t], adat[t] = at[i], sign
+        t += 1
+        if kind >= 2 and i >= width:
+            aidx[t], adat[t] = at[i - width], -sign
+            t += 1
+    aind[m] = t
+    return aind, aidx, adat
+
+
+@njit
 def row_value(r, x, rind, ridx, rdat):
     """``C[r] · x`` for a CSR row."""
     v = 0.0

@@ -41,6 +41,14 @@ ALONE_DUAL_MAX_VARS = 2000  # ... then the dual method (dense: O(n³) to start, 
 
 
 @njit
+def _interior_takes(methods, nr):
+    """Whether the interior-point method is in ``methods`` and takes ``nr`` general rows (by
+    Woodbury, a dense matrix of their count: beyond a few hundred a sparse solver does better)."""
+    return bool(methods & USE_INTERIOR) and nr <= (INTERIOR_MAX_ROWS_ALONE if methods == USE_INTERIOR
+                                                  else INTERIOR_MAX_ROWS)
+
+
+@njit
 def feasible_step(step, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, tol):
     """Whether a step satisfies the QP's bounds, rate rows and general rows (to ``tol``)."""
     n = step.size
@@ -166,7 +174,7 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
                 break
         if shared:  # the hard QP's solution is the penalty QP's
             return path, step, act2, ract2, rmult, faces, its
-    if not (methods & USE_INTERIOR) or nr > (INTERIOR_MAX_ROWS_ALONE if methods == USE_INTERIOR else INTERIOR_MAX_ROWS):
+    if not _interior_takes(methods, nr):
         return FAILED, step, act, ract, rmult, faces, its
     for tol in (interior.LOOSE, interior.TIGHT):
         status, xi, guess, rguess, more = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
@@ -317,10 +325,7 @@ def _hard_step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind,
         if ok:
             return ACTIVE_SET, step2, act2, ract2, rm2, faces, 0
     iterations = 0
-    # the general rows enter the interior-point method by Woodbury (a dense matrix of their
-    # count): beyond a few hundred, a sparse solver does better (the chain's fallback)
-    if with_interior and methods & USE_INTERIOR and \
-            nr <= (INTERIOR_MAX_ROWS_ALONE if methods == USE_INTERIOR else INTERIOR_MAX_ROWS):
+    if with_interior and _interior_takes(methods, nr):
         for tol in (interior.LOOSE, interior.TIGHT):
             status, xi, guess, rguess, its = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind,
                                                                ridx, rdat, ru, kdiag, koff, tol,

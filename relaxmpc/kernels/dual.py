@@ -17,42 +17,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from .activeset import one_sided_rows
 from .jit import njit
 
 TOL = 1e-12  # a constraint violated by less (relative to the data's scale) counts as satisfied
 MAX_ITERATIONS_PER_ROW = 4
-
-
-@njit
-def _normals(n, width, at, rind, ridx, rdat):
-    """Every one-sided row's normal (δ·normal >= bound) as CSR in the solver's coordinates:
-    rows 0..n-1 δ_i >= lo_i, n..2n-1 -δ_i >= -hi_i, 2n..3n-1 (Dδ)_i >= dlo_i, 3n..4n-1
-    -(Dδ)_i >= -dhi_i, 4n.. -C_q δ >= -u_q (i in z order, at solver coordinate ``at[i]``). Built
-    once per QP so that the scans below read rows inline: a call per row, with its array
-    arguments' reference counts, cost 70 ns, ten times the row's arithmetic."""
-    nr = rind.size - 1
-    m = 4 * n + nr
-    nind = np.empty(m + 1, np.int64)
-    nidx = np.empty(8 * n + rind[nr], np.int64)
-    ndat = np.empty(8 * n + rind[nr])
-    t = 0
-    for r in range(m):
-        nind[r] = t
-        if r >= 4 * n:
-            q = r - 4 * n
-            for k in range(rind[q], rind[q + 1]):
-                nidx[t], ndat[t] = at[ridx[k]], -rdat[k]
-                t += 1
-            continue
-        kind, i = r // n, r % n
-        sign = 1.0 if kind % 2 == 0 else -1.0
-        nidx[t], ndat[t] = at[i], sign
-        t += 1
-        if kind >= 2 and i >= width:
-            nidx[t], ndat[t] = at[i - width], -sign
-            t += 1
-    nind[m] = t
-    return nind, nidx, ndat
 
 
 @njit
@@ -88,7 +57,13 @@ def solve_dense(L, gs, lo, hi, dlo, dhi, width, at, rind, ridx, rdat, ru):
         if np.isfinite(bound[r]):
             scale = max(scale, abs(bound[r]))
     tol = TOL * scale
-    nind, nidx, ndat = _normals(n, width, at, rind, ridx, rdat)
+    # the normals (δ·normal >= bound) in the solver's coordinates: rows 0..n-1 δ_i >= lo_i, n..2n-1
+    # -δ_i >= -hi_i, 2n..3n-1 (Dδ)_i >= dlo_i, 3n..4n-1 -(Dδ)_i >= -dhi_i, 4n.. -C_q δ >= -u_q
+    rkind = np.empty(m, np.int64)
+    rindex = np.empty(m, np.int64)
+    for r in range(m):
+        rkind[r], rindex[r] = (r // n, r % n) if r < 4 * n else (4, r - 4 * n)
+    nind, nidx, ndat = one_sided_rows(rkind, rindex, m, width, at, rind, ridx, rdat)
     # J = L⁻ᵀ, kept transposed (row k of JT is column k of J): JT = L⁻¹, lower triangular
     JT = np.zeros((n, n))
     for c in range(n):

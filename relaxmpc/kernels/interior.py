@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import blocks
-from .activeset import _small_cholesky, _small_solve
+from .activeset import _small_cholesky, _small_solve, one_sided_rows
 from .jit import njit
 
 TOL = 1e-9  # residuals and complementarity, relative to the data's scale
@@ -33,36 +33,6 @@ MAX_ITERATIONS = 60
 STALL = 1e-7  # below this error, three iterations without halving it end the method (rounding level)
 LOOSE, TIGHT = 1e-6, 1e-9  # the tolerances of the polished and the plain solution
 VIOLATED = 2  # ract of a soft row whose slack is positive at the solution (1: active, 0: inactive)
-
-
-@njit
-def _row_table(rkind, rindex, m, width, rind, ridx, rdat):
-    """The one-sided rows ``aᵀδ >= l`` as CSR (kinds 0/1 bound ``±δ_i``, 2/3 rate ``±(Dδ)_i``, 4
-    general ``-C_q δ``), built once per QP so that the iterations read rows inline: a call per
-    row, with its array arguments' reference counts, cost 70 ns, ten times the row's arithmetic."""
-    nnz = 0
-    for r in range(m):
-        nnz += 2 if rkind[r] <= 3 else rind[rindex[r] + 1] - rind[rindex[r]]
-    aind = np.empty(m + 1, np.int64)
-    aidx = np.empty(nnz, np.int64)
-    adat = np.empty(nnz)
-    t = 0
-    for r in range(m):
-        aind[r] = t
-        kind, i = rkind[r], rindex[r]
-        if kind == 4:
-            for k in range(rind[i], rind[i + 1]):
-                aidx[t], adat[t] = ridx[k], -rdat[k]
-                t += 1
-            continue
-        sign = 1.0 if kind % 2 == 0 else -1.0
-        aidx[t], adat[t] = i, sign
-        t += 1
-        if kind >= 2 and i >= width:
-            aidx[t], adat[t] = i - width, -sign
-            t += 1
-    aind[m] = t
-    return aind, aidx, adat
 
 
 @njit
@@ -123,7 +93,7 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
             rkind[m], rindex[m], low[m], floor[m] = 4, q, -ru[q], 1e-2
             m += 1
     ng = m - first_general
-    aind, aidx, adat = _row_table(rkind, rindex, m, width, rind, ridx, rdat)
+    aind, aidx, adat = one_sided_rows(rkind, rindex, m, width, np.arange(n), rind, ridx, rdat)
     # a soft row's slack t (row r = first_general + p), the slack and multiplier of t >= 0
     ns = ng if soft else 0
     tv = np.zeros(ns)

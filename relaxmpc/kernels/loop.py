@@ -267,11 +267,8 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
                 act, has_act = new_act, np.bool_(True)
         if not settled:
             return HANDOVER, z, J, M, it - 1, radius  # the generation did not settle
-        if path == chain.FAILED or (nr > 0 and path == chain.INTERIOR):
+        if path == chain.FAILED:
             return HANDOVER, z, J, M, it - 1, radius
-        for r in range(nr):
-            if rmult[r] > mu * (1.0 + 1e-9):  # the hard step is not the penalty QP's solution
-                return HANDOVER, z, J, M, it - 1, radius
         counts[path] += 1
         if path == chain.CLOSED_FORM:
             has_act = np.bool_(False)

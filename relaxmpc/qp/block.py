@@ -111,9 +111,6 @@ class BlockRoute:
             True, float(qp.penalty) if nr and qp.soft else np.inf, float(qp.slack_curvature))
         if path == chain.FAILED:
             return self._decline(qp, start, "every compiled method failed", faces + its, count=violated)
-        if nr and qp.soft and (path == chain.INTERIOR or np.any(rmult > qp.penalty * (1 + 1e-9))):
-            return self._decline(qp, start, "the soft rows' hard solution is not the penalty QP's", faces + its,
-                                 count=violated)
         self.declined = 0
         self.act = None if path == chain.CLOSED_FORM else act2
         if nr:

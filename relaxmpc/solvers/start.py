@@ -22,7 +22,6 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
     if prog.limits is None or prog.limits_violation(z0) <= PROJECTION_TOL:
         return z0, False
     n = prog.n
-    identity = BlockMatrix.identity  # H = I
     lb, ub, rate = prog.lim
     inc = problem.increment_matrix @ z0 - problem.increment_offset
     cones = None
@@ -30,14 +29,15 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
         from .step import cone_data
 
         cones = cone_data(prog, z0)
-        qp = StepQP(identity(prog.layout), np.zeros(n), np.full(n, -np.inf), np.full(n, np.inf), None, None,
+        qp = StepQP(BlockMatrix.identity(prog.layout), np.zeros(n), np.full(n, -np.inf), np.full(n, np.inf), None, None,
                     prog.F * prog.nu, cones=cones)
         route = "clarabel"
     else:
         z = _compiled_projection(prog, z0, inc)
         if z is not None:
             return z, True
-        qp = StepQP(identity(prog.layout), np.zeros(n), lb - z0, ub - z0, -rate - inc, rate - inc, prog.F * prog.nu)
+        qp = StepQP(BlockMatrix.identity(prog.layout), np.zeros(n), lb - z0, ub - z0, -rate - inc, rate - inc,
+                    prog.F * prog.nu)
         route = "block"
     out = get_solver(route, ("projection", problem.shape_key()), workspace).solve(qp)
     if out.success:
