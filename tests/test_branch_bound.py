@@ -11,6 +11,7 @@ from relaxmpc.modelling.problems import DistanceMPC
 from relaxmpc.relaxations.result import certifies
 from relaxmpc.solvers import branch_bound as bb
 from relaxmpc.solvers.branch_bound import Node, Quartic, evaluate_node, exact_bound, under_value, underestimator
+from relaxmpc.solvers.lifted import LiftedRelaxation, reduced_cost_box
 
 
 def small_problem(seed: int, Np: int = 6, Nc: int = 1) -> DistanceMPC:
@@ -86,6 +87,89 @@ def test_a_node_bound_is_below_every_feasible_point_of_its_box(seed):
         assert float(exact) == pytest.approx(float_bound, rel=1e-9, abs=1e-9)
 
 
+def box_around_a_feasible_point(q: Quartic, rng, scale: float):
+    centre = feasible_points(q, rng, 1)
+    while not len(centre):
+        centre = feasible_points(q, rng, 1)
+    half = scale * (q.upper - q.lower) * rng.uniform(0.2, 1.0, q.n)
+    return centre[0], np.maximum(q.lower, centre[0] - half), np.minimum(q.upper, centre[0] + half)
+
+
+@pytest.mark.parametrize("seed", [51, 52])
+def test_the_lifted_bound_is_below_every_feasible_point_of_its_box_and_exact(seed):
+    problem = small_problem(seed, Np=8, Nc=2)
+    q = Quartic(problem)
+    relaxation = LiftedRelaxation(q)
+    rng = np.random.default_rng(seed)
+    for scale in (0.5, 0.1, 0.02):
+        centre, lower, upper = box_around_a_feasible_point(q, rng, scale)
+        node = relaxation.solve(lower, upper)
+        feasible = [centre, *feasible_points(q, rng, 20000, lower, upper)]
+        least = min(problem.objective(z) for z in feasible)
+        assert node.bound <= least + 1e-9 * (1 + least)
+        exact = relaxation.exact_bound(node)  # the same multipliers, in rational arithmetic
+        assert isinstance(exact, Fraction)
+        assert float(exact) == pytest.approx(node.bound, rel=1e-9, abs=1e-12)
+        assert float(exact) <= least + 1e-9 * (1 + least)
+
+
+def test_the_lifted_relaxation_is_the_one_its_docstring_states():
+    """The relaxation's optimum against the same relaxation written independently in CVXPY (a full
+    symmetric matrix of products, McCormick and the squares' cones on the inputs and on the
+    increments of each coordinate block)."""
+    cp = pytest.importorskip("cvxpy")
+    problem = small_problem(61, Np=8, Nc=2)
+    q = Quartic(problem)
+    rng = np.random.default_rng(61)
+    _, lower, upper = box_around_a_feasible_point(q, rng, 0.3)
+    node = LiftedRelaxation(q).solve(lower, upper)
+    n = q.n
+    z, X = cp.Variable(n), cp.Variable((n, n), symmetric=True)
+    block = np.any(np.abs(q.MtM) > 0, axis=0) | np.eye(n, dtype=bool)
+    constraints = [z >= lower, z <= upper, cp.abs(q.D @ z - q.d0) <= q.rate]
+    forms = [(np.eye(n), np.zeros(n), -np.inf, np.inf)]  # (G, g, extra lower, extra upper): f = G z + g
+    forms.append((q.D, -q.d0, -q.rate, q.rate))
+    for G, g, cap_lo, cap_hi in forms:
+        f_lo = np.maximum(np.minimum(G * lower, G * upper).sum(1) + g, cap_lo)
+        f_hi = np.minimum(np.maximum(G * lower, G * upper).sum(1) + g, cap_hi)
+        F = G @ z + g
+        for a in range(n):
+            for b in range(a, n):
+                support = np.ix_(np.flatnonzero(G[a]), np.flatnonzero(G[b]))
+                if not np.all(block[support]):
+                    continue
+                prod = G[a] @ X @ G[b] + g[b] * (G[a] @ z) + g[a] * (G[b] @ z) + g[a] * g[b]
+                if a == b:
+                    constraints += [cp.square(F[a]) <= prod, prod <= (f_lo[a] + f_hi[a]) * F[a] - f_lo[a] * f_hi[a]]
+                    continue
+                constraints += [prod >= f_lo[b] * F[a] + f_lo[a] * F[b] - f_lo[a] * f_lo[b],
+                                prod >= f_hi[b] * F[a] + f_hi[a] * F[b] - f_hi[a] * f_hi[b],
+                                prod <= f_hi[b] * F[a] + f_lo[a] * F[b] - f_lo[a] * f_hi[b],
+                                prod <= f_lo[b] * F[a] + f_hi[a] * F[b] - f_hi[a] * f_lo[b]]
+    s = [q.C[t] @ q.C[t] - q.d2[t] + 2 * (q.C[t] @ q.M[t]) @ z + cp.trace(q.MtM[t] @ X) for t in range(len(q.w))]
+    objective = sum(q.w[t] * cp.square(s[t]) for t in range(len(q.w))) + q.rho * cp.sum_squares(q.D @ z - q.d0) \
+        + q.mu * cp.sum_squares(z)
+    value = cp.Problem(cp.Minimize(objective), constraints).solve(solver="CLARABEL")
+    assert node.bound == pytest.approx(value, rel=1e-6, abs=1e-8)
+
+
+def test_the_reduced_costs_keep_every_point_below_the_cutoff():
+    problem = small_problem(71, Np=8, Nc=2)
+    q = Quartic(problem)
+    rng = np.random.default_rng(71)
+    _, lower, upper = box_around_a_feasible_point(q, rng, 0.4)
+    points = feasible_points(q, rng, 40000, lower, upper)
+    assert len(points) > 200
+    values = np.array([problem.objective(z) for z in points])
+    node = LiftedRelaxation(q).solve(lower, upper)
+    cutoff = float(np.quantile(values, 0.02))
+    assert node.bound <= cutoff
+    tight_lower, tight_upper = reduced_cost_box(node, cutoff)
+    kept = points[values <= cutoff]
+    assert np.all(kept >= tight_lower) and np.all(kept <= tight_upper)
+    assert np.all(tight_lower >= lower) and np.all(tight_upper <= upper)
+
+
 def test_the_cutoff_tightening_keeps_every_point_below_the_cutoff():
     problem = small_problem(31, Np=8, Nc=2)
     q = Quartic(problem)
@@ -102,11 +186,12 @@ def test_the_cutoff_tightening_keeps_every_point_below_the_cutoff():
     assert np.sum(upper - lower) < np.sum(q.upper - q.lower)  # and it does tighten
 
 
-@pytest.mark.parametrize("seed,Np,Nc", [(41, 6, 1), (42, 6, 1), (43, 8, 2)])
-def test_the_proven_optimum_matches_scips(seed, Np, Nc):
+@pytest.mark.parametrize("seed,Np,Nc,lifted", [(41, 6, 1, True), (42, 6, 1, False), (43, 8, 2, True),
+                                               (44, 10, 2, True)])
+def test_the_proven_optimum_matches_scips(seed, Np, Nc, lifted):
     pytest.importorskip("pyscipopt")
     problem = small_problem(seed, Np, Nc)
-    result = rm.certify(problem, time_limit=120)
+    result = rm.certify(problem, time_limit=120, lifted=lifted)
     assert result.status == "optimal", result.message
     assert result.method == "global" and result.stats["exact"]
     lb, J = result.stats["lower_bound"], result.objective

@@ -36,6 +36,12 @@ one residual ``t`` per edge and predicted step. Per node (a box of inputs):
 
    valid however well ``ẑ, ν`` solve the convex problem (they come from a few Newton steps, each a
    QP by DAQP), and floored at 0 (J is a sum of squares with nonnegative weights).
+4. **The lifted bound** (:mod:`relaxmpc.solvers.lifted`, ``lifted=True``): the relaxation in the space
+   of the inputs' products (McCormick on the products of the inputs and of the rate rows, the
+   squares' cones), whose products every residual shares; the node's bound is the larger of the two,
+   and the lifted bound's reduced costs tighten the box its children split. This is what lets the
+   search close: at the paper's t = 0 its root bound is 47.98 of J = 49.0153 where the per-residual
+   bound is 0, and the proof takes about 60 nodes instead of about 30 s.
 
 The search is best-first, branching on the input whose interval contributes most to the
 underestimation (split at the node's minimizer when it is inside the middle 60 %, else at the
@@ -44,14 +50,16 @@ improves the incumbent. It stops when the incumbent's J is within the gap of the
 bound, ``J - LB <= gap |J|`` or ``J - LB <= abs_gap``
 (:func:`~relaxmpc.relaxations.result.certifies`). With ``exact=True`` (the default) the bound of
 every node within :data:`EXACT_MARGIN` of the answer's bound is recomputed in rational arithmetic
-from the same ``ẑ, ν`` (intervals, αBB weights, residuals, gradient and box minimum all exact): the
-reported bound is then exact; the local certificate's eigenvalue test is the one floating-point
-step, passed with a margin far above its rounding.
+from the same ``ẑ, ν`` (intervals, αBB weights, residuals, gradient and box minimum all exact), or,
+where the lifted bound decides, from its multipliers (:meth:`LiftedRelaxation.exact_bound`): the
+reported bound is then exact. The floating-point steps that remain are the local certificate's
+eigenvalue test and the bound tightening (interval propagation, reduced costs), each with a margin
+far above its rounding.
 
-Measured (``benchmarks/certify/``): it proves the optima of short-horizon problems (the tests check
-them against SCIP) but not the paper's Np = 20, Nc = 4 problems within a minute; the steady closed-loop
-samples have a nearly flat direction (the formation turning about the leader), which box-wise
-underestimators resolve only on tiny boxes.
+Measured (``benchmarks/certify/``, 10 s, one thread): the paper's t = 0 proven in about 0.6 s (60
+nodes), the first transient samples of the Table II loops in 1-2 s, the five-robot t = 0 in about 10
+s; the steady closed-loop samples stay open at a gap of 1-3 %: they have a nearly flat direction (the
+formation turning about the leader) that the bounds resolve only on small boxes in every input.
 """
 
 from __future__ import annotations
@@ -66,6 +74,7 @@ from functools import cached_property
 import numpy as np
 
 from ..relaxations.result import CERTIFY_ABS_GAP, CERTIFY_GAP, certifies, relative_gap
+from .lifted import LiftedNode, LiftedRelaxation, reduced_cost_box
 from .result import SolveResult
 
 
@@ -92,6 +101,10 @@ class BranchBoundSettings:
         ``"scp"``, its three starts).
     newton_steps : int
         Newton steps on a node's convex underestimator (default 12).
+    lifted : bool
+        Also bound every node by the relaxation in the space of the inputs' products
+        (:mod:`relaxmpc.solvers.lifted`) and tighten its box by that bound's reduced costs (default
+        True; False leaves the per-residual underestimators alone, for comparison).
     """
 
     gap: float = CERTIFY_GAP
@@ -102,6 +115,7 @@ class BranchBoundSettings:
     heuristic: str = "scp-local"
     root_heuristic: str = "scp"
     newton_steps: int = 12
+    lifted: bool = True
 
 
 # ---------------------------------------------------------------------------- the quartic
@@ -305,6 +319,9 @@ class Node:
     nu: np.ndarray | None = None  # row multipliers at it
     under: Under | None = None
     floored: bool = False  # the bound is J's own floor, 0 (exact without recomputation)
+    residual_bound: float = -math.inf  # the per-residual underestimators' bound
+    lifted: LiftedNode | None = None  # the lifted relaxation's answer on the box
+    reduced: tuple | None = None  # the box tightened by the lifted bound's reduced costs (children split it)
 
     def __lt__(self, other):
         return self.bound < other.bound
@@ -362,9 +379,12 @@ def _minimize_under(q: Quartic, u: Under, lower, upper, z, steps: int):
     return z, nu
 
 
-def evaluate_node(q: Quartic, node: Node, start, steps: int, cutoff: float = math.inf) -> Node:
+def evaluate_node(q: Quartic, node: Node, start, steps: int, cutoff: float = math.inf,
+                  relaxation: LiftedRelaxation | None = None) -> Node:
     """The node's bound (module docstring), its minimizer and multipliers; ``bound = inf`` when
-    the box holds no feasible point with ``J <= cutoff``."""
+    the box holds no feasible point with ``J <= cutoff``. With a ``relaxation``, the bound is the
+    larger of the per-residual one and the lifted relaxation's, and ``node.reduced`` the box its
+    reduced costs leave under the cutoff."""
     tight = q.tighten(node.lower, node.upper, cutoff)
     if tight is None:
         node.bound = math.inf
@@ -378,8 +398,15 @@ def evaluate_node(q: Quartic, node: Node, start, steps: int, cutoff: float = mat
     with_rows = _dual_bound(q, node.lower, node.upper, z, g, grad, nu)
     without = _dual_bound(q, node.lower, node.upper, z, g, grad, np.zeros_like(nu))
     node.nu = nu if with_rows >= without else np.zeros_like(nu)
-    node.bound = max(0.0, with_rows, without)  # J >= 0: a sum of squares with nonnegative weights
+    node.residual_bound = max(with_rows, without)
+    node.bound = max(0.0, node.residual_bound)  # J >= 0: a sum of squares with nonnegative weights
     node.floored = node.bound == 0.0
+    if relaxation is not None:
+        lifted = relaxation.solve(node.lower, node.upper)
+        if lifted is not None and lifted.bound > node.bound:
+            node.lifted, node.bound, node.floored = lifted, lifted.bound, False
+            if math.isfinite(cutoff) and lifted.bound <= cutoff:
+                node.reduced = reduced_cost_box(lifted, cutoff)
     return node
 
 
@@ -508,7 +535,8 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
     for z in candidates:
         improve(z, settings.root_heuristic)
 
-    root = evaluate_node(q, Node(q.lower.copy(), q.upper.copy()), best_z, settings.newton_steps, best_J)
+    relaxation = LiftedRelaxation(q) if settings.lifted else None
+    root = evaluate_node(q, Node(q.lower.copy(), q.upper.copy()), best_z, settings.newton_steps, best_J, relaxation)
     heap, leaves, nodes, convex = [root], [], 1, 0
     trace = [(1, time.perf_counter() - started, root.bound, best_J)]
     status = "optimal"
@@ -524,15 +552,16 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
             break
         heapq.heappop(heap)
         j = branch_variable(q, node)
+        box_lower, box_upper = node.reduced if node.reduced is not None else (node.lower, node.upper)
         cut = node.point[j]
-        width = node.upper[j] - node.lower[j]
-        if not (node.lower[j] + 0.2 * width < cut < node.upper[j] - 0.2 * width):
-            cut = node.lower[j] + width / 2
+        width = box_upper[j] - box_lower[j]
+        if not (box_lower[j] + 0.2 * width < cut < box_upper[j] - 0.2 * width):
+            cut = box_lower[j] + width / 2
         for side in (0, 1):
-            lower, upper = node.lower.copy(), node.upper.copy()
+            lower, upper = box_lower.copy(), box_upper.copy()
             (upper if side == 0 else lower)[j] = cut
             child = evaluate_node(q, Node(lower, upper), node.point, settings.newton_steps,
-                                  best_J)
+                                  best_J, relaxation)
             nodes += 1
             if child.bound == math.inf:
                 continue
@@ -562,7 +591,8 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
                 if time.perf_counter() >= stop_at + EXACT_GRACE * settings.time_limit:
                     exact_lb = None
                     break
-                value = max(Fraction(0), exact_bound(q, n))
+                value = max(Fraction(0), relaxation.exact_bound(n.lifted) if n.lifted is not None
+                            else exact_bound(q, n))
                 exact_lb = value if exact_lb is None else min(exact_lb, value)
             if exact_lb is not None:
                 exact = float(exact_lb) <= best_J

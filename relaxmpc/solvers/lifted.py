@@ -1,0 +1,404 @@
+"""The branch and bound's node relaxation in the space of the inputs' products: a convex QP whose
+weak-duality bound, from any multipliers, is at or below J on the node's box.
+
+With the quartic of :mod:`relaxmpc.solvers.branch_bound` (inputs z, residuals
+``s_t = ||c_t + M_t z||² - d_t²``), the variables are ``v = (z, X, s)``: the inputs, one product
+``X_ij`` (standing for ``z_i z_j``) for every pair of inputs that meet in an edge vector (x inputs with
+x inputs, y with y) and the residuals. The relaxation is
+
+    min  ρ ||D z - d0||² + μ ||z||² + Σ_t w s_t²     (J, with the residuals as variables)
+    s.t. s_t = ||c_t||² - d_t² + 2 c_tᵀ M_t z + <M_tᵀ M_t, X>          (exact in the lifted space)
+         McCormick's four inequalities on the product of every pair of *forms* of one block,
+           the forms being the inputs z_i and the increments (D z - d0)_i, each within its interval
+           over the box (the increments also within ±rate): products of the bounds and of the rate
+           rows (RLT), which the residuals share through X,
+         a square's convex side, f² <= P_ff, as a second-order cone,
+         the rate rows |D z - d0| <= rate and the box.
+
+Every feasible z of the box lifts to a feasible point ``(z, z zᵀ, s(z))`` of equal objective. Its
+bound is Lagrangian weak duality: for multipliers y in the dual cone (Clarabel's, projected into it;
+the box's own multipliers dropped),
+
+    LB = min over B of  f(v) + yᵀ (A v - b),
+
+with B the box of the lifted points (z in the box, each product and residual in its interval): the
+products' part is linear and the residuals' part separable (closed forms), and the inputs' convex
+quadratic is bounded by its tangent at the solver's point (:func:`relaxed_bound`). The bound is valid
+however well the solver solved; with the data, the box and y as rationals the same formulas give it
+exactly (``exact=True``: object arrays of :class:`fractions.Fraction`). Its reduced costs also tighten
+the box against the incumbent (:func:`reduced_cost_box`).
+
+Measured (``benchmarks/certify/``; paper t = 0, root box): 47.98 against J = 49.0153, where the
+per-residual underestimators of the branch and bound give 0 at the root and 46.7 after 12 000 nodes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+from functools import cached_property
+
+import numpy as np
+
+
+@dataclass
+class LiftedNode:
+    """The relaxation's answer on one box: its bound, the solver's input point (clipped into the
+    box), the inputs' reduced costs, and what :func:`relaxed_bound` needs to recompute the bound."""
+
+    bound: float
+    point: np.ndarray
+    reduced: np.ndarray  # the inputs' reduced costs: the bound's slope along each input
+    y: np.ndarray  # the multipliers in the dual cone (box rows zeroed)
+    lower: np.ndarray  # the box the bound holds on
+    upper: np.ndarray
+    status: str
+    scale: float  # sum of the bound's parts' magnitudes (its rounding is far below 1e-12 of it)
+
+
+class LiftedRelaxation:
+    """The module's relaxation for one :class:`~relaxmpc.solvers.branch_bound.Quartic`: its fixed
+    structure built once, the box-dependent McCormick rows per node."""
+
+    def __init__(self, q):
+        self.q = q
+        n, T = q.n, len(q.w)
+        pattern = np.any(np.abs(q.MtM) > 0, axis=0) | np.eye(n, dtype=bool)
+        pattern = pattern | pattern.T
+        iu, ju = np.nonzero(np.triu(pattern))
+        self.iu, self.ju, self.p = iu, ju, len(iu)
+        pidx = -np.ones((n, n), dtype=int)
+        pidx[iu, ju] = pidx[ju, iu] = np.arange(self.p)
+        # the forms f = G z + g: the inputs, then the increments (D z - d0)
+        G = np.vstack([np.eye(n), q.D])
+        self.G, self.kind = G, np.repeat([0, 1], n)
+        support = [np.flatnonzero(G[a]) for a in range(2 * n)]
+        pairs = [(a, b) for a in range(2 * n) for b in range(a, 2 * n)
+                 if self.kind[a] == self.kind[b] and np.all(pattern[np.ix_(support[a], support[b])])]
+        self.fa = np.array([a for a, _ in pairs])
+        self.fb = np.array([b for _, b in pairs])
+        self.square = self.fa == self.fb
+        # the product f_a f_b in v: X part (pair column, exact integer coefficient), z part on the
+        # union of the supports (G_a and G_b at that column)
+        xr, xc, xv, zr, zc = [], [], [], [], []
+        for r, (a, b) in enumerate(pairs):
+            for i in support[a]:
+                for j in support[b]:
+                    xr.append(r)
+                    xc.append(pidx[i, j])
+                    xv.append(G[a, i] * G[b, j])
+            for col in np.union1d(support[a], support[b]):
+                zr.append(r)
+                zc.append(col)
+        self.xr, self.xc, self.xv = np.array(xr), np.array(xc), np.array(xv)
+        self.zr, self.zc = np.array(zr), np.array(zc)
+        self.n, self.T = n, T
+        self.nv = n + self.p + T
+        self._settings = None
+
+    # ------------------------------------------------------------------ data (float or exact)
+    def data(self, exact: bool) -> dict:
+        """The problem's arrays as floats, or as object arrays of exact rationals."""
+        return self._exact_data if exact else self._float_data
+
+    @cached_property
+    def _float_data(self) -> dict:
+        return self._build_data(lambda a: np.asarray(a, dtype=float))
+
+    @cached_property
+    def _exact_data(self) -> dict:
+        def rational(a):
+            a = np.asarray(a, dtype=float)
+            out = np.empty(a.shape, dtype=object)
+            out.flat[:] = [Fraction(float(v)) for v in a.flat]
+            return out
+        return self._build_data(rational)
+
+    def _build_data(self, num) -> dict:
+        q, n = self.q, self.n
+        C, M, d2, w = num(q.C), num(q.M), num(q.d2), num(q.w)
+        D, d0, rate = num(q.D), num(q.d0), num(q.rate)
+        rho, mu = num(q.rho)[()], num(q.mu)[()]
+        G = num(self.G)
+        g = np.concatenate([num(np.zeros(n)), -d0])
+        Mm = (M[:, :, self.iu] * M[:, :, self.ju]).sum(axis=1) * num(np.where(self.iu == self.ju, 1.0, 2.0))
+        lin = 2 * np.einsum("tc,tci->ti", C, M)
+        s0 = np.einsum("tc,tc->t", C, C) - d2
+        small_integers = bool(np.all(q.D == np.round(q.D)) and np.abs(q.D).max() <= 1)
+        DtD = num(q.D.T @ q.D) if small_integers else D.T @ D  # with entries 0 and ±1, exact in floats
+        Pz = 2 * rho * DtD + 2 * mu * num(np.eye(n))
+        qz = -2 * rho * (D.T @ d0)
+        a, b = self.fa, self.fb
+        Pc = g[a] * g[b]  # the product's constant
+        # the product's z coefficients on the union of the supports: g_b G_a + g_a G_b
+        Ga, Gb = G[a[self.zr], self.zc], G[b[self.zr], self.zc]
+        Pz_vals = g[b[self.zr]] * Ga + g[a[self.zr]] * Gb
+        return {"C": C, "M": M, "d2": d2, "w": w, "D": D, "d0": d0, "rate": rate, "rho": rho, "mu": mu,
+                "G": G, "g": g, "Mm": Mm, "lin": lin, "s0": s0, "Pz": Pz, "qz": qz, "Pc": Pc, "Ga": Ga,
+                "Gb": Gb, "Pz_vals": Pz_vals, "xv": num(self.xv), "const": rho * (d0 @ d0)}
+
+    # ------------------------------------------------------------------ the rows on a box
+    def form_intervals(self, data: dict, lower, upper):
+        """Each form's interval over the box (the increments' also within ±rate)."""
+        G, g = data["G"], data["g"]
+        low = np.minimum(G * lower, G * upper).sum(axis=1) + g
+        high = np.maximum(G * lower, G * upper).sum(axis=1) + g
+        n = self.n
+        low[n:] = np.maximum(low[n:], -data["rate"])
+        high[n:] = np.minimum(high[n:], data["rate"])
+        return low, high
+
+    def rows(self, data: dict, lower, upper):
+        """The constraint rows ``A v + σ = b`` as triplets (row, column, value) and b, in the
+        order: residual equalities (T), McCormick rows, rate rows (2n), box rows (2n), cones (3 per
+        square); and the sizes of the blocks."""
+        n, p, T = self.n, self.p, self.T
+        low, high = self.form_intervals(data, lower, upper)
+        a, b = self.fa, self.fb
+        la, ua, lb, ub = low[a], high[a], low[b], high[b]
+        rr, cc, vv, rhs = [], [], [], []
+        # the residuals: s - lin z - Mm X = s0
+        t_idx = np.repeat(np.arange(T), n)
+        rr += [t_idx, np.repeat(np.arange(T), p), np.arange(T)]
+        cc += [np.tile(np.arange(n), T), n + np.tile(np.arange(p), T), n + p + np.arange(T)]
+        vv += [-data["lin"].reshape(-1), -data["Mm"].reshape(-1), _ones(T, data)]
+        rhs.append(data["s0"])
+        row = T
+        # McCormick: sgn P - sgn (α f_a + β f_b) <= -sgn α β, on the squares only the upper side
+        # (their lower side is the cone below)
+        kinds = ((-1, lb, la), (-1, ub, ua), (1, ub, la), (1, lb, ua))
+        for number, (sgn, alpha, beta) in enumerate(kinds):
+            keep = np.ones(len(a), dtype=bool) if number == 2 else ~self.square
+            ids = np.flatnonzero(keep)
+            index = -np.ones(len(a), dtype=int)
+            index[ids] = row + np.arange(len(ids))
+            zsel = keep[self.zr]
+            zr = self.zr[zsel]
+            zval = sgn * (data["Pz_vals"][zsel] - alpha[zr] * data["Ga"][zsel] - beta[zr] * data["Gb"][zsel])
+            xsel = keep[self.xr]
+            rr += [index[zr], index[self.xr[xsel]]]
+            cc += [self.zc[zsel], n + self.xc[xsel]]
+            vv += [zval, sgn * data["xv"][xsel]]
+            g = data["g"]
+            rhs.append((-sgn) * (alpha * beta + data["Pc"] - alpha * g[a] - beta * g[b])[ids])
+            row += len(ids)
+        mccormick = row - T
+        # rate rows: D z <= rate + d0, -D z <= rate - d0
+        D = data["D"]
+        dr, dc = np.nonzero(np.asarray(self.q.D != 0))
+        rr += [row + dr, row + n + dr]
+        cc += [dc, dc]
+        vv += [D[dr, dc], -D[dr, dc]]
+        rhs += [data["rate"] + data["d0"], data["rate"] - data["d0"]]
+        row += 2 * n
+        # the box rows (the solver's; their multipliers are dropped from the bound)
+        one = _ones(n, data)
+        rr += [row + np.arange(n), row + n + np.arange(n)]
+        cc += [np.arange(n), np.arange(n)]
+        vv += [one, -one]
+        rhs += [np.asarray(upper, dtype=data["s0"].dtype), -np.asarray(lower, dtype=data["s0"].dtype)]
+        row += 2 * n
+        # cones: σ = (P + 1, 2 f, P - 1) for every square f² <= P
+        sq = np.flatnonzero(self.square)
+        k = len(sq)
+        base = row + 3 * np.arange(k)
+        where = -np.ones(len(a), dtype=int)
+        where[sq] = np.arange(k)
+        zsel, xsel = self.square[self.zr], self.square[self.xr]
+        zr_, xr_ = where[self.zr[zsel]], where[self.xr[xsel]]
+        pz, px = data["Pz_vals"][zsel], data["xv"][xsel]
+        for offset in (0, 2):
+            rr += [base[zr_] + offset, base[xr_] + offset]
+            cc += [self.zc[zsel], n + self.xc[xsel]]
+            vv += [-pz, -px]
+        fz = data["Ga"][zsel]  # the form's own coefficients: G_a at the column
+        rr.append(base[zr_] + 1)
+        cc.append(self.zc[zsel])
+        vv.append(-2 * fz)
+        g = data["g"]
+        cone_rhs = np.empty(3 * k, dtype=data["s0"].dtype)
+        cone_rhs[0::3] = data["Pc"][sq] + 1
+        cone_rhs[1::3] = 2 * g[a[sq]]
+        cone_rhs[2::3] = data["Pc"][sq] - 1
+        rhs.append(cone_rhs)
+        row += 3 * k
+        sizes = {"equal": T, "mccormick": mccormick, "rate": 2 * n, "box": 2 * n, "cones": k, "rows": row}
+        return (np.concatenate(rr), np.concatenate(cc), np.concatenate(vv), np.concatenate(rhs), sizes)
+
+    # ------------------------------------------------------------------ solve and bound
+    def solve(self, lower, upper) -> LiftedNode | None:
+        """Clarabel on the box's relaxation, then its weak-duality bound (:func:`relaxed_bound`)."""
+        import clarabel
+        import scipy.sparse as sp
+
+        data = self.data(False)
+        rr, cc, vv, b, sizes = self.rows(data, lower, upper)
+        A = sp.csc_matrix((vv.astype(float), (rr, cc)), shape=(sizes["rows"], self.nv))
+        A.sum_duplicates()
+        A.eliminate_zeros()
+        cones = [clarabel.ZeroConeT(sizes["equal"]),
+                 clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
+        cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"]
+        P, qv = self._objective
+        solution = clarabel.DefaultSolver(P, qv, A, b.astype(float), cones, self.settings).solve()
+        y, v = np.array(solution.z, dtype=float), np.array(solution.x, dtype=float)
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
+            return None
+        y = project_multipliers(y, sizes)
+        point = np.clip(v[:self.n], lower, upper)
+        bound, reduced, scale = relaxed_bound(self, data, lower, upper, y, point, (rr, cc, vv, b, sizes))
+        return LiftedNode(bound, point, reduced, y, np.array(lower, float), np.array(upper, float),
+                          str(solution.status), scale)
+
+    @cached_property
+    def _objective(self):
+        import scipy.sparse as sp
+
+        data, p, T = self.data(False), self.p, self.T
+        P = sp.block_diag([sp.csc_matrix(data["Pz"]), sp.csc_matrix((p, p)), sp.diags(2 * data["w"])], format="csc")
+        qv = np.concatenate([data["qz"], np.zeros(p + T)])
+        return sp.triu(P, format="csc"), qv
+
+    @property
+    def settings(self):
+        """Clarabel's settings for the node QPs (quiet, at most 60 iterations)."""
+        if self._settings is None:
+            import clarabel
+
+            self._settings = clarabel.DefaultSettings()
+            self._settings.verbose = False
+            self._settings.max_iter = 60
+        return self._settings
+
+    def exact_bound(self, node: LiftedNode) -> Fraction:
+        """The node's bound recomputed in rational arithmetic from the same box, multipliers and
+        point (the multipliers moved into the dual cone exactly)."""
+        data = self.data(True)
+        lower, upper = _rational(node.lower), _rational(node.upper)
+        rows = self.rows(data, lower, upper)
+        y = exact_multipliers(node.y, rows[4])
+        value, _, _ = relaxed_bound(self, data, lower, upper, y, _rational(node.point), rows)
+        return value
+
+
+def project_multipliers(y, sizes):
+    """The multipliers moved into the dual cone: the inequalities' clipped at 0, each cone's first
+    entry raised to the norm of the other two; the box rows' set to 0 (the bound's minimum over the
+    box takes their place)."""
+    y = y.copy()
+    start = sizes["equal"]
+    linear = sizes["mccormick"] + sizes["rate"] + sizes["box"]
+    y[start:start + linear] = np.maximum(y[start:start + linear], 0.0)
+    box = start + sizes["mccormick"] + sizes["rate"]
+    y[box:box + sizes["box"]] = 0.0
+    cone = y[start + linear:].reshape(-1, 3)
+    cone[:, 0] = np.maximum(cone[:, 0], np.hypot(cone[:, 1], cone[:, 2]))
+    y[start + linear:] = cone.reshape(-1)
+    return y
+
+
+def exact_multipliers(y, sizes):
+    """:func:`project_multipliers` in rational arithmetic: each cone's first entry raised until its
+    square is at least the sum of the others' squares, exactly."""
+    out = _rational(y)
+    start = sizes["equal"] + sizes["mccormick"] + sizes["rate"] + sizes["box"]
+    for i in range(sizes["cones"]):
+        a, b, c = out[start + 3 * i: start + 3 * i + 3]
+        if a < 0 or a * a < b * b + c * c:
+            out[start + 3 * i] = abs(b) + abs(c)  # >= the norm; a float cone projection can fall short
+    return out
+
+
+def relaxed_bound(relaxation: LiftedRelaxation, data: dict, lower, upper, y, point, rows):
+    """``min over B of f(v) + yᵀ(A v - b)`` (the module docstring), with the inputs' quadratic
+    bounded by its tangent at ``point``: the bound, the inputs' reduced costs (the tangent's slope)
+    and the magnitude of its parts. Works on floats or on exact rationals alike."""
+    rr, cc, vv, b, sizes = rows
+    n, p, T = relaxation.n, relaxation.p, relaxation.T
+    exact = data["s0"].dtype == object
+    zero = Fraction(0) if exact else 0.0
+    c = np.empty(relaxation.nv, dtype=object if exact else float)
+    c[:] = zero
+    c[:n] = data["qz"]
+    np.add.at(c, cc, vv * y[rr])  # c = q + Aᵀ y
+    cz, cx, cs = c[:n], c[n:n + p], c[n + p:]
+    # the inputs: ½ zᵀ Pz z + czᵀ z >= its tangent at the point, whose least value on the box is a sum
+    Pz = data["Pz"]
+    gradient = Pz @ point + cz
+    at_point = point @ Pz @ point / 2 + cz @ point
+    zpart = at_point - gradient @ point + np.minimum(gradient * lower, gradient * upper).sum()
+    # the products: linear over their intervals
+    il, jl, iu_, ju_ = lower[relaxation.iu], lower[relaxation.ju], upper[relaxation.iu], upper[relaxation.ju]
+    corners = np.array([il * jl, il * ju_, iu_ * jl, iu_ * ju_])
+    x_low, x_high = corners.min(axis=0), corners.max(axis=0)
+    diagonal = relaxation.iu == relaxation.ju
+    straddles = (il <= 0) & (iu_ >= 0)
+    x_low = np.where(diagonal & straddles, zero, np.where(diagonal, np.minimum(il * il, iu_ * iu_), x_low))
+    xpart = np.minimum(cx * x_low, cx * x_high).sum()
+    # the residuals: w s² + c s over each residual's interval (closed form)
+    s_low, s_high = residual_intervals(data, lower, upper)
+    w = data["w"]
+    spart = zero
+    for t in range(T):
+        if w[t] > 0:
+            s = min(max(-cs[t] / (2 * w[t]), s_low[t]), s_high[t])
+            spart += w[t] * s * s + cs[t] * s
+        else:
+            spart += min(cs[t] * s_low[t], cs[t] * s_high[t])
+    value = zpart + xpart + spart - b @ y + data["const"]
+    if exact:
+        return value, gradient, None
+    reach = np.maximum(np.abs(lower), np.abs(upper))
+    scale = float(abs(at_point) + np.abs(gradient * point).sum() + np.abs(gradient * reach).sum()
+                  + np.abs(cx * np.maximum(np.abs(x_low), np.abs(x_high))).sum() + np.abs(cs * s_high).sum()
+                  + np.abs(cs * s_low).sum() + np.abs(w * np.maximum(s_low ** 2, s_high ** 2)).sum()
+                  + np.abs(b * y).sum() + abs(data["const"]))
+    return (float(value) if math.isfinite(value) else -math.inf), gradient, scale
+
+
+def residual_intervals(data: dict, lower, upper):
+    """Each residual's interval over the box: the edge vector's box, then its nearest and farthest
+    points from the origin."""
+    C, M = data["C"], data["M"]
+    low = C + np.minimum(M * lower, M * upper).sum(axis=2)
+    high = C + np.maximum(M * lower, M * upper).sum(axis=2)
+    exact = data["s0"].dtype == object
+    zero = Fraction(0) if exact else 0.0
+    near = np.where(low > 0, low, np.where(high < 0, -high, zero))
+    far = np.maximum(np.abs(low), np.abs(high))
+    s_low = (near * near).sum(axis=1) - data["d2"]
+    s_high = (far * far).sum(axis=1) - data["d2"]
+    if not exact:  # outward by more than the rounding of the sums above
+        s_low = s_low - 1e-12 * (1 + np.abs(s_low) + np.abs(data["d2"]))
+        s_high = s_high + 1e-12 * (1 + np.abs(s_high) + np.abs(data["d2"]))
+    return s_low, s_high
+
+
+def reduced_cost_box(node: LiftedNode, cutoff: float):
+    """The node's box tightened by its reduced costs: every z of the box with ``J(z) <= cutoff``
+    keeps ``LB + slope_i (z_i - z_i's best end) <= cutoff`` (the bound's tangent is linear per input),
+    with a margin far above the bound's rounding."""
+    spare = cutoff - node.bound + 1e-9 * (1 + abs(cutoff)) + 1e-12 * node.scale
+    lower, upper = node.lower.copy(), node.upper.copy()
+    if not (math.isfinite(spare) and spare >= 0):
+        return lower, upper
+    slope = node.reduced
+    with np.errstate(divide="ignore"):
+        reach = spare / np.abs(slope)
+    upper = np.where(slope > 0, np.minimum(upper, lower + reach), upper)
+    lower = np.where(slope < 0, np.maximum(lower, upper - reach), lower)
+    return lower, upper
+
+
+def _ones(k: int, data: dict):
+    return np.array([Fraction(1)] * k, dtype=object) if data["s0"].dtype == object else np.ones(k)
+
+
+def _rational(a):
+    a = np.asarray(a)
+    if a.dtype == object:
+        return a
+    out = np.empty(a.shape, dtype=object)
+    out.flat[:] = [Fraction(float(v)) for v in a.flat]
+    return out
