@@ -170,6 +170,26 @@ def test_the_reduced_costs_keep_every_point_below_the_cutoff():
     assert np.all(tight_lower >= lower) and np.all(tight_upper <= upper)
 
 
+def test_the_optimization_based_tightening_keeps_every_point_below_the_cutoff():
+    problem = small_problem(81, Np=8, Nc=2)
+    q = Quartic(problem)
+    rng = np.random.default_rng(81)
+    _, lower, upper = box_around_a_feasible_point(q, rng, 0.4)
+    points = feasible_points(q, rng, 40000, lower, upper)
+    values = np.array([problem.objective(z) for z in points])
+    relaxation = LiftedRelaxation(q)
+    cutoff = float(np.quantile(values, 0.05))
+    tight = relaxation.tighten(lower, upper, cutoff)
+    assert tight is not None
+    kept = points[values <= cutoff]
+    assert np.all(kept >= tight[0]) and np.all(kept <= tight[1])
+    assert np.sum(tight[1] - tight[0]) < 0.9 * np.sum(upper - lower)  # and it does tighten
+    # below the relaxation's own bound no point can be left: the box is proven empty
+    bound = relaxation.solve(lower, upper).bound
+    assert bound <= values.min() + 1e-9
+    assert relaxation.tighten(lower, upper, bound - 1e-3 * (1 + abs(bound))) is None
+
+
 def test_the_cutoff_tightening_keeps_every_point_below_the_cutoff():
     problem = small_problem(31, Np=8, Nc=2)
     q = Quartic(problem)
@@ -187,7 +207,7 @@ def test_the_cutoff_tightening_keeps_every_point_below_the_cutoff():
 
 
 @pytest.mark.parametrize("seed,Np,Nc,lifted", [(41, 6, 1, True), (42, 6, 1, False), (43, 8, 2, True),
-                                               (44, 10, 2, True)])
+                                               (44, 10, 2, True), (45, 12, 3, True)])
 def test_the_proven_optimum_matches_scips(seed, Np, Nc, lifted):
     pytest.importorskip("pyscipopt")
     problem = small_problem(seed, Np, Nc)
@@ -225,3 +245,28 @@ def test_the_certificate_rule_is_relative_or_absolute():
     assert certifies(1e-3, 1e-3 - 0.9e-6)  # the absolute 1e-6 decides where J is small
     assert not certifies(1.80e-4, 9.9e-5)  # the 45 % gap the old rule called certified
     assert not certifies(1.0, 1.0 + 1e-6)  # a bound above J proves nothing
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [91, 92, 93])
+def test_a_certificate_at_the_paper_horizon_is_never_above_any_solvers_answer(seed):
+    """Held-out random states at the paper's horizon (Np = 20, Nc = 4): a proven bound is at or
+    below the best answer of SCP, IPOPT from several starts and SCIP, and no method beats the
+    proven J by more than the gap."""
+    problem = small_problem(seed, Np=20, Nc=4)
+    result = rm.certify(problem, time_limit=60)
+    assert result.status == "optimal", result.message
+    lb, J = result.stats["lower_bound"], result.objective
+    assert certifies(J, lb) and lb <= J
+    rng = np.random.default_rng(seed)
+    q = Quartic(problem)
+    answers = [rm.solve(problem, method="scp").objective]
+    for start in feasible_points(q, rng, 40)[:4]:
+        r = rm.solve(problem, method="ipopt", initial_guess=start.reshape(problem.input_shape))
+        if r.status == "optimal":
+            answers.append(problem.objective(problem.repair(r.inputs.ravel())))
+    if "scip" in rm.METHODS:
+        answers.append(rm.solve(problem, method="scip", time_limit=60).objective)
+    best = min(answers)
+    assert lb <= best + 1e-9 * (1 + abs(best))
+    assert J <= best + max(1e-6, 1e-4 * abs(best))

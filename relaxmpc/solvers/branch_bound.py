@@ -116,6 +116,7 @@ class BranchBoundSettings:
     root_heuristic: str = "scp"
     newton_steps: int = 12
     lifted: bool = True
+    obbt_rounds: int = 12
 
 
 # ---------------------------------------------------------------------------- the quartic
@@ -322,6 +323,7 @@ class Node:
     residual_bound: float = -math.inf  # the per-residual underestimators' bound
     lifted: LiftedNode | None = None  # the lifted relaxation's answer on the box
     reduced: tuple | None = None  # the box tightened by the lifted bound's reduced costs (children split it)
+    tightened: bool = False  # its box went through optimization-based bound tightening
 
     def __lt__(self, other):
         return self.bound < other.bound
@@ -551,6 +553,16 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
             status = "max_iterations"
             break
         heapq.heappop(heap)
+        if (relaxation is not None and settings.obbt_rounds and not node.tightened
+                and 2 * q.n * relaxation.mean_solve_time < (stop_at - time.perf_counter()) / 4):
+            # optimization-based bound tightening of the node before it is split, when a round
+            # (2n solves of the relaxation) costs less than a quarter of the time left
+            node = _tightened(q, relaxation, node, best_J, settings, stop_at)
+            nodes += 1
+            if node is None:
+                continue
+            (leaves.append if closed(node.bound) else lambda n: heapq.heappush(heap, n))(node)
+            continue
         j = branch_variable(q, node)
         box_lower, box_upper = node.reduced if node.reduced is not None else (node.lower, node.upper)
         cut = node.point[j]
@@ -602,6 +614,33 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
     if status == "optimal" and not certifies(best_J, lower_bound, settings.gap, settings.abs_gap):
         status = "max_iterations"
     return Search(status, best_z, best_J, lower_bound, nodes, convex, calls, exact, elapsed, trace)
+
+
+def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: float, settings, stop_at: float):
+    """The node re-evaluated on its box after rounds of optimization-based bound tightening
+    (:meth:`LiftedRelaxation.tighten`, then interval propagation) while a round shrinks the box's
+    total width by at least a fifth; None when they prove it holds no point with ``J <= cutoff``."""
+    lower, upper = node.reduced if node.reduced is not None else (node.lower, node.upper)
+    limit = cutoff * (1 + 1e-9) + 1e-12
+    tolerance = max(settings.abs_gap, settings.gap * abs(cutoff))
+    child = node
+    for _ in range(settings.obbt_rounds):
+        if time.perf_counter() >= stop_at:
+            break
+        before = float(np.sum(upper - lower))
+        box = relaxation.tighten(lower, upper, limit, stop_at)
+        box = None if box is None else q.tighten(*box, cutoff)
+        if box is None:
+            return None
+        lower, upper = box
+        child = evaluate_node(q, Node(lower.copy(), upper.copy()), node.point, settings.newton_steps, cutoff,
+                              relaxation)
+        if child.bound == math.inf:
+            return None
+        if cutoff - child.bound <= tolerance or float(np.sum(upper - lower)) > 0.8 * before:
+            break
+    child.tightened = True
+    return child
 
 
 # ---------------------------------------------------------------------------- the method

@@ -35,6 +35,7 @@ per-residual underestimators of the branch and bound give 0 at the root and 46.7
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import cached_property
@@ -96,6 +97,7 @@ class LiftedRelaxation:
         self.n, self.T = n, T
         self.nv = n + self.p + T
         self._settings = None
+        self._solves, self._solve_seconds = 0, 0.0
 
     # ------------------------------------------------------------------ data (float or exact)
     def data(self, exact: bool) -> dict:
@@ -241,7 +243,10 @@ class LiftedRelaxation:
                  clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
         cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"]
         P, qv = self._objective
+        started = time.perf_counter()
         solution = clarabel.DefaultSolver(P, qv, A, b.astype(float), cones, self.settings).solve()
+        self._solves += 1
+        self._solve_seconds += time.perf_counter() - started
         y, v = np.array(solution.z, dtype=float), np.array(solution.x, dtype=float)
         if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
             return None
@@ -250,6 +255,11 @@ class LiftedRelaxation:
         bound, reduced, scale = relaxed_bound(self, data, lower, upper, y, point, (rr, cc, vv, b, sizes))
         return LiftedNode(bound, point, reduced, y, np.array(lower, float), np.array(upper, float),
                           str(solution.status), scale)
+
+    @property
+    def mean_solve_time(self) -> float:
+        """Seconds per relaxation solve so far (inf before the first)."""
+        return self._solve_seconds / self._solves if self._solves else math.inf
 
     @cached_property
     def _objective(self):
@@ -270,6 +280,95 @@ class LiftedRelaxation:
             self._settings.verbose = False
             self._settings.max_iter = 60
         return self._settings
+
+    def tighten(self, lower, upper, cutoff: float, stop_at: float = math.inf):
+        """Optimization-based bound tightening: each input's least and largest value over the
+        relaxation with ``J <= cutoff`` (a second-order cone on its objective), each a bound by weak
+        duality from Clarabel's multipliers (valid however well it solved) with a margin far above
+        its rounding. ``(lower, upper)`` tightened (as far as it got by ``stop_at``, a
+        :func:`time.perf_counter` time), or None when the relaxation proves that no point of the box
+        has ``J <= cutoff``."""
+
+        import clarabel
+        import scipy.sparse as sp
+
+        data, n, T, p = self.data(False), self.n, self.T, self.p
+        rr, cc, vv, b, sizes = self.rows(data, lower, upper)
+        # ½ zᵀ Pz z + qzᵀ z + Σ w s² + const <= cutoff, as ||(Lᵀz/√2, √w s, (u - 1)/2)|| <= (u + 1)/2
+        # with u = cutoff - const - qzᵀ z
+        L = self._cholesky
+        room = cutoff - float(data["const"])
+        base = sizes["rows"]
+        m = 2 + n + T
+        cone_r = [np.full(n, base), base + 1 + np.repeat(np.arange(n), n), base + 1 + n + np.arange(T),
+                  np.full(n, base + m - 1)]
+        cone_c = [np.arange(n), np.tile(np.arange(n), n), n + p + np.arange(T), np.arange(n)]
+        cone_v = [data["qz"] / 2, -(L.T / math.sqrt(2)).reshape(-1), -np.sqrt(data["w"]), data["qz"] / 2]
+        b_cone = np.zeros(m)
+        b_cone[0], b_cone[-1] = (room + 1) / 2, (room - 1) / 2
+        rr = np.concatenate([rr, *cone_r])
+        cc = np.concatenate([cc, *cone_c])
+        vv = np.concatenate([vv, *cone_v])
+        b = np.concatenate([b, b_cone])
+        A = sp.csc_matrix((vv.astype(float), (rr, cc)), shape=(base + m, self.nv))
+        A.sum_duplicates()
+        cones = [clarabel.ZeroConeT(sizes["equal"]),
+                 clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
+        cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"] + [clarabel.SecondOrderConeT(m)]
+        settings = clarabel.DefaultSettings()
+        settings.verbose, settings.max_iter = False, 60
+        settings.presolve_enable, settings.input_sparse_dropzeros = False, False
+        import os
+        if os.environ.get("OBBT_TOL"):
+            tol = float(os.environ["OBBT_TOL"])
+            settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
+            settings.tol_ktratio = 1e-4
+        v_low, v_high = self._lifted_box(data, lower, upper)
+        A_t = A.T.tocsr()
+        new_lower, new_upper = lower.copy(), upper.copy()
+        solver = None
+        for i in range(n):
+            if time.perf_counter() >= stop_at:
+                break
+            for sense in (1.0, -1.0):
+                c = np.zeros(self.nv)
+                c[i] = sense
+                if solver is None:
+                    solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), c, A, b, cones, settings)
+                else:
+                    solver.update(q=c)
+                solution = solver.solve()
+                y = np.array(solution.z, dtype=float)
+                if not np.all(np.isfinite(y)):
+                    continue
+                infeasible = str(solution.status) in ("PrimalInfeasible", "AlmostPrimalInfeasible")
+                y = _into_cones(y, sizes, m)
+                reduced = (0.0 if infeasible else c) + A_t @ y
+                terms = np.minimum(reduced * v_low, reduced * v_high)
+                value = float(terms.sum() - b @ y)
+                margin = 1e-12 * float(np.abs(terms).sum() + np.abs(b * y).sum()) + 1e-12
+                if infeasible:
+                    if value > margin:
+                        return None  # a certificate that the box holds no point with J <= cutoff
+                    continue
+                value -= margin
+                if sense > 0:
+                    new_lower[i] = max(new_lower[i], value)
+                else:
+                    new_upper[i] = min(new_upper[i], -value)
+        if np.any(new_lower > new_upper):
+            return None
+        return new_lower, new_upper
+
+    @cached_property
+    def _cholesky(self):
+        return np.linalg.cholesky(self.data(False)["Pz"])
+
+    def _lifted_box(self, data, lower, upper):
+        """The box B of the lifted points (z, z zᵀ, s(z)) of the box: inputs, products, residuals."""
+        x_low, x_high = product_intervals(self, lower, upper)
+        s_low, s_high = residual_intervals(data, lower, upper)
+        return np.concatenate([lower, x_low, s_low]), np.concatenate([upper, x_high, s_high])
 
     def exact_bound(self, node: LiftedNode) -> Fraction:
         """The node's bound recomputed in rational arithmetic from the same box, multipliers and
@@ -296,6 +395,15 @@ def project_multipliers(y, sizes):
     cone[:, 0] = np.maximum(cone[:, 0], np.hypot(cone[:, 1], cone[:, 2]))
     y[start + linear:] = cone.reshape(-1)
     return y
+
+
+def _into_cones(y, sizes, last: int):
+    """:func:`project_multipliers`, and the last cone of size ``last`` (the cutoff's) too."""
+    head = len(y) - last
+    out = project_multipliers(y[:head], sizes)
+    tail = y[head:].copy()
+    tail[0] = max(tail[0], float(np.linalg.norm(tail[1:])))
+    return np.concatenate([out, tail])
 
 
 def exact_multipliers(y, sizes):
@@ -329,12 +437,7 @@ def relaxed_bound(relaxation: LiftedRelaxation, data: dict, lower, upper, y, poi
     at_point = point @ Pz @ point / 2 + cz @ point
     zpart = at_point - gradient @ point + np.minimum(gradient * lower, gradient * upper).sum()
     # the products: linear over their intervals
-    il, jl, iu_, ju_ = lower[relaxation.iu], lower[relaxation.ju], upper[relaxation.iu], upper[relaxation.ju]
-    corners = np.array([il * jl, il * ju_, iu_ * jl, iu_ * ju_])
-    x_low, x_high = corners.min(axis=0), corners.max(axis=0)
-    diagonal = relaxation.iu == relaxation.ju
-    straddles = (il <= 0) & (iu_ >= 0)
-    x_low = np.where(diagonal & straddles, zero, np.where(diagonal, np.minimum(il * il, iu_ * iu_), x_low))
+    x_low, x_high = product_intervals(relaxation, lower, upper)
     xpart = np.minimum(cx * x_low, cx * x_high).sum()
     # the residuals: w s² + c s over each residual's interval (closed form)
     s_low, s_high = residual_intervals(data, lower, upper)
@@ -355,6 +458,17 @@ def relaxed_bound(relaxation: LiftedRelaxation, data: dict, lower, upper, y, poi
                   + np.abs(cs * s_low).sum() + np.abs(w * np.maximum(s_low ** 2, s_high ** 2)).sum()
                   + np.abs(b * y).sum() + abs(data["const"]))
     return (float(value) if math.isfinite(value) else -math.inf), gradient, scale
+
+
+def product_intervals(relaxation: LiftedRelaxation, lower, upper):
+    """Each product's interval over the box (a square's from 0 when its interval straddles 0)."""
+    il, jl, iu, ju = lower[relaxation.iu], lower[relaxation.ju], upper[relaxation.iu], upper[relaxation.ju]
+    corners = np.array([il * jl, il * ju, iu * jl, iu * ju])
+    x_low, x_high = corners.min(axis=0), corners.max(axis=0)
+    diagonal = relaxation.iu == relaxation.ju
+    zero = Fraction(0) if lower.dtype == object else 0.0
+    square_low = np.where((il <= 0) & (iu >= 0), zero, np.minimum(il * il, iu * iu))
+    return np.where(diagonal, square_low, x_low), x_high
 
 
 def residual_intervals(data: dict, lower, upper):
