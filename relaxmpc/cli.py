@@ -428,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="paper_figs", help="where the tables and figures go (default paper_figs)")
     p.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
     p.add_argument("--certify", action="store_true",
-                   help="recompute the moment2 certificates of table2_modes (slow) instead of using the committed ones")
+                   help="certify harder: Gurobi's stage where installed, and the five-robot loop's samples too (slow)")
     _plugin_option(p)
     p.set_defaults(func=cmd_reproduce)
     return parser

@@ -53,7 +53,7 @@ def test_every_public_name_has_a_docstring():
 
 GUIDE_PAGES = ["README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").rglob("*.md")
                                     if "_generated" not in p.parts)]
-SLOW_PAGES = {"README.md"}  # its block computes a moment2 bound (about a minute): run with -m study
+SLOW_PAGES: set = set()  # pages whose blocks take minutes: run with -m study
 NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?%?$", re.I)
 
 

@@ -20,21 +20,63 @@ FIGS = Path(__file__).resolve().parent.parent / "paper_figs"
 
 @pytest.fixture(scope="module")
 def table(tmp_path_factory):
+    """The table with the Shor-RLT stage alone (the global stage over 400 samples takes minutes; its
+    committed rows are recomputed on a subset below)."""
     store = tmp_path_factory.mktemp("certificates") / modes.CERTIFICATES
-    store.write_bytes((FIGS / modes.CERTIFICATES).read_bytes())
-    return modes.table2_modes(store.parent, progress=False, certificates=store)
+    return modes.table2_modes(store.parent, progress=False, certificates=store, stages=("shor-rlt",))
+
+
+CERTIFIED_COUNTS = ("samples_certified", "transient_certified")
 
 
 @pytest.mark.study
 def test_table2_modes_matches_committed(table):
     rows, samples = table
     committed = read(FIGS / "table2_modes.csv")
+    certificates = read(FIGS / "table2_certificates.csv")
     assert len(rows) == len(committed) == 12
     for new, old in zip(rows, committed):
         for column in modes.TABLE2_MODES_COLUMNS:
-            if column not in TIMING_COLUMNS:
-                assert same_cell(format_value(new.get(column, ""), 6), old[column]), (column, new, old)
-    assert len(samples) == len(read(FIGS / "table2_certificates.csv")) == 400
+            if column in TIMING_COLUMNS:
+                continue
+            if new["mode"] == "certified" and new["strategy"] == "distance" and column in CERTIFIED_COUNTS:
+                # the committed counts are the committed per-sample rows' (recomputed on a subset below)
+                mine = [c for c in certificates if float(c["v_lim"]) == new["v_lim"]]
+                if column == "transient_certified":
+                    mine = [c for c in mine if c["transient"] == "True"]
+                assert int(old[column]) == sum(c["certified"] == "True" for c in mine)
+                continue
+            assert same_cell(format_value(new.get(column, ""), 6), old[column]), (column, new, old)
+    assert len(samples) == len(certificates) == 400
+    shor = {(float(c["v_lim"]), int(c["k"])): float(c["shor_rlt_bound"]) for c in certificates}
+    for s in samples:  # the Shor-RLT stage is deterministic: its bounds are the committed ones
+        assert s["shor_rlt_bound"] == pytest.approx(shor[(s["v_lim"], s["k"])], rel=1e-5, abs=1e-7)
+
+
+@pytest.mark.study
+def test_the_committed_certificates_recompute(tmp_path):
+    """Every 20th committed sample that Shor-RLT or a quick global solve (committed in at most 3 s,
+    a wide margin under the 10 s limit) certified is certified again by a fresh run of the stages,
+    with a bound at or below the loop's J."""
+    import json
+
+    store = json.loads((FIGS / modes.CERTIFICATES).read_text())["entries"]
+    committed = {(float(c["v_lim"]), int(c["k"])): c for c in read(FIGS / "table2_certificates.csv")}
+    chosen = set()
+    for (v, k), c in committed.items():
+        entry = store[modes._key(v, k)]["bounds"]
+        quick = c["certified_by"] == "shor-rlt" or (c["certified_by"] == "global" and entry["global"]["time_s"] <= 3)
+        if k % 20 == 0 and quick:
+            chosen.add((v, k))
+    assert len(chosen) >= 10
+    from relaxmpc.paper.scenarios import section_iv_scenario
+
+    logs = {v: rm.simulate(section_iv_scenario(v, solve_mode="multi-start"), "distance") for v in modes.V_LIMS}
+    rows = modes.certify_runs(logs, tmp_path / "c.json", progress=False, only=chosen)
+    assert len(rows) == len(chosen)
+    for r in rows:
+        assert r["certified"], r
+        assert r["lower_bound"] <= r["objective"] * (1 + 1e-9) + 1e-12
 
 
 @pytest.mark.study

@@ -1,37 +1,46 @@
 """Time to certificate and final gap per sample: relaxmpc's branch and bound (``global``) beside
 Gurobi and SCIP (where installed) and moment2 (at t = 0 only: 29-160 s a solve), in one process,
-one thread each, on the paper's t = 0 problem, every 40th sample of both Table II closed loops
-(multi-start, v_lim 5 and 2.3) and the five-robot scenario (t = 0 and k = 100).
+one thread each, on the paper's t = 0 problem, every 20th sample of both Table II closed loops
+(multi-start, v_lim 5 and 2.3) and every 50th of the five-robot scenario's loop.
 
-    python benchmarks/certify/run.py [time_limit_s]      # writes certify.csv, certify.md, certify.png
+    python benchmarks/certify/run.py [time_limit_s]          # certify.csv, certify.md, certify.png
+    python benchmarks/certify/run.py --sweep [time_limit_s]  # sweep.csv, sweep.md: ``global`` alone on
+                                                             # all 400 Table II samples, two processes
 
 A sample is certified when ``J - LB <= 1e-4 |J|`` or ``J - LB <= 1e-6`` with J the best answer of the
 sample (the loop's SCP or any method's) and LB the method's bound.
 """
-import csv
-import math
-import sys
-import time
-from pathlib import Path
+import os
 
-import numpy as np
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one thread per solver
+    os.environ.setdefault(_name, "1")
 
-import relaxmpc as rm
-from relaxmpc.paper.scenarios import five_robot_scenario, section_iv_scenario
-from relaxmpc.relaxations.along import logged_problem, sample_data
-from relaxmpc.relaxations.result import certifies
+import csv  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import relaxmpc as rm  # noqa: E402
+from relaxmpc.paper.scenarios import five_robot_scenario, section_iv_scenario  # noqa: E402
+from relaxmpc.relaxations.along import logged_problem, sample_data  # noqa: E402
+from relaxmpc.relaxations.result import certifies  # noqa: E402
 
 HERE = Path(__file__).parent
 COLUMNS = ["scenario", "k", "method", "status", "objective", "lower_bound", "best_J", "gap", "certified", "time_s",
            "nodes", "exact"]
 
 
-def samples():
-    for name, scenario, every in (("paper-v5", section_iv_scenario(5.0, solve_mode="multi-start"), 40),
-                                  ("paper-v2.3", section_iv_scenario(2.3, solve_mode="multi-start"), 40),
-                                  ("five-robots", five_robot_scenario(5.0), 100)):
+def samples(every=(20, 20, 50)):
+    for (name, scenario), step in zip((("paper-v5", section_iv_scenario(5.0, solve_mode="multi-start")),
+                                       ("paper-v2.3", section_iv_scenario(2.3, solve_mode="multi-start")),
+                                       ("five-robots", five_robot_scenario(5.0))), every):
+        if not step:
+            continue
         log = rm.simulate(scenario, "distance")
-        for k in range(0, len(log.inputs), every):
+        for k in range(0, len(log.inputs), step):
             yield name, k, logged_problem(sample_data(log, k)), np.asarray(log.plans[k])
 
 
@@ -114,5 +123,55 @@ def figure(rows):
     fig.savefig(HERE / "certify.png", dpi=130)
 
 
+# ---------------------------------------------------------------------------- the sweep
+SWEEP_COLUMNS = ["scenario", "k", "status", "objective", "lower_bound", "certified", "time_s", "nodes", "exact"]
+
+
+def _certify_one(item):
+    name, k, problem, plan, limit = item
+    started = time.process_time()
+    r = rm.certify(problem, time_limit=limit, initial_guess=plan)
+    lb = r.stats.get("lower_bound", -math.inf)
+    return {"scenario": name, "k": k, "status": r.status, "objective": r.objective, "lower_bound": lb,
+            "certified": certifies(r.objective, lb), "time_s": round(time.process_time() - started, 3),
+            "nodes": r.stats.get("nodes", 0), "exact": bool(r.stats.get("exact", False))}
+
+
+def _warm(_):
+    rm.certify(rm.paper.paper_problem(), time_limit=1)  # the SCP heuristic's compiled kernels
+
+
+def sweep(limit: float):
+    """``global`` on every sample of both Table II loops, warm-started from the loop's plan."""
+    from multiprocessing import get_context
+
+    items = [(name, k, problem, plan, limit) for name, k, problem, plan in samples((1, 1, 0))]
+    with get_context("spawn").Pool(2, initializer=_warm, initargs=(None,)) as pool:  # each worker warmed
+        rows = pool.map(_certify_one, items, chunksize=4)
+    with open(HERE / "sweep.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, SWEEP_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    times = np.array([r["time_s"] for r in rows])
+    certified = np.array([r["certified"] for r in rows])
+    lines = [f"# `global` on all {len(rows)} Table II samples (time limit {limit:g} s, CPU seconds, one thread)", "",
+             "| loop | samples | certified | median time [s] | 90th percentile [s] | certified within 2 s |",
+             "|---|---|---|---|---|---|"]
+    for name in dict.fromkeys(r["scenario"] for r in rows):
+        mine = [r for r in rows if r["scenario"] == name]
+        t = np.array([r["time_s"] for r in mine])
+        c = np.array([r["certified"] for r in mine])
+        lines.append(f"| {name} | {len(mine)} | {c.sum()} | {np.median(t):.2f} | {np.quantile(t, 0.9):.2f} | "
+                     f"{np.sum(c & (t <= 2))} |")
+    lines.append(f"| both | {len(rows)} | {certified.sum()} ({certified.mean():.1%}) | {np.median(times):.2f} | "
+                 f"{np.quantile(times, 0.9):.2f} | {np.sum(certified & (times <= 2))} |")
+    (HERE / "sweep.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 10.0)
+    args = sys.argv[1:]
+    if args and args[0] == "--sweep":
+        sweep(float(args[1]) if len(args) > 1 else 10.0)
+    else:
+        main(float(args[0]) if args else 10.0)

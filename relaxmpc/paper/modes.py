@@ -1,16 +1,18 @@
 """Table II by solve mode: the closed loop from its warm start alone (``warm-start``), from the
 method's default starts at every sample (``multi-start``), and the multi-start run certified
-sample by sample (``certified``): a lower bound at every sample (Shor-RLT), moment2 on the
-transient where Shor-RLT does not certify, and the samples whose J that bound certifies counted
+sample by sample (``certified``): per sample the cheapest bound first, Shor-RLT (~0.1 s), then
+relaxmpc's global method where Shor-RLT does not certify (:func:`relaxmpc.certify`, its exact bound,
+warm-started from the loop's answer, :data:`GLOBAL_TIME_LIMIT` seconds), then with ``certify``
+Gurobi's dual bound where both leave the sample open and Gurobi is installed; a sample is
+certified when its best bound meets the rule for the loop's J
 (:func:`relaxmpc.relaxations.result.certifies`: ``J - LB <= 1e-4 |J|`` or ``J - LB <= 1e-6``).
 
-Every bound counted is computed by the run that counts it (``relaxmpc reproduce``: Shor-RLT, ~0.1 s a
-sample; ``relaxmpc reproduce --certify``: also moment2, ~40 s a sample with Clarabel). They are
-recorded in ``table2_certificates.json`` beside the tables, one entry per (v_lim, sample) with the
-SHA-256 of the problem's complete data; the record is written, never read back as proof. While a
-stage runs, each finished bound is also kept in ``.cache/bounds`` beside the record, signed with
-this user's key (:func:`relaxmpc.runs.store_signed`), so that a killed stage resumes with what it
-had finished; ``relaxmpc reproduce`` removes that folder when it is done.
+Every bound counted is computed by the run that counts it. They are recorded in
+``table2_certificates.json`` beside the tables, one entry per (v_lim, sample) with the SHA-256 of the
+problem's complete data; the record is written, never read back as proof. While a stage runs, each
+finished bound is also kept in ``.cache/bounds`` beside the record, signed with this user's key
+(:func:`relaxmpc.runs.store_signed`), so that a killed stage resumes with what it had finished;
+``relaxmpc reproduce`` removes that folder when it is done.
 """
 
 from __future__ import annotations
@@ -39,8 +41,10 @@ CERTIFICATES = "table2_certificates.json"
 TABLE2_MODES_COLUMNS = ["mode", "strategy", "v_lim", "conv_time_s", "energy", "final_error_m", "max_input_change",
                         "orientation_flips", "handedness_flips", "closed_loop_cost", "samples_certified",
                         "samples_total", "transient_samples", "transient_certified", "mean_solve_ms"]
-SAMPLE_COLUMNS = ["v_lim", "k", "t", "transient", "objective", "shor_rlt_bound", "moment2_bound", "lower_bound",
-                  "certified_gap", "certified"]
+SAMPLE_COLUMNS = ["v_lim", "k", "t", "transient", "objective", "shor_rlt_bound", "global_bound", "gurobi_bound",
+                  "lower_bound", "certified_gap", "certified", "certified_by"]
+STAGES = ("shor-rlt", "global", "gurobi")  # cheapest first; gurobi only with ``certify`` and when installed
+GLOBAL_TIME_LIMIT = 10.0  # seconds per sample for the global methods
 
 
 def mode_runs() -> list[Run]:
@@ -77,7 +81,15 @@ def save_certificates(path: Path, entries: dict) -> None:
                                    "entries": dict(sorted(entries.items()))}, indent=1) + "\n")
 
 
-def _bound_entry(problem, relaxation: str) -> dict:
+def _bound_entry(problem, relaxation: str, answer=None) -> dict:
+    if relaxation in ("global", "gurobi"):  # a global method, warm-started from the loop's answer
+        from ..solvers import solve
+
+        r = solve(problem, method=relaxation, time_limit=GLOBAL_TIME_LIMIT, initial_guess=answer)
+        lb = float(r.stats.get("lower_bound", -math.inf))
+        return {"lower_bound": lb if math.isfinite(lb) else None, "status": r.status,
+                "certified": math.isfinite(lb), "time_s": r.solve_time, "solver_status": r.status,
+                "exact": bool(r.stats.get("exact", False)), "nodes": int(r.stats.get("nodes", 0))}
     b = bound(problem, relaxation)
     return {"lower_bound": b.lower_bound if b.certified else None, "status": b.status,
             "certified": bool(b.certified), "time_s": b.solve_time,
@@ -85,37 +97,45 @@ def _bound_entry(problem, relaxation: str) -> dict:
 
 
 def bound_sample(item: tuple) -> dict:
-    """Worker: the requested relaxations' bounds on one logged sample's problem."""
-    data, relaxations = item
+    """Worker: the requested relaxations' bounds on one logged sample's problem (``answer``: the
+    loop's inputs there, the global methods' incumbent)."""
+    data, relaxations, answer = item
     problem = logged_problem(data)
-    return {name: _bound_entry(problem, name) for name in relaxations}
+    return {name: _bound_entry(problem, name, answer) for name in relaxations}
 
 
-def _key(v_lim: float, k: int) -> str:
-    return f"{v_lim:g}/{k:03d}"
+def _key(label, k: int) -> str:
+    return f"{label:g}/{k:03d}" if isinstance(label, float) else f"{label}/{k:03d}"
 
 
-def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=None, progress=True) -> list[dict]:
-    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim: log}``).
+def certify_runs(logs: dict, path: Path, certify: bool = False, workers=None, progress=True,
+                 stages: tuple = STAGES, only=None) -> list[dict]:
+    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim or label: log}``).
 
-    Every bound a row counts is computed in this call: Shor-RLT at every sample (~0.1 s each);
-    with ``compute_moment2``, moment2 on the transient samples Shor-RLT does not certify. The store
-    at ``path`` is a record of them, keyed by the sample and a hash of the problem's complete data
-    (positions, inputs, formation, weights, limits, horizons, model): it is never evidence, so a
-    stale or planted file changes no row. A bound above J certifies nothing (``certified_gap`` is
-    then NaN); the gap is relative (:func:`relaxmpc.relaxations.result.relative_gap`)."""
+    Every bound a row counts is computed in this call, cheapest first, each stage on the samples
+    the earlier ones leave uncertified: Shor-RLT, the global method (``global``,
+    :data:`GLOBAL_TIME_LIMIT` s, from the loop's answer), and with ``certify`` Gurobi when installed
+    (``stages`` selects among them). The store at ``path`` is a record of them, keyed by the sample
+    and a hash of the problem's complete data (positions, inputs, formation, weights, limits,
+    horizons, model): it is never evidence, so a stale or planted file changes no row. A bound above
+    J certifies nothing (``certified_gap`` is then NaN); the gap is relative
+    (:func:`relaxmpc.relaxations.result.relative_gap`). ``only``: a set of ``(v_lim, k)`` to keep."""
     from ..metrics import convergence_index
     from ..pool import run_parallel
     from ..relaxations.result import certifies, relative_gap
+    from ..solvers import METHODS
 
     samples = []
     for v, log in logs.items():
         k_conv = convergence_index(log.error, log.scenario.epsilon)
         for k in range(len(log.inputs)):
+            if only is not None and (v, k) not in only:
+                continue
             data = sample_data(log, k)
             entry = {"problem_sha256": problem_hash(logged_problem(data)), "bounds": {}}
             transient = k_conv is None or k < k_conv
-            samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"])))
+            samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"]),
+                            np.asarray(log.plans[k])))
 
     resume = Path(path).parent / ".cache" / "bounds"  # signed, per problem: a killed stage resumes
 
@@ -148,7 +168,8 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
             if bar:
                 bar.update()
         try:
-            run_parallel(bound_sample, [(samples[i][2], (relaxation,)) for i in todo], workers or 1, keep)
+            run_parallel(bound_sample, [(samples[i][2], (relaxation,), samples[i][6]) for i in todo],
+                         workers or 1, keep)
         finally:
             if bar:
                 bar.close()
@@ -156,19 +177,23 @@ def certify_runs(logs: dict, path: Path, compute_moment2: bool = False, workers=
             print(f"{desc}: {len(todo)} samples", file=sys.stderr, flush=True)
 
     workers = workers or (os.cpu_count() or 1)
-    run_jobs(list(range(len(samples))), "shor-rlt", "Shor-RLT bounds")
-    if compute_moment2:
-        wanted = [i for i, s in enumerate(samples)
-                  if s[4] and not certifies(s[5], _lb(s[3], ("shor-rlt",)))]
-        run_jobs(wanted, "moment2", "moment2 bounds")
-    save_certificates(path, {_key(v, k): entry for v, k, _, entry, _, _ in samples})
+    done = []
+    for stage in stages:
+        if stage == "gurobi" and not (certify and "gurobi" in METHODS):
+            continue
+        todo = [i for i, s in enumerate(samples) if not certifies(s[5], _lb(s[3], done))]
+        run_jobs(todo, stage, f"{stage} bounds")
+        done.append(stage)
+    save_certificates(path, {_key(v, k): entry for v, k, _, entry, *_ in samples})
     rows = []
-    for v, k, data, entry, transient, J in samples:
-        lb = _lb(entry, ("shor-rlt", "moment2"))
+    for v, k, data, entry, transient, J, _ in samples:
+        lb = _lb(entry, done)
         gap = relative_gap(J, lb)
+        by = next((stage for stage in done if certifies(J, _lb(entry, (stage,)))), "")
         rows.append({"v_lim": v, "k": k, "t": data[1], "transient": transient, "objective": J,
-                     "shor_rlt_bound": _lb(entry, ("shor-rlt",)), "moment2_bound": _lb(entry, ("moment2",)),
-                     "lower_bound": lb, "certified_gap": gap, "certified": certifies(J, lb)})
+                     "shor_rlt_bound": _lb(entry, ("shor-rlt",)), "global_bound": _lb(entry, ("global",)),
+                     "gurobi_bound": _lb(entry, ("gurobi",)), "lower_bound": lb, "certified_gap": gap,
+                     "certified": certifies(J, lb), "certified_by": by})
     return rows
 
 
@@ -198,10 +223,10 @@ def _row(mode: str, log, metrics: dict) -> dict:
 
 
 def table2_modes(out: Path, workers=None, progress=True, cache: Path | None = None, certify: bool = False,
-                 certificates: Path | None = None) -> tuple[list[dict], list[dict]]:
+                 certificates: Path | None = None, stages: tuple = STAGES) -> tuple[list[dict], list[dict]]:
     """Rows of ``table2_modes.csv`` and of ``table2_certificates.csv``; ``certificates`` is the
-    bound store (default ``out/table2_certificates.json``; ``certify`` computes missing moment2
-    bounds)."""
+    bound store (default ``out/table2_certificates.json``); ``certify`` adds Gurobi's stage,
+    ``stages`` selects the stages (:func:`certify_runs`)."""
     runs = mode_runs()
     outs = run_all(runs, workers, progress, desc="table II modes", cache=cache)
     rows, multi = [], {}
@@ -219,7 +244,7 @@ def table2_modes(out: Path, workers=None, progress=True, cache: Path | None = No
         if run.tags["mode"] == "multi-start":
             multi[run.scenario.v_lim] = (log, metrics)
     store = Path(certificates) if certificates is not None else Path(out) / CERTIFICATES
-    samples = certify_runs({v: log for v, (log, _) in multi.items()}, store, certify, workers, progress)
+    samples = certify_runs({v: log for v, (log, _) in multi.items()}, store, certify, workers, progress, stages)
     for v, (log, metrics) in multi.items():
         mine = [s for s in samples if s["v_lim"] == v]
         transient = [s for s in mine if s["transient"]]

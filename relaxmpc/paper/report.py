@@ -130,7 +130,8 @@ All CSVs except their timing columns (`*_ms`) are deterministic and checked by t
 | `five_robots.csv`, `five_robots.png/.pdf` | N = 5 (Table I): regular pentagon of side 1.5 m, leader at the rear vertex, complete graph | not in the paper (its figures show 3 robots) |
 | `sensitivity.csv`, `sensitivity.png/.pdf` | convergence time when one unspecified choice changes; claims evaluated per case | robustness of the paper's two claims |
 | `table2_modes.csv` | Table II by solve mode (warm-start, multi-start, certified) with continuity (largest input change, orientation and handedness flips), the closed-loop cost Σ_k J_k and the samples certified globally optimal | beside Table II: see "Solve modes" below |
-| `table2_certificates.csv`, `table2_certificates.json` | per sample of the multi-start runs: J, the Shor-RLT and moment2 lower bounds, the gap; the JSON stores the bounds (recomputed by `relaxmpc reproduce --certify`) | |
+| `table2_certificates.csv`, `table2_certificates.json` | per sample of the multi-start runs: J, the Shor-RLT, global-method (and with `--certify` Gurobi) lower bounds, the best, the gap, the stage that certified it; the JSON records the bounds with each problem's data hash | |
+| `five_robot_certificates.csv`, `five_robot_certificates.json` | the same for the five-robot loop (written by `relaxmpc reproduce --certify`) | |
 | `paper_match.csv`, [`paper_match.md`](paper_match.md) | the paper's open choices scanned jointly: the variants closest to all four Table II values, defensible or not | Table II |
 | `extensions/` ([README](extensions/README.md)) | the paper's perspectives as experiments: orientation regulation (`orientation.csv`), offset-free MPC (`integral_action.csv`), unicycle followers (`unicycle.csv`), the absolute formalism (`absolute.csv`), imperfect communication (`communication.csv`), the distributed MPC against the centralized one (`distributed.csv`), a figure each | Section V's future work (the distributed MPC is its last perspective) and Table III's third row, which the paper does not simulate |
 
@@ -209,8 +210,9 @@ def modes_markdown(rows: list[dict], samples: list[dict]) -> str:
     w2, m2 = get[("warm-start", "distance", 2.3)], get[("multi-start", "distance", 2.3)]
     c5, c2 = get[("certified", "distance", 5.0)], get[("certified", "distance", 2.3)]
     drop = [1 - m["closed_loop_cost"] / w["closed_loop_cost"] for w, m in ((w5, m5), (w2, m2))]
-    by_moment2 = [f"t = {s['t']:.2f} s at {s['v_lim']:g} m/s" for s in samples
-          if math.isfinite(s["moment2_bound"]) and s["certified"] and s["moment2_bound"] >= s["shor_rlt_bound"]]
+    by_stage = {stage: sum(1 for x in samples if x["certified_by"] == stage) for stage in ("shor-rlt", "global", "gurobi")}
+    stage_text = ", ".join(f"{name} {count}" for name, count in by_stage.items() if count or name != "gurobi")
+    open_steady = [x for x in samples if not x["certified"] and not x["transient"]]
     min_margin = min(s["objective"] - s["lower_bound"] for s in samples if math.isfinite(s["lower_bound"]))
     return "\n".join(lines) + f"""
 
@@ -225,16 +227,14 @@ switches orientation or handedness after the formation has formed. The reason gi
 unchanged. The multi-start runs reach the formation's mirror image of the warm-start runs (the handedness
 of the SPEC's P*), a basin the warm start never leaves.
 
-Certificates: at every sample a Shor-RLT bound, and on the transient a moment2 bound where Shor-RLT
-does not certify; a sample counts when (J - LB)/|J| ≤ 1e-4 (relative to J itself). {c5['samples_certified']}/{c5['samples_total']}
+Certificates: per sample the cheapest bound first, Shor-RLT, then relaxmpc's global method (its exact
+bound, at most 10 s, warm-started from the loop's answer) where Shor-RLT does not certify, and with
+`--certify` Gurobi's dual bound where both leave the sample open; a sample counts when
+J - LB ≤ 1e-4 |J| or J - LB ≤ 1e-6 for the loop's own J. {c5['samples_certified']}/{c5['samples_total']}
 samples are certified at 5 m/s and {c2['samples_certified']}/{c2['samples_total']} at 2.3 m/s (transient:
-{c5['transient_certified']}/{c5['transient_samples']} and {c2['transient_certified']}/{c2['transient_samples']}).
-moment2 certifies {', '.join(by_moment2) if by_moment2 else 'no sample'} (at 5 m/s the t = 0 problem's J = 49.015, the
-global optimum the warm start misses); on the other transient problems Clarabel stops at
-"optimal_inaccurate" after ~30 iterations with the SOS multiplier far below J (SCS does worse), so
-their exact bound is loose and they stay uncertified. After convergence J is small (1e-4 to 0.1)
-and the Shor-RLT gap (1e-3 to 1e-2, absolute) is larger than the 1e-4 asked, except on the straight
-stretches. Uncertified is not suboptimal: no bound exceeds the multi-start SCP's J
+{c5['transient_certified']}/{c5['transient_samples']} and {c2['transient_certified']}/{c2['transient_samples']}); by stage: {stage_text}.
+{len(open_steady)} steady samples stay open: the formation's nearly flat direction (turning about the leader)
+leaves the bound a little below J on boxes that are not small in every input. Uncertified is not suboptimal: no bound exceeds the multi-start SCP's J
 (smallest J - LB over all samples: {min_margin:.2e}).
 """
 

@@ -151,8 +151,9 @@ COMPUTE_COLUMNS = ["strategy", "backend", "mean_solve_ms", "median_solve_ms", "p
 
 def reproduce(out: Path, workers: int | None = None, progress: bool = True, certify: bool = False) -> dict:
     """Regenerate every table and figure of the paper's Section IV into ``out``, Table II by solve
-    mode (:mod:`relaxmpc.paper.modes`; ``certify`` computes the moment2 bounds missing from
-    ``out/table2_certificates.json``, ~40 s each), the joint scan towards the paper's values
+    mode (:mod:`relaxmpc.paper.modes`: per sample Shor-RLT, then the global method where it does not
+    certify; ``certify`` adds Gurobi's stage where installed and certifies the five-robot loop too,
+    ``five_robot_certificates.csv``), the joint scan towards the paper's values
     (:mod:`relaxmpc.paper.match`), and the perspectives' experiments into ``out/extensions``
     (:mod:`relaxmpc.paper.extensions`).
 
@@ -195,12 +196,16 @@ def _reproduce(out: Path, workers, progress: bool, certify: bool) -> dict:
                "five_claims": claims(five_rows), "sensitivity": sens, "compute": compute,
                "measures": measures, "measures_2.3": measures_23}
     from .match import PAPER_MATCH_COLUMNS, paper_match
-    from .modes import SAMPLE_COLUMNS, TABLE2_MODES_COLUMNS, table2_modes
+    from .modes import SAMPLE_COLUMNS, TABLE2_MODES_COLUMNS, certify_runs, table2_modes
 
     modes, samples = table2_modes(out, workers, progress, cache, certify=certify)
     write_csv(out / "table2_modes.csv", modes, TABLE2_MODES_COLUMNS)
     write_csv(out / "table2_certificates.csv", samples, SAMPLE_COLUMNS)
     summary["modes"], summary["certificates"] = modes, samples
+    if certify:  # the five-robot loop's samples, by the same stages
+        five = certify_runs({5.0: five_logs[("distance", 5.0)]}, out / "five_robot_certificates.json", True,
+                            workers, progress)
+        write_csv(out / "five_robot_certificates.csv", five, SAMPLE_COLUMNS)
     match_rows, match_summary = paper_match(workers, progress, cache)
     write_csv(out / "paper_match.csv", match_rows, PAPER_MATCH_COLUMNS)
     summary["paper_match"] = (match_rows, match_summary)

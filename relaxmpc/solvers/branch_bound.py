@@ -554,7 +554,7 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
             break
         heapq.heappop(heap)
         if (relaxation is not None and settings.obbt_rounds and not node.tightened
-                and 2 * q.n * relaxation.mean_solve_time < (stop_at - time.perf_counter()) / 4):
+                and relaxation.round_time < (stop_at - time.perf_counter()) / 4):
             # optimization-based bound tightening of the node before it is split, when a round
             # (2n solves of the relaxation) costs less than a quarter of the time left
             node = _tightened(q, relaxation, node, best_J, settings, stop_at)
@@ -625,8 +625,8 @@ def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: flo
     tolerance = max(settings.abs_gap, settings.gap * abs(cutoff))
     child = node
     for _ in range(settings.obbt_rounds):
-        if time.perf_counter() >= stop_at:
-            break
+        if relaxation.round_time >= stop_at - time.perf_counter():
+            break  # the round would not finish in time
         before = float(np.sum(upper - lower))
         box = relaxation.tighten(lower, upper, limit, stop_at)
         box = None if box is None else q.tighten(*box, cutoff)

@@ -98,6 +98,7 @@ class LiftedRelaxation:
         self.nv = n + self.p + T
         self._settings = None
         self._solves, self._solve_seconds = 0, 0.0
+        self._tightenings, self._tighten_seconds = 0, 0.0
 
     # ------------------------------------------------------------------ data (float or exact)
     def data(self, exact: bool) -> dict:
@@ -261,6 +262,14 @@ class LiftedRelaxation:
         """Seconds per relaxation solve so far (inf before the first)."""
         return self._solve_seconds / self._solves if self._solves else math.inf
 
+    @property
+    def round_time(self) -> float:
+        """Expected seconds of one :meth:`tighten` round: measured once one has run, else twice
+        the 2n relaxation solves it takes (its solves carry the cutoff's cone)."""
+        if self._tightenings:
+            return self._tighten_seconds / self._tightenings
+        return 2 * 2 * self.n * self.mean_solve_time
+
     @cached_property
     def _objective(self):
         import scipy.sparse as sp
@@ -285,58 +294,42 @@ class LiftedRelaxation:
         """Optimization-based bound tightening: each input's least and largest value over the
         relaxation with ``J <= cutoff`` (a second-order cone on its objective), each a bound by weak
         duality from Clarabel's multipliers (valid however well it solved) with a margin far above
-        its rounding. ``(lower, upper)`` tightened (as far as it got by ``stop_at``, a
-        :func:`time.perf_counter` time), or None when the relaxation proves that no point of the box
-        has ``J <= cutoff``."""
+        its rounding; each input's new interval enters the McCormick rows of the next. ``(lower,
+        upper)`` tightened (as far as it got by ``stop_at``, a :func:`time.perf_counter` time), or
+        None when the relaxation proves that no point of the box has ``J <= cutoff``."""
 
+        started = time.perf_counter()
+        try:
+            return self._tighten(lower, upper, cutoff, stop_at)
+        finally:
+            self._tightenings += 1
+            self._tighten_seconds += time.perf_counter() - started
+
+    def _tighten(self, lower, upper, cutoff: float, stop_at: float):
         import clarabel
         import scipy.sparse as sp
 
-        data, n, T, p = self.data(False), self.n, self.T, self.p
-        rr, cc, vv, b, sizes = self.rows(data, lower, upper)
-        # ½ zᵀ Pz z + qzᵀ z + Σ w s² + const <= cutoff, as ||(Lᵀz/√2, √w s, (u - 1)/2)|| <= (u + 1)/2
-        # with u = cutoff - const - qzᵀ z
-        L = self._cholesky
-        room = cutoff - float(data["const"])
-        base = sizes["rows"]
-        m = 2 + n + T
-        cone_r = [np.full(n, base), base + 1 + np.repeat(np.arange(n), n), base + 1 + n + np.arange(T),
-                  np.full(n, base + m - 1)]
-        cone_c = [np.arange(n), np.tile(np.arange(n), n), n + p + np.arange(T), np.arange(n)]
-        cone_v = [data["qz"] / 2, -(L.T / math.sqrt(2)).reshape(-1), -np.sqrt(data["w"]), data["qz"] / 2]
-        b_cone = np.zeros(m)
-        b_cone[0], b_cone[-1] = (room + 1) / 2, (room - 1) / 2
-        rr = np.concatenate([rr, *cone_r])
-        cc = np.concatenate([cc, *cone_c])
-        vv = np.concatenate([vv, *cone_v])
-        b = np.concatenate([b, b_cone])
-        A = sp.csc_matrix((vv.astype(float), (rr, cc)), shape=(base + m, self.nv))
-        A.sum_duplicates()
-        cones = [clarabel.ZeroConeT(sizes["equal"]),
-                 clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
-        cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"] + [clarabel.SecondOrderConeT(m)]
+        data, n = self.data(False), self.n
+        new_lower, new_upper = np.array(lower, float), np.array(upper, float)
+        A, b, cones, sizes, m = self._with_cutoff(data, new_lower, new_upper, cutoff)
         settings = clarabel.DefaultSettings()
         settings.verbose, settings.max_iter = False, 60
         settings.presolve_enable, settings.input_sparse_dropzeros = False, False
-        import os
-        if os.environ.get("OBBT_TOL"):
-            tol = float(os.environ["OBBT_TOL"])
-            settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
-            settings.tol_ktratio = 1e-4
-        v_low, v_high = self._lifted_box(data, lower, upper)
+        solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), np.zeros(self.nv), A, b, cones, settings)
+        v_low, v_high = self._lifted_box(data, new_lower, new_upper)
         A_t = A.T.tocsr()
-        new_lower, new_upper = lower.copy(), upper.copy()
-        solver = None
         for i in range(n):
             if time.perf_counter() >= stop_at:
                 break
+            if i:  # the rows on the box as tightened so far (same pattern, new values)
+                A, b, *_ = self._with_cutoff(data, new_lower, new_upper, cutoff)
+                solver.update(A=A.data, b=b)
+                v_low, v_high = self._lifted_box(data, new_lower, new_upper)
+                A_t = A.T.tocsr()
             for sense in (1.0, -1.0):
                 c = np.zeros(self.nv)
                 c[i] = sense
-                if solver is None:
-                    solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), c, A, b, cones, settings)
-                else:
-                    solver.update(q=c)
+                solver.update(q=c)
                 solution = solver.solve()
                 y = np.array(solution.z, dtype=float)
                 if not np.all(np.isfinite(y)):
@@ -356,9 +349,36 @@ class LiftedRelaxation:
                     new_lower[i] = max(new_lower[i], value)
                 else:
                     new_upper[i] = min(new_upper[i], -value)
-        if np.any(new_lower > new_upper):
-            return None
+            if new_lower[i] > new_upper[i]:
+                return None
         return new_lower, new_upper
+
+    def _with_cutoff(self, data, lower, upper, cutoff: float):
+        """The relaxation's rows on the box and the cutoff ``J <= cutoff`` as a last cone:
+        ``½ zᵀ Pz z + qzᵀ z + Σ w s² + const <= cutoff`` as ``||(Lᵀz/√2, √w s, (u - 1)/2)|| <= (u + 1)/2``
+        with ``u = cutoff - const - qzᵀ z``: ``(A, b, cones, sizes, size of the last cone)``."""
+        import clarabel
+        import scipy.sparse as sp
+
+        n, T, p = self.n, self.T, self.p
+        rr, cc, vv, b, sizes = self.rows(data, lower, upper)
+        room = cutoff - float(data["const"])
+        base = sizes["rows"]
+        m = 2 + n + T
+        cone_r = [np.full(n, base), base + 1 + np.repeat(np.arange(n), n), base + 1 + n + np.arange(T),
+                  np.full(n, base + m - 1)]
+        cone_c = [np.arange(n), np.tile(np.arange(n), n), n + p + np.arange(T), np.arange(n)]
+        cone_v = [data["qz"] / 2, -(self._cholesky.T / math.sqrt(2)).reshape(-1), -np.sqrt(data["w"]),
+                  data["qz"] / 2]
+        b_cone = np.zeros(m)
+        b_cone[0], b_cone[-1] = (room + 1) / 2, (room - 1) / 2
+        A = sp.csc_matrix((np.concatenate([vv, *cone_v]).astype(float),
+                           (np.concatenate([rr, *cone_r]), np.concatenate([cc, *cone_c]))), shape=(base + m, self.nv))
+        A.sum_duplicates()
+        cones = [clarabel.ZeroConeT(sizes["equal"]),
+                 clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
+        cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"] + [clarabel.SecondOrderConeT(m)]
+        return A, np.concatenate([b, b_cone]).astype(float), cones, sizes, m
 
     @cached_property
     def _cholesky(self):
