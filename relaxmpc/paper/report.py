@@ -233,10 +233,16 @@ bound, at most 10 s, warm-started from the loop's answer) where Shor-RLT does no
 J - LB ≤ 1e-4 |J| or J - LB ≤ 1e-6 for the loop's own J. {c5['samples_certified']}/{c5['samples_total']}
 samples are certified at 5 m/s and {c2['samples_certified']}/{c2['samples_total']} at 2.3 m/s (transient:
 {c5['transient_certified']}/{c5['transient_samples']} and {c2['transient_certified']}/{c2['transient_samples']}); by stage: {stage_text}.
-{len(open_steady)} steady samples stay open: the formation's nearly flat direction (turning about the leader)
-leaves the bound a little below J on boxes that are not small in every input. Uncertified is not suboptimal: no bound exceeds the multi-start SCP's J
+{_open_text(open_steady)}Uncertified is not suboptimal: no bound exceeds the multi-start SCP's J
 (smallest J - LB over all samples: {min_margin:.2e}).
 """
+
+
+def _open_text(open_steady: list) -> str:
+    if not open_steady:
+        return "No steady sample stays open. "
+    return (f"{len(open_steady)} steady samples stay open: the formation's nearly flat direction (turning about "
+            "the leader) leaves the bound a little below J on boxes that are not small in every input. ")
 
 
 def paper_match_markdown(rows: list[dict], summary: dict) -> str:
