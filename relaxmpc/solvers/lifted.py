@@ -25,11 +25,17 @@ with B the box of the lifted points (z in the box, each product and residual in 
 products' part is linear and the residuals' part separable (closed forms), and the inputs' convex
 quadratic is bounded by its tangent at the solver's point (:func:`relaxed_bound`). The bound is valid
 however well the solver solved; with the data, the box and y as rationals the same formulas give it
-exactly (``exact=True``: object arrays of :class:`fractions.Fraction`). Its reduced costs also tighten
-the box against the incumbent (:func:`reduced_cost_box`).
+exactly (:meth:`LiftedRelaxation.exact_bound`: object arrays of :class:`fractions.Fraction`).
 
-Measured (``benchmarks/certify/``; paper t = 0, root box): 47.98 against J = 49.0153, where the
-per-residual underestimators of the branch and bound give 0 at the root and 46.7 after 12 000 nodes.
+The same relaxation tightens boxes against the incumbent: by the bound's reduced costs
+(:func:`reduced_cost_box`, free), and by optimization-based bound tightening
+(:meth:`LiftedRelaxation.tighten`: each input's range over the relaxation with ``J <= cutoff``, each
+end again a weak-duality bound).
+
+Measured (``benchmarks/certify/``): at the root of the paper's t = 0 problem the bound is 47.98 against
+J = 49.0153, where the per-residual underestimators give 0 (and 46.7 after 12 000 nodes); on a steady
+closed-loop sample each tightening round halves the box around the optimum, and 4-7 rounds certify
+the root.
 """
 
 from __future__ import annotations
@@ -98,7 +104,7 @@ class LiftedRelaxation:
         self.nv = n + self.p + T
         self._settings = None
         self._solves, self._solve_seconds = 0, 0.0
-        self._tightenings, self._tighten_seconds = 0, 0.0
+        self._bound_solves, self._bound_seconds = 0, 0.0  # the tightening's solves
 
     # ------------------------------------------------------------------ data (float or exact)
     def data(self, exact: bool) -> dict:
@@ -264,11 +270,12 @@ class LiftedRelaxation:
 
     @property
     def round_time(self) -> float:
-        """Expected seconds of one :meth:`tighten` round: measured once one has run, else twice
-        the 2n relaxation solves it takes (its solves carry the cutoff's cone)."""
-        if self._tightenings:
-            return self._tighten_seconds / self._tightenings
-        return 2 * 2 * self.n * self.mean_solve_time
+        """Expected seconds of one :meth:`tighten` round of 2n solves: from the tightening's own
+        solves once one has run, else four times the relaxation's (its solves carry the cutoff's
+        cone: 1.6 times as long at N = 3, up to 10 times at N = 5)."""
+        if self._bound_solves:
+            return 2 * self.n * self._bound_seconds / self._bound_solves
+        return 2 * self.n * 4 * self.mean_solve_time
 
     @cached_property
     def _objective(self):
@@ -288,6 +295,7 @@ class LiftedRelaxation:
             self._settings = clarabel.DefaultSettings()
             self._settings.verbose = False
             self._settings.max_iter = 60
+            self._settings.max_threads = 1  # one thread: the branch and bound is serial
         return self._settings
 
     def tighten(self, lower, upper, cutoff: float, stop_at: float = math.inf):
@@ -298,12 +306,7 @@ class LiftedRelaxation:
         upper)`` tightened (as far as it got by ``stop_at``, a :func:`time.perf_counter` time), or
         None when the relaxation proves that no point of the box has ``J <= cutoff``."""
 
-        started = time.perf_counter()
-        try:
-            return self._tighten(lower, upper, cutoff, stop_at)
-        finally:
-            self._tightenings += 1
-            self._tighten_seconds += time.perf_counter() - started
+        return self._tighten(lower, upper, cutoff, stop_at)
 
     def _tighten(self, lower, upper, cutoff: float, stop_at: float):
         import clarabel
@@ -313,14 +316,14 @@ class LiftedRelaxation:
         new_lower, new_upper = np.array(lower, float), np.array(upper, float)
         A, b, cones, sizes, m = self._with_cutoff(data, new_lower, new_upper, cutoff)
         settings = clarabel.DefaultSettings()
-        settings.verbose, settings.max_iter = False, 60
+        settings.verbose, settings.max_iter, settings.max_threads = False, 60, 1
         settings.presolve_enable, settings.input_sparse_dropzeros = False, False
         solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), np.zeros(self.nv), A, b, cones, settings)
         v_low, v_high = self._lifted_box(data, new_lower, new_upper)
         A_t = A.T.tocsr()
         for i in range(n):
-            if time.perf_counter() >= stop_at:
-                break
+            if self._bound_solves and time.perf_counter() + 2 * self._bound_seconds / self._bound_solves >= stop_at:
+                break  # the next input's two solves would not finish in time
             if i:  # the rows on the box as tightened so far (same pattern, new values)
                 A, b, *_ = self._with_cutoff(data, new_lower, new_upper, cutoff)
                 solver.update(A=A.data, b=b)
@@ -330,7 +333,10 @@ class LiftedRelaxation:
                 c = np.zeros(self.nv)
                 c[i] = sense
                 solver.update(q=c)
+                started = time.perf_counter()
                 solution = solver.solve()
+                self._bound_solves += 1
+                self._bound_seconds += time.perf_counter() - started
                 y = np.array(solution.z, dtype=float)
                 if not np.all(np.isfinite(y)):
                     continue
