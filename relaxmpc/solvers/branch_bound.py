@@ -42,6 +42,12 @@ one residual ``t`` per edge and predicted step. Per node (a box of inputs):
    and the lifted bound's reduced costs tighten the box its children split. This is what lets the
    search close: at the paper's t = 0 its root bound is 47.98 of J = 49.0153 where the per-residual
    bound is 0, and the proof takes about 60 nodes instead of about 30 s.
+5. **Optimization-based bound tightening** (``obbt_rounds``): before a node is split, each input's
+   range over the lifted relaxation with ``J <= J_best`` (:meth:`LiftedRelaxation.tighten`), in
+   rounds while a round shrinks the box by a fifth, when a round costs under a quarter of the time
+   left. On a steady closed-loop sample, where J is nearly flat along one direction (the formation
+   turning about the leader), this shrinks the whole box around the optimum and certifies it in 2-6
+   nodes where branching alone left the bound at 0 after 20 000.
 
 The search is best-first, branching on the input whose interval contributes most to the
 underestimation (split at the node's minimizer when it is inside the middle 60 %, else at the
@@ -56,10 +62,9 @@ reported bound is then exact. The floating-point steps that remain are the local
 eigenvalue test and the bound tightening (interval propagation, reduced costs), each with a margin
 far above its rounding.
 
-Measured (``benchmarks/certify/``, 10 s, one thread): the paper's t = 0 proven in about 0.6 s (60
-nodes), the first transient samples of the Table II loops in 1-2 s, the five-robot t = 0 in about 10
-s; the steady closed-loop samples stay open at a gap of 1-3 %: they have a nearly flat direction (the
-formation turning about the leader) that the bounds resolve only on small boxes in every input.
+Measured (``benchmarks/certify/``, 10 s, one thread): all 400 samples of the two Table II closed
+loops proven (median 2.1 s CPU, at most 5.6 s), the paper's t = 0 problem in 0.9 s, the five-robot
+t = 0 in 6-10 s; the steady five-robot samples stay open within 10 s.
 """
 
 from __future__ import annotations
@@ -105,6 +110,9 @@ class BranchBoundSettings:
         Also bound every node by the relaxation in the space of the inputs' products
         (:mod:`relaxmpc.solvers.lifted`) and tighten its box by that bound's reduced costs (default
         True; False leaves the per-residual underestimators alone, for comparison).
+    obbt_rounds : int
+        Most rounds of optimization-based bound tightening per node before it is split (default
+        12; 0 turns it off; it needs ``lifted``).
     """
 
     gap: float = CERTIFY_GAP
