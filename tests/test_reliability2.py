@@ -185,7 +185,8 @@ def test_a_certificate_stage_killed_with_sigkill_resumes_with_what_it_finished(t
         import relaxmpc as rm
         from relaxmpc.paper import modes
         log = rm.simulate(rm.paper_scenario(v_lim=5.0, duration=1.0), "distance")
-        modes.certify_runs({{5.0: log}}, {str(tmp_path / 'store.json')!r}, progress=False, workers=1)
+        modes.certify_runs({{5.0: log}}, {str(tmp_path / 'store.json')!r}, progress=False, workers=1,
+                           stages=("shor-rlt",))
     """))
     proc = subprocess.Popen([sys.executable, str(script)], stderr=subprocess.PIPE)
     resume = tmp_path / ".cache" / "bounds"
@@ -210,9 +211,11 @@ def test_a_certificate_stage_killed_with_sigkill_resumes_with_what_it_finished(t
 
     with _pytest.MonkeyPatch.context() as mp:
         mp.setattr(modes, "bound_sample", counting)
-        rows = modes.certify_runs({5.0: log}, tmp_path / "store.json", progress=False, workers=1)
+        rows = modes.certify_runs({5.0: log}, tmp_path / "store.json", progress=False, workers=1,
+                                  stages=("shor-rlt",))
     assert len(rows) == 20 and len(calls) == 20 - finished  # only what was not finished
-    fresh = modes.certify_runs({5.0: log}, tmp_path / "other" / "store.json", progress=False, workers=1)
+    fresh = modes.certify_runs({5.0: log}, tmp_path / "other" / "store.json", progress=False, workers=1,
+                               stages=("shor-rlt",))
     assert [r["lower_bound"] for r in rows] == [r["lower_bound"] for r in fresh]
 
 
