@@ -43,7 +43,7 @@ one residual ``t`` per edge and predicted step. Per node (a box of inputs):
    search close: at the paper's t = 0 its root bound is 47.98 of J = 49.0153 where the per-residual
    bound is 0, and the proof takes about 60 nodes instead of about 30 s.
 5. **Optimization-based bound tightening** (``obbt_rounds``): before a node is split, each input's
-   range over the lifted relaxation with ``J <= J_best`` (:meth:`LiftedRelaxation.tighten`), in
+   range over the lifted relaxation with ``J <= J_best`` (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`), in
    rounds while a round shrinks the box by a fifth, when a round costs under a quarter of the time
    left. On a steady closed-loop sample, where J is nearly flat along one direction (the formation
    turning about the leader), this shrinks the whole box around the optimum and certifies it in 2-6
@@ -57,10 +57,11 @@ bound, ``J - LB <= gap |J|`` or ``J - LB <= abs_gap``
 (:func:`~relaxmpc.relaxations.result.certifies`). With ``exact=True`` (the default) the bound of
 every node within :data:`EXACT_MARGIN` of the answer's bound is recomputed in rational arithmetic
 from the same ``ẑ, ν`` (intervals, αBB weights, residuals, gradient and box minimum all exact), or,
-where the lifted bound decides, from its multipliers (:meth:`LiftedRelaxation.exact_bound`): the
-reported bound is then exact. The floating-point steps that remain are the local certificate's
-eigenvalue test and the bound tightening (interval propagation, reduced costs), each with a margin
-far above its rounding.
+where the lifted bound decides, from its multipliers
+(:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.exact_bound`): the reported bound is then exact.
+The floating-point steps that remain are the local certificate's eigenvalue test and the bound
+tightening (interval propagation, reduced costs, optimization-based), each with a margin far above
+its rounding.
 
 Measured (``benchmarks/certify/``, 10 s, one thread): all 400 samples of the two Table II closed
 loops proven (median 2.1 s CPU, at most 5.6 s), the paper's t = 0 problem in 0.9 s, the five-robot
@@ -626,8 +627,9 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
 
 def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: float, settings, stop_at: float):
     """The node re-evaluated on its box after rounds of optimization-based bound tightening
-    (:meth:`LiftedRelaxation.tighten`, then interval propagation) while a round shrinks the box's
-    total width by at least a fifth; None when they prove it holds no point with ``J <= cutoff``."""
+    (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`, then interval propagation) while a
+    round shrinks the box's total width by at least a fifth; None when they prove it holds no point
+    with ``J <= cutoff``."""
     lower, upper = node.reduced if node.reduced is not None else (node.lower, node.upper)
     limit = cutoff * (1 + 1e-9) + 1e-12
     tolerance = max(settings.abs_gap, settings.gap * abs(cutoff))

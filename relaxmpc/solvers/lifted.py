@@ -4,7 +4,7 @@ weak-duality bound, from any multipliers, is at or below J on the node's box.
 With the quartic of :mod:`relaxmpc.solvers.branch_bound` (inputs z, residuals
 ``s_t = ||c_t + M_t z||² - d_t²``), the variables are ``v = (z, X, s)``: the inputs, one product
 ``X_ij`` (standing for ``z_i z_j``) for every pair of inputs that meet in an edge vector (x inputs with
-x inputs, y with y) and the residuals. The relaxation is
+x inputs, y with y) and the residuals. The relaxation is::
 
     min  ρ ||D z - d0||² + μ ||z||² + Σ_t w s_t²     (J, with the residuals as variables)
     s.t. s_t = ||c_t||² - d_t² + 2 c_tᵀ M_t z + <M_tᵀ M_t, X>          (exact in the lifted space)
@@ -25,12 +25,12 @@ with B the box of the lifted points (z in the box, each product and residual in 
 products' part is linear and the residuals' part separable (closed forms), and the inputs' convex
 quadratic is bounded by its tangent at the solver's point (:func:`relaxed_bound`). The bound is valid
 however well the solver solved; with the data, the box and y as rationals the same formulas give it
-exactly (:meth:`LiftedRelaxation.exact_bound`: object arrays of :class:`fractions.Fraction`).
+exactly (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.exact_bound`: object arrays of :class:`fractions.Fraction`).
 
 The same relaxation tightens boxes against the incumbent: by the bound's reduced costs
 (:func:`reduced_cost_box`, free), and by optimization-based bound tightening
-(:meth:`LiftedRelaxation.tighten`: each input's range over the relaxation with ``J <= cutoff``, each
-end again a weak-duality bound).
+(:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`: each input's range over the relaxation
+with ``J <= cutoff``, each end again a weak-duality bound).
 
 Measured (``benchmarks/certify/``): at the root of the paper's t = 0 problem the bound is 47.98 against
 J = 49.0153, where the per-residual underestimators give 0 (and 46.7 after 12 000 nodes); on a steady
@@ -303,7 +303,7 @@ class LiftedRelaxation:
         relaxation with ``J <= cutoff`` (a second-order cone on its objective), each a bound by weak
         duality from Clarabel's multipliers (valid however well it solved) with a margin far above
         its rounding; each input's new interval enters the McCormick rows of the next. ``(lower,
-        upper)`` tightened (as far as it got by ``stop_at``, a :func:`time.perf_counter` time), or
+        upper)`` tightened (as far as it got by ``stop_at``, a ``time.perf_counter()`` time), or
         None when the relaxation proves that no point of the box has ``J <= cutoff``."""
 
         return self._tighten(lower, upper, cutoff, stop_at)
