@@ -153,14 +153,20 @@ def test_the_lifted_relaxation_is_the_one_its_docstring_states():
     assert node.bound == pytest.approx(value, rel=1e-6, abs=1e-8)
 
 
-def test_the_reduced_costs_keep_every_point_below_the_cutoff():
-    problem = small_problem(71, Np=8, Nc=2)
+def sampled_box(seed: int):
+    """A held-out problem, a box around one of its feasible points, and 40 000 feasible points of
+    the box drawn with their J: ``(q, lower, upper, points, values)``."""
+    problem = small_problem(seed, Np=8, Nc=2)
     q = Quartic(problem)
-    rng = np.random.default_rng(71)
+    rng = np.random.default_rng(seed)
     _, lower, upper = box_around_a_feasible_point(q, rng, 0.4)
     points = feasible_points(q, rng, 40000, lower, upper)
+    return q, lower, upper, points, np.array([problem.objective(z) for z in points])
+
+
+def test_the_reduced_costs_keep_every_point_below_the_cutoff():
+    q, lower, upper, points, values = sampled_box(71)
     assert len(points) > 200
-    values = np.array([problem.objective(z) for z in points])
     node = LiftedRelaxation(q).solve(lower, upper)
     cutoff = float(np.quantile(values, 0.02))
     assert node.bound <= cutoff
@@ -171,12 +177,7 @@ def test_the_reduced_costs_keep_every_point_below_the_cutoff():
 
 
 def test_the_optimization_based_tightening_keeps_every_point_below_the_cutoff():
-    problem = small_problem(81, Np=8, Nc=2)
-    q = Quartic(problem)
-    rng = np.random.default_rng(81)
-    _, lower, upper = box_around_a_feasible_point(q, rng, 0.4)
-    points = feasible_points(q, rng, 40000, lower, upper)
-    values = np.array([problem.objective(z) for z in points])
+    q, lower, upper, points, values = sampled_box(81)
     relaxation = LiftedRelaxation(q)
     cutoff = float(np.quantile(values, 0.05))
     tight = relaxation.tighten(lower, upper, cutoff)

@@ -104,13 +104,13 @@ def bound_sample(item: tuple) -> dict:
     return {name: _bound_entry(problem, name, answer) for name in relaxations}
 
 
-def _key(label, k: int) -> str:
-    return f"{label:g}/{k:03d}" if isinstance(label, float) else f"{label}/{k:03d}"
+def _key(v_lim: float, k: int) -> str:
+    return f"{v_lim:g}/{k:03d}"
 
 
 def certify_runs(logs: dict, path: Path, certify: bool = False, workers=None, progress=True,
                  stages: tuple = STAGES, only=None) -> list[dict]:
-    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim or label: log}``).
+    """Per-sample rows of the multi-start distance runs ``logs`` (``{v_lim: log}``).
 
     Every bound a row counts is computed in this call, cheapest first, each stage on the samples
     the earlier ones leave uncertified: Shor-RLT, the global method (``global``,

@@ -329,13 +329,16 @@ class Node:
     nu: np.ndarray | None = None  # row multipliers at it
     under: Under | None = None
     floored: bool = False  # the bound is J's own floor, 0 (exact without recomputation)
-    residual_bound: float = -math.inf  # the per-residual underestimators' bound
     lifted: LiftedNode | None = None  # the lifted relaxation's answer on the box
     reduced: tuple | None = None  # the box tightened by the lifted bound's reduced costs (children split it)
     tightened: bool = False  # its box went through optimization-based bound tightening
 
     def __lt__(self, other):
         return self.bound < other.bound
+
+    def split_box(self) -> tuple:
+        """The box its children split: the reduced-cost box when there is one, else its own."""
+        return self.reduced if self.reduced is not None else (self.lower, self.upper)
 
 
 def _bound_at(q: Quartic, u: Under, lower, upper, z, nu) -> float:
@@ -409,8 +412,7 @@ def evaluate_node(q: Quartic, node: Node, start, steps: int, cutoff: float = mat
     with_rows = _dual_bound(q, node.lower, node.upper, z, g, grad, nu)
     without = _dual_bound(q, node.lower, node.upper, z, g, grad, np.zeros_like(nu))
     node.nu = nu if with_rows >= without else np.zeros_like(nu)
-    node.residual_bound = max(with_rows, without)
-    node.bound = max(0.0, node.residual_bound)  # J >= 0: a sum of squares with nonnegative weights
+    node.bound = max(0.0, with_rows, without)  # J >= 0: a sum of squares with nonnegative weights
     node.floored = node.bound == 0.0
     if relaxation is not None:
         lifted = relaxation.solve(node.lower, node.upper)
@@ -566,14 +568,17 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
                 and relaxation.round_time < (stop_at - time.perf_counter()) / 4):
             # optimization-based bound tightening of the node before it is split, when a round
             # (2n solves of the relaxation) costs less than a quarter of the time left
-            node = _tightened(q, relaxation, node, best_J, settings, stop_at)
+            node = _tightened(q, relaxation, node, best_J, settings, stop_at, closed)
             nodes += 1
             if node is None:
                 continue
-            (leaves.append if closed(node.bound) else lambda n: heapq.heappush(heap, n))(node)
+            if closed(node.bound):
+                leaves.append(node)
+            else:
+                heapq.heappush(heap, node)
             continue
         j = branch_variable(q, node)
-        box_lower, box_upper = node.reduced if node.reduced is not None else (node.lower, node.upper)
+        box_lower, box_upper = node.split_box()
         cut = node.point[j]
         width = box_upper[j] - box_lower[j]
         if not (box_lower[j] + 0.2 * width < cut < box_upper[j] - 0.2 * width):
@@ -625,14 +630,14 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
     return Search(status, best_z, best_J, lower_bound, nodes, convex, calls, exact, elapsed, trace)
 
 
-def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: float, settings, stop_at: float):
+def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: float, settings, stop_at: float,
+               closed):
     """The node re-evaluated on its box after rounds of optimization-based bound tightening
     (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`, then interval propagation) while a
     round shrinks the box's total width by at least a fifth; None when they prove it holds no point
-    with ``J <= cutoff``."""
-    lower, upper = node.reduced if node.reduced is not None else (node.lower, node.upper)
+    with ``J <= cutoff``; ``closed(bound)`` says when a bound closes a node."""
+    lower, upper = node.split_box()
     limit = cutoff * (1 + 1e-9) + 1e-12
-    tolerance = max(settings.abs_gap, settings.gap * abs(cutoff))
     child = node
     for _ in range(settings.obbt_rounds):
         if relaxation.round_time >= stop_at - time.perf_counter():
@@ -647,7 +652,7 @@ def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: flo
                               relaxation)
         if child.bound == math.inf:
             return None
-        if cutoff - child.bound <= tolerance or float(np.sum(upper - lower)) > 0.8 * before:
+        if closed(child.bound) or float(np.sum(upper - lower)) > 0.8 * before:
             break
     child.tightened = True
     return child

@@ -117,12 +117,7 @@ class LiftedRelaxation:
 
     @cached_property
     def _exact_data(self) -> dict:
-        def rational(a):
-            a = np.asarray(a, dtype=float)
-            out = np.empty(a.shape, dtype=object)
-            out.flat[:] = [Fraction(float(v)) for v in a.flat]
-            return out
-        return self._build_data(rational)
+        return self._build_data(lambda a: _rational(np.asarray(a, dtype=float)))
 
     def _build_data(self, num) -> dict:
         q, n = self.q, self.n
@@ -305,10 +300,6 @@ class LiftedRelaxation:
         its rounding; each input's new interval enters the McCormick rows of the next. ``(lower,
         upper)`` tightened (as far as it got by ``stop_at``, a ``time.perf_counter()`` time), or
         None when the relaxation proves that no point of the box has ``J <= cutoff``."""
-
-        return self._tighten(lower, upper, cutoff, stop_at)
-
-    def _tighten(self, lower, upper, cutoff: float, stop_at: float):
         import clarabel
         import scipy.sparse as sp
 
