@@ -1,10 +1,9 @@
 """relaxmpc's own global method (``global``, :func:`relaxmpc.certify`): each ingredient against an
 independent computation (the problem's own J at sampled points, finite-difference convexity,
 rational arithmetic), and the proven optimum against SCIP's on small held-out states."""
-from fractions import Fraction
-
 import numpy as np
 import pytest
+from gmpy2 import mpq
 
 import relaxmpc as rm
 from relaxmpc.modelling.problems import DistanceMPC
@@ -82,7 +81,7 @@ def test_a_node_bound_is_below_every_feasible_point_of_its_box(seed):
         assert node.bound <= least + 1e-9 * (1 + least)
         # the same bound in rational arithmetic, from the same point and multipliers
         exact = exact_bound(q, node)
-        assert isinstance(exact, Fraction)
+        assert isinstance(exact, mpq)
         float_bound = bb._bound_at(q, node.under, node.lower, node.upper, node.point, node.nu)
         assert float(exact) == pytest.approx(float_bound, rel=1e-9, abs=1e-9)
 
@@ -108,7 +107,7 @@ def test_the_lifted_bound_is_below_every_feasible_point_of_its_box_and_exact(see
         least = min(problem.objective(z) for z in feasible)
         assert node.bound <= least + 1e-9 * (1 + least)
         exact = relaxation.exact_bound(node)  # the same multipliers, in rational arithmetic
-        assert isinstance(exact, Fraction)
+        assert isinstance(exact, mpq)
         assert float(exact) == pytest.approx(node.bound, rel=1e-9, abs=1e-12)
         assert float(exact) <= least + 1e-9 * (1 + least)
 

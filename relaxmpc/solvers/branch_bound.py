@@ -74,13 +74,12 @@ import heapq
 import math
 import time
 from dataclasses import dataclass
-from fractions import Fraction
 from functools import cached_property
 
 import numpy as np
 
 from ..relaxations.result import CERTIFY_ABS_GAP, CERTIFY_GAP, certifies, relative_gap
-from .lifted import LiftedNode, LiftedRelaxation, reduced_cost_box
+from .lifted import LiftedNode, LiftedRelaxation, Rational, exactly, reduced_cost_box
 from .result import SolveResult
 
 
@@ -224,7 +223,7 @@ class Quartic:
     @cached_property
     def rational(self) -> dict:
         """The problem's data as exact rationals (sparse rows of M and D), for :func:`exact_bound`."""
-        F = Fraction
+        F = Rational
         return {"C": [[F(v) for v in c] for c in self.C], "d2": [F(v) for v in self.d2],
                 "w": [F(v) for v in self.w],
                 "M": [[{j: F(m[i, j]) for j in np.flatnonzero(m[i])} for i in range(2)] for m in self.M],
@@ -436,10 +435,10 @@ def branch_variable(q: Quartic, node: Node) -> int:
 
 
 # ---------------------------------------------------------------------------- exact bounds
-def exact_bound(q: Quartic, node: Node) -> Fraction:
+def exact_bound(q: Quartic, node: Node) -> Rational:
     """The node's bound recomputed in rational arithmetic from its ``ẑ, ν`` and its choice of
     terms (the intervals, αBB weights, residuals, gradient and the box minimum all exact)."""
-    F = Fraction
+    F = Rational
     n = q.n
     u = node.under
     lower = [F(v) for v in node.lower]
@@ -486,7 +485,7 @@ def exact_bound(q: Quartic, node: Node) -> Fraction:
         qv[j] += 2 * mu * z[j]
     value = g - sum(grad[j] * z[j] for j in range(n)) - sum(nu[r] * d0[r] for r in range(n)) \
         - sum(abs(nu[r]) * data["rate"][r] for r in range(n))
-    return value + sum(min(qv[j] * lower[j], qv[j] * upper[j]) for j in range(n))
+    return exactly(value + sum(min(qv[j] * lower[j], qv[j] * upper[j]) for j in range(n)))
 
 
 # ---------------------------------------------------------------------------- the search
@@ -617,7 +616,7 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
                 if time.perf_counter() >= stop_at + EXACT_GRACE * settings.time_limit:
                     exact_lb = None
                     break
-                value = max(Fraction(0), relaxation.exact_bound(n.lifted) if n.lifted is not None
+                value = max(Rational(0), relaxation.exact_bound(n.lifted) if n.lifted is not None
                             else exact_bound(q, n))
                 exact_lb = value if exact_lb is None else min(exact_lb, value)
             if exact_lb is not None:

@@ -25,7 +25,8 @@ with B the box of the lifted points (z in the box, each product and residual in 
 products' part is linear and the residuals' part separable (closed forms), and the inputs' convex
 quadratic is bounded by its tangent at the solver's point (:func:`relaxed_bound`). The bound is valid
 however well the solver solved; with the data, the box and y as rationals the same formulas give it
-exactly (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.exact_bound`: object arrays of :class:`fractions.Fraction`).
+exactly (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.exact_bound`: object arrays of GMP rationals,
+``gmpy2.mpq``).
 
 The same relaxation tightens boxes against the incumbent: by the bound's reduced costs
 (:func:`reduced_cost_box`, free), and by optimization-based bound tightening
@@ -43,10 +44,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from fractions import Fraction
 from functools import cached_property
 
 import numpy as np
+from gmpy2 import mpq as Rational  # GMP rationals: the exact bounds' arithmetic (3-4x faster than fractions.Fraction)
+
+OBBT_REACHED = 1e-6  # an input's end within this fraction of its width from a relaxed point is reached
+OBBT_TOL = 1e-6  # Clarabel's gap and feasibility tolerances in the tightening's solves
 
 
 @dataclass
@@ -103,6 +107,7 @@ class LiftedRelaxation:
         self.n, self.T = n, T
         self.nv = n + self.p + T
         self._settings = None
+        self._node_solver = None  # Clarabel on the node relaxation, its data updated per box
         self._solves, self._solve_seconds = 0, 0.0
         self._bound_solves, self._bound_seconds = 0, 0.0  # the tightening's solves
 
@@ -142,6 +147,13 @@ class LiftedRelaxation:
                 "G": G, "g": g, "Mm": Mm, "lin": lin, "s0": s0, "Pz": Pz, "qz": qz, "Pc": Pc, "Ga": Ga,
                 "Gb": Gb, "Pz_vals": Pz_vals, "xv": num(self.xv), "const": rho * (d0 @ d0)}
 
+    @cached_property
+    def _residual_support(self):
+        """The (residual, column) pairs where the residual rows' input and product coefficients
+        are nonzero (the same in floats and in rationals): about a third of the dense rows."""
+        data = self._float_data
+        return np.nonzero(data["lin"]), np.nonzero(data["Mm"])
+
     # ------------------------------------------------------------------ the rows on a box
     def form_intervals(self, data: dict, lower, upper):
         """Each form's interval over the box (the increments' also within ±rate)."""
@@ -162,11 +174,11 @@ class LiftedRelaxation:
         a, b = self.fa, self.fb
         la, ua, lb, ub = low[a], high[a], low[b], high[b]
         rr, cc, vv, rhs = [], [], [], []
-        # the residuals: s - lin z - Mm X = s0
-        t_idx = np.repeat(np.arange(T), n)
-        rr += [t_idx, np.repeat(np.arange(T), p), np.arange(T)]
-        cc += [np.tile(np.arange(n), T), n + np.tile(np.arange(p), T), n + p + np.arange(T)]
-        vv += [-data["lin"].reshape(-1), -data["Mm"].reshape(-1), _ones(T, data)]
+        # the residuals: s - lin z - Mm X = s0, on their structural nonzeros
+        (lt, li), (mt, mi) = self._residual_support
+        rr += [lt, mt, np.arange(T)]
+        cc += [li, n + mi, n + p + np.arange(T)]
+        vv += [-data["lin"][lt, li], -data["Mm"][mt, mi], _ones(T, data)]
         rhs.append(data["s0"])
         row = T
         # McCormick: sgn P - sgn (α f_a + β f_b) <= -sgn α β, on the squares only the upper side
@@ -239,14 +251,17 @@ class LiftedRelaxation:
         data = self.data(False)
         rr, cc, vv, b, sizes = self.rows(data, lower, upper)
         A = sp.csc_matrix((vv.astype(float), (rr, cc)), shape=(sizes["rows"], self.nv))
-        A.sum_duplicates()
-        A.eliminate_zeros()
-        cones = [clarabel.ZeroConeT(sizes["equal"]),
-                 clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
-        cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"]
-        P, qv = self._objective
+        A.sum_duplicates()  # the same pattern on every box (zeros kept): one solver, updated in place
         started = time.perf_counter()
-        solution = clarabel.DefaultSolver(P, qv, A, b.astype(float), cones, self.settings).solve()
+        if self._node_solver is None:
+            cones = [clarabel.ZeroConeT(sizes["equal"]),
+                     clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
+            cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"]
+            P, qv = self._objective
+            self._node_solver = clarabel.DefaultSolver(P, qv, A, b.astype(float), cones, self.settings)
+        else:
+            self._node_solver.update(A=A.data, b=b.astype(float))
+        solution = self._node_solver.solve()
         self._solves += 1
         self._solve_seconds += time.perf_counter() - started
         y, v = np.array(solution.z, dtype=float), np.array(solution.x, dtype=float)
@@ -291,6 +306,8 @@ class LiftedRelaxation:
             self._settings.verbose = False
             self._settings.max_iter = 60
             self._settings.max_threads = 1  # one thread: the branch and bound is serial
+            # no presolve and zeros kept: every box's data has the first one's pattern
+            self._settings.presolve_enable, self._settings.input_sparse_dropzeros = False, False
         return self._settings
 
     def tighten(self, lower, upper, cutoff: float, stop_at: float = math.inf):
@@ -309,18 +326,27 @@ class LiftedRelaxation:
         settings = clarabel.DefaultSettings()
         settings.verbose, settings.max_iter, settings.max_threads = False, 60, 1
         settings.presolve_enable, settings.input_sparse_dropzeros = False, False
+        # a looser stop than the node solves' (a fifth fewer iterations): each end is a weak-duality
+        # bound whatever the accuracy, and a tightening needs no more than a few digits
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = OBBT_TOL
         solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), np.zeros(self.nv), A, b, cones, settings)
         v_low, v_high = self._lifted_box(data, new_lower, new_upper)
         A_t = A.T.tocsr()
+        # an end some solve's relaxed point already reaches cannot move: its solve is skipped
+        reached = np.zeros((n, 2), dtype=bool)
         for i in range(n):
             if self._bound_solves and time.perf_counter() + 2 * self._bound_seconds / self._bound_solves >= stop_at:
                 break  # the next input's two solves would not finish in time
+            if reached[i].all():
+                continue
             if i:  # the rows on the box as tightened so far (same pattern, new values)
                 A, b, *_ = self._with_cutoff(data, new_lower, new_upper, cutoff)
                 solver.update(A=A.data, b=b)
                 v_low, v_high = self._lifted_box(data, new_lower, new_upper)
                 A_t = A.T.tocsr()
-            for sense in (1.0, -1.0):
+            for side, sense in enumerate((1.0, -1.0)):
+                if reached[i, side]:
+                    continue
                 c = np.zeros(self.nv)
                 c[i] = sense
                 solver.update(q=c)
@@ -342,6 +368,10 @@ class LiftedRelaxation:
                         return None  # a certificate that the box holds no point with J <= cutoff
                     continue
                 value -= margin
+                point = np.array(solution.x[:n], dtype=float)
+                slack = OBBT_REACHED * (new_upper - new_lower)
+                reached[:, 0] |= point <= new_lower + slack
+                reached[:, 1] |= point >= new_upper - slack
                 if sense > 0:
                     new_lower[i] = max(new_lower[i], value)
                 else:
@@ -387,7 +417,7 @@ class LiftedRelaxation:
         s_low, s_high = residual_intervals(data, lower, upper)
         return np.concatenate([lower, x_low, s_low]), np.concatenate([upper, x_high, s_high])
 
-    def exact_bound(self, node: LiftedNode) -> Fraction:
+    def exact_bound(self, node: LiftedNode) -> Rational:
         """The node's bound recomputed in rational arithmetic from the same box, multipliers and
         point (the multipliers moved into the dual cone exactly)."""
         data = self.data(True)
@@ -395,7 +425,7 @@ class LiftedRelaxation:
         rows = self.rows(data, lower, upper)
         y = exact_multipliers(node.y, rows[4])
         value, _, _ = relaxed_bound(self, data, lower, upper, y, _rational(node.point), rows)
-        return value
+        return exactly(value)
 
 
 def project_multipliers(y, sizes):
@@ -442,7 +472,7 @@ def relaxed_bound(relaxation: LiftedRelaxation, data: dict, lower, upper, y, poi
     rr, cc, vv, b, sizes = rows
     n, p, T = relaxation.n, relaxation.p, relaxation.T
     exact = data["s0"].dtype == object
-    zero = Fraction(0) if exact else 0.0
+    zero = Rational(0) if exact else 0.0
     c = np.empty(relaxation.nv, dtype=object if exact else float)
     c[:] = zero
     c[:n] = data["qz"]
@@ -483,7 +513,7 @@ def product_intervals(relaxation: LiftedRelaxation, lower, upper):
     corners = np.array([il * jl, il * ju, iu * jl, iu * ju])
     x_low, x_high = corners.min(axis=0), corners.max(axis=0)
     diagonal = relaxation.iu == relaxation.ju
-    zero = Fraction(0) if lower.dtype == object else 0.0
+    zero = Rational(0) if lower.dtype == object else 0.0
     square_low = np.where((il <= 0) & (iu >= 0), zero, np.minimum(il * il, iu * iu))
     return np.where(diagonal, square_low, x_low), x_high
 
@@ -495,7 +525,7 @@ def residual_intervals(data: dict, lower, upper):
     low = C + np.minimum(M * lower, M * upper).sum(axis=2)
     high = C + np.maximum(M * lower, M * upper).sum(axis=2)
     exact = data["s0"].dtype == object
-    zero = Fraction(0) if exact else 0.0
+    zero = Rational(0) if exact else 0.0
     near = np.where(low > 0, low, np.where(high < 0, -high, zero))
     far = np.maximum(np.abs(low), np.abs(high))
     s_low = (near * near).sum(axis=1) - data["d2"]
@@ -522,8 +552,16 @@ def reduced_cost_box(node: LiftedNode, cutoff: float):
     return lower, upper
 
 
+def exactly(value) -> Rational:
+    """``value``, checked to be an exact rational: a float that slips into an exact computation turns
+    its result into a float or a ``gmpy2.mpfr``, an error here rather than an inexact "exact" bound."""
+    if not isinstance(value, Rational):
+        raise TypeError(f"an exact bound came out as {type(value).__name__}, not a rational")
+    return value
+
+
 def _ones(k: int, data: dict):
-    return np.array([Fraction(1)] * k, dtype=object) if data["s0"].dtype == object else np.ones(k)
+    return np.array([Rational(1)] * k, dtype=object) if data["s0"].dtype == object else np.ones(k)
 
 
 def _rational(a):
@@ -531,5 +569,5 @@ def _rational(a):
     if a.dtype == object:
         return a
     out = np.empty(a.shape, dtype=object)
-    out.flat[:] = [Fraction(float(v)) for v in a.flat]
+    out.flat[:] = [Rational(float(v)) for v in a.flat]
     return out
