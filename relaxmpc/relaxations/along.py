@@ -28,6 +28,14 @@ def logged_problem(data: tuple, strategy: str = "distance"):
     return problem
 
 
+def logged_answer(log, k: int) -> np.ndarray:
+    """The loop's answer at sample ``k`` (its plan, stored in the world frame) in the frame of
+    :func:`logged_problem`'s problem (frame R): e.g. a global method's incumbent."""
+    sc, t, positions, previous, plan = sample_data(log, k)
+    _, rotation = mpc_problem(sc, log.strategy, t, positions, previous, plan)
+    return np.asarray(log.plans[k]) @ rotation  # u_world = u_R @ rotation.T
+
+
 def bounds_along(log, every: int = 10, relaxation: str = "shor-rlt", solver: str = "clarabel") -> list[dict]:
     """Rows ``(k, t, objective, lower_bound, certified, certified_gap, bound_time_s)`` at every
     ``every``-th sample of a distance-strategy run with perfect measurements."""
