@@ -194,3 +194,16 @@ def test_paper_match_rows_are_reproduced():
         assert same_cell(format_value(value, 6), best[key]), key
     assert same_cell(format_value(match.score(values), 6), best["max_relative_error"])
     assert float(rows["any 1"]["max_relative_error"]) <= float(best["max_relative_error"])
+
+
+def test_the_five_robot_certificates_paragraph_on_hand_worked_rows():
+    from relaxmpc.paper.report import five_certificates_markdown
+
+    rows = [{"certified": True, "transient": True, "certified_by": "global"},
+            {"certified": False, "transient": False, "certified_by": ""},
+            {"certified": True, "transient": False, "certified_by": "shor-rlt"},
+            {"certified": False, "transient": True, "certified_by": ""}]
+    text = five_certificates_markdown(rows)
+    assert "2/4\nsamples certified (transient 1/2)" in text
+    assert "by stage: shor-rlt 1, global 1, gurobi 0." in text
+    assert five_certificates_markdown(None) == five_certificates_markdown([]) == ""

@@ -152,7 +152,7 @@ path (final error {d5['final_error_m']:.4f} m, larger in the bends).
 
 ## Solve modes
 
-{modes_markdown(summary['modes'], summary['certificates'])}
+{modes_markdown(summary['modes'], summary['certificates'])}{five_certificates_markdown(summary.get('five_certificates'))}
 ## Solve times
 
 Distance-to-centroid ratio of mean solve time per sample: {'; '.join(ratio_lines)}. The paper
@@ -235,6 +235,20 @@ samples are certified at 5 m/s and {c2['samples_certified']}/{c2['samples_total'
 {c5['transient_certified']}/{c5['transient_samples']} and {c2['transient_certified']}/{c2['transient_samples']}); by stage: {stage_text}.
 {_open_text(open_steady)}Uncertified is not suboptimal: no bound exceeds the multi-start SCP's J
 (smallest J - LB over all samples: {min_margin:.2e}).
+"""
+
+
+def five_certificates_markdown(samples: list[dict] | None) -> str:
+    """The five-robot loop's certified fraction (``relaxmpc reproduce --certify``), or nothing."""
+    if not samples:
+        return ""
+    certified = sum(1 for x in samples if x["certified"])
+    transient = [x for x in samples if x["transient"]]
+    by_stage = {stage: sum(1 for x in samples if x["certified_by"] == stage) for stage in ("shor-rlt", "global", "gurobi")}
+    stages = ", ".join(f"{name} {count}" for name, count in by_stage.items())
+    return f"""
+The five-robot loop (`five_robot_certificates.csv`, by the same stages with Gurobi's): {certified}/{len(samples)}
+samples certified (transient {sum(1 for x in transient if x["certified"])}/{len(transient)}); by stage: {stages}.
 """
 
 

@@ -206,6 +206,7 @@ def _reproduce(out: Path, workers, progress: bool, certify: bool) -> dict:
         five = certify_runs({5.0: five_logs[("distance", 5.0)]}, out / "five_robot_certificates.json", True,
                             workers, progress)
         write_csv(out / "five_robot_certificates.csv", five, SAMPLE_COLUMNS)
+        summary["five_certificates"] = five
     match_rows, match_summary = paper_match(workers, progress, cache)
     write_csv(out / "paper_match.csv", match_rows, PAPER_MATCH_COLUMNS)
     summary["paper_match"] = (match_rows, match_summary)
