@@ -112,6 +112,19 @@ def test_the_lifted_bound_is_below_every_feasible_point_of_its_box_and_exact(see
         assert float(exact) <= least + 1e-9 * (1 + least)
 
 
+def test_one_relaxation_updated_from_box_to_box_bounds_as_a_fresh_one():
+    """The node solver is built once and its data updated in place per box: on a sequence of boxes
+    (wide, narrow, wide again, tiny) its bound is the one a relaxation built for that box alone gives."""
+    q = Quartic(small_problem(53, Np=8, Nc=2))
+    rng = np.random.default_rng(53)
+    reused = LiftedRelaxation(q)
+    for scale in (0.5, 0.05, 0.3, 0.005):
+        _, lower, upper = box_around_a_feasible_point(q, rng, scale)
+        again, fresh = reused.solve(lower, upper), LiftedRelaxation(q).solve(lower, upper)
+        assert again.status == fresh.status == "Solved"
+        assert again.bound == pytest.approx(fresh.bound, rel=1e-7, abs=1e-9)
+
+
 def test_the_lifted_relaxation_is_the_one_its_docstring_states():
     """The relaxation's optimum against the same relaxation written independently in CVXPY (a full
     symmetric matrix of products, McCormick and the squares' cones on the inputs and on the
