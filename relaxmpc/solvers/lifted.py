@@ -33,6 +33,13 @@ The same relaxation tightens boxes against the incumbent: by the bound's reduced
 (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`: each input's range over the relaxation
 with ``J <= cutoff``, each end again a weak-duality bound).
 
+Costs, as measured: the residual rows are kept on their structural nonzeros (a dense row per
+residual was three times as many entries at N = 5, and Clarabel's factorization paid for every
+one), one Clarabel solver per relaxation is updated in place from box to box (the pattern never
+changes), the tightening's solves stop at a looser tolerance (:data:`OBBT_TOL`) and skip an end that
+an earlier solve's relaxed point already reaches (:data:`OBBT_REACHED`), and the exact arithmetic is
+GMP's (3-4 times as fast as :class:`fractions.Fraction` here).
+
 Measured (``benchmarks/certify/``): at the root of the paper's t = 0 problem the bound is 47.98 against
 J = 49.0153, where the per-residual underestimators give 0 (and 46.7 after 12 000 nodes); on a steady
 closed-loop sample each tightening round halves the box around the optimum, and 4-7 rounds certify
