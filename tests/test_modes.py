@@ -207,3 +207,34 @@ def test_the_five_robot_certificates_paragraph_on_hand_worked_rows():
     assert "2/4\nsamples certified (transient 1/2)" in text
     assert "by stage: shor-rlt 1, global 1, gurobi 0." in text
     assert five_certificates_markdown(None) == five_certificates_markdown([]) == ""
+
+
+@pytest.mark.study
+def test_the_committed_five_robot_certificates_hold():
+    """The five-robot loop's committed certificates (``reproduce --certify``): every row follows the
+    certificate rule from its own numbers with its bound at or below the loop's J, the store is
+    keyed by the data of the problems the loop solved, and t = 0, proven again by a fresh global
+    solve, is certified with a bound at or below J."""
+    import json
+
+    from relaxmpc.paper.scenarios import five_robot_scenario
+    from relaxmpc.relaxations.along import logged_answer
+    from relaxmpc.relaxations.result import certifies
+
+    rows = read(FIGS / "five_robot_certificates.csv")
+    store = json.loads((FIGS / "five_robot_certificates.json").read_text())["entries"]
+    assert len(rows) == len(store) == 200
+    for r in rows:
+        J, lb = float(r["objective"]), float(r["lower_bound"])
+        assert (r["certified"] == "True") == certifies(J, lb), r
+        if math.isfinite(lb):
+            assert lb <= J * (1 + 1e-9) + 1e-12, r
+        assert (r["certified_by"] != "") == (r["certified"] == "True"), r
+    log = rm.simulate(five_robot_scenario(5.0), "distance")
+    for k in (0, 100):
+        assert store[modes._key(5.0, k)]["problem_sha256"] == modes.problem_hash(logged_problem(sample_data(log, k)))
+    problem = logged_problem(sample_data(log, 0))
+    fresh = rm.certify(problem, time_limit=60, initial_guess=logged_answer(log, 0))
+    assert fresh.status == "optimal" and fresh.stats["exact"]
+    assert fresh.stats["lower_bound"] <= float(rows[0]["objective"]) * (1 + 1e-9)
+    assert certifies(float(rows[0]["objective"]), fresh.stats["lower_bound"])

@@ -45,9 +45,10 @@ one residual ``t`` per edge and predicted step. Per node (a box of inputs):
 5. **Optimization-based bound tightening** (``obbt_rounds``): before a node is split, each input's
    range over the lifted relaxation with ``J <= J_best`` (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`), in
    rounds while a round shrinks the box by a fifth, when a round costs under a quarter of the time
-   left. On a steady closed-loop sample, where J is nearly flat along one direction (the formation
-   turning about the leader), this shrinks the whole box around the optimum and certifies it in 2-6
-   nodes where branching alone left the bound at 0 after 20 000.
+   left, or fits in it and the node's bound is more than :data:`OBBT_WIDE_GAP` below J
+   (``_worth_tightening``). On a steady closed-loop sample, where J is nearly flat along one
+   direction (the formation turning about the leader), this shrinks the whole box around the
+   optimum and certifies it in 2-6 nodes where branching alone left the bound at 0 after 20 000.
 
 The search is best-first, branching on the input whose interval contributes most to the
 underestimation (split at the node's minimizer when it is inside the middle 60 %, else at the
@@ -563,10 +564,8 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
             status = "max_iterations"
             break
         heapq.heappop(heap)
-        if (relaxation is not None and settings.obbt_rounds and not node.tightened
-                and relaxation.round_time < (stop_at - time.perf_counter()) / 4):
-            # optimization-based bound tightening of the node before it is split, when a round
-            # (2n solves of the relaxation) costs less than a quarter of the time left
+        if relaxation is not None and settings.obbt_rounds and not node.tightened and _worth_tightening(
+                relaxation.round_time, stop_at - time.perf_counter(), relative_gap(best_J, node.bound)):
             node = _tightened(q, relaxation, node, best_J, settings, stop_at, closed)
             nodes += 1
             if node is None:
@@ -627,6 +626,22 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
     if status == "optimal" and not certifies(best_J, lower_bound, settings.gap, settings.abs_gap):
         status = "max_iterations"
     return Search(status, best_z, best_J, lower_bound, nodes, convex, calls, exact, elapsed, trace)
+
+
+OBBT_WIDE_GAP = 0.05  # a node this far below J (relative) is tightened even when a round is costly
+
+
+def _worth_tightening(round_time: float, time_left: float, gap: float) -> bool:
+    """Whether to tighten a node before splitting it: always when a round (2n solves of the
+    relaxation) costs under a quarter of the time left; when it costs more but fits, only if the
+    node's bound is more than :data:`OBBT_WIDE_GAP` below J. A bound within a few percent of J is
+    one that branching closes (the five-robot t = 0 problem: 2.3 % at the root, proven in about 240
+    nodes, where a 6 s round would not have closed it), a wider one a steady sample's nearly flat J,
+    where branching stalls and one round certifies (five-robot k = 100: 20 % at the root, proven
+    after one round in 7 s)."""
+    if round_time < time_left / 4:
+        return True
+    return round_time < time_left and gap > OBBT_WIDE_GAP
 
 
 def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: float, settings, stop_at: float,
