@@ -65,8 +65,9 @@ tightening (interval propagation, reduced costs, optimization-based), each with 
 its rounding.
 
 Measured (``benchmarks/certify/``, 10 s, one thread): all 400 samples of the two Table II closed
-loops proven (median 2.1 s CPU, at most 5.6 s), the paper's t = 0 problem in 0.9 s, the five-robot
-t = 0 in 6-10 s; the steady five-robot samples stay open within 10 s.
+loops proven (median 1.9 s CPU, at most 5.7 s), the paper's t = 0 problem in 0.4-0.7 s, the
+five-robot t = 0 in 5.4-8.6 s (the machine's speed varied that much), 32 of the five-robot loop's
+200 samples within 10 s each.
 """
 
 from __future__ import annotations
