@@ -70,3 +70,12 @@ def double_integrator(kinds=None) -> DiscreteTimeModel:
 
     extra = {} if kinds is None else {"rotating_inputs": True, "state_kinds": kinds}
     return DiscreteTimeModel(step, jac, state_dim=4, input_dim=2, name="double-integrator", **extra)
+
+
+def as_from_a_terminal() -> None:
+    """``preexec_fn`` of a child that a test interrupts with SIGINT: Ctrl-C at its default, as for a
+    command typed at a terminal, also when the test runner itself was started in the background
+    (a non-interactive shell starts background jobs with SIGINT ignored, and children inherit it)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -25,6 +25,13 @@ def small_problem(seed: int, Np: int = 6, Nc: int = 1) -> DistanceMPC:
                        desired_distances=(1.0, 1.0, 1.0), v_lim=2.0, a_lim=15.0)
 
 
+@pytest.fixture(scope="module")
+def compiled_heuristic():
+    """The SCP heuristic's kernels compiled before a timed search: a fresh clone compiles them on
+    first use (1-2 minutes of CPU), which a search's time limit would otherwise count."""
+    rm.solve(small_problem(0), method="scp")
+
+
 def feasible_points(q: Quartic, rng, count: int, lower=None, upper=None):
     """Points meeting the rate rows (increments drawn inside their limits), kept when inside the box."""
     lower = q.lower if lower is None else lower
@@ -221,7 +228,7 @@ def test_the_cutoff_tightening_keeps_every_point_below_the_cutoff():
 
 @pytest.mark.parametrize("seed,Np,Nc,lifted", [(41, 6, 1, True), (42, 6, 1, False), (43, 8, 2, True),
                                                (44, 10, 2, True), (45, 12, 3, True)])
-def test_the_proven_optimum_matches_scips(seed, Np, Nc, lifted):
+def test_the_proven_optimum_matches_scips(seed, Np, Nc, lifted, compiled_heuristic):
     pytest.importorskip("pyscipopt")
     problem = small_problem(seed, Np, Nc)
     result = rm.certify(problem, time_limit=120, lifted=lifted)
@@ -262,7 +269,7 @@ def test_the_certificate_rule_is_relative_or_absolute():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [91, 92, 93])
-def test_a_certificate_at_the_paper_horizon_is_never_above_any_solvers_answer(seed):
+def test_a_certificate_at_the_paper_horizon_is_never_above_any_solvers_answer(seed, compiled_heuristic):
     """Held-out random states at the paper's horizon (Np = 20, Nc = 4): a proven bound is at or
     below the best answer of SCP, IPOPT from several starts and SCIP, and no method beats the
     proven J by more than the gap."""

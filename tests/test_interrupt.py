@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import as_from_a_terminal
 
 import relaxmpc as rm
 from relaxmpc.studies import sweep as sweep_module
@@ -30,7 +31,7 @@ def start_sweep(tmp_path, out, text=LONG, workers=2):
     config.write_text(text)
     return subprocess.Popen([sys.executable, "-m", "relaxmpc.cli", "sweep", str(config), "--out",
                              str(tmp_path / out), "--workers", str(workers)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=as_from_a_terminal)
 
 
 def rows(path: Path) -> list[dict]:

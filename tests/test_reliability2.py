@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import as_from_a_terminal
 
 import relaxmpc as rm
 from relaxmpc.studies.sweep import config_from_dict, load_config
@@ -256,7 +257,7 @@ def test_ctrl_c_during_a_large_solve_exits_130_at_once(tmp_path, method):
     rm.save_instance(problem, path)
     proc = subprocess.Popen([sys.executable, "-m", "relaxmpc.cli", "solve", str(path), "--method", method],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "RELAXMPC_JIT": "compile"})
+                            env={**os.environ, "RELAXMPC_JIT": "compile"}, preexec_fn=as_from_a_terminal)
     time.sleep(8.0)  # well inside the solve (it takes minutes)
     assert proc.poll() is None
     proc.send_signal(signal.SIGINT)
