@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 from ..io import atomic_write_text
+from .modes import STAGES
 
 PAPER_TABLE2 = {"distance": (0.45, 42.0), "centroid": (1.05, 91.0)}
 
@@ -210,8 +211,7 @@ def modes_markdown(rows: list[dict], samples: list[dict]) -> str:
     w2, m2 = get[("warm-start", "distance", 2.3)], get[("multi-start", "distance", 2.3)]
     c5, c2 = get[("certified", "distance", 5.0)], get[("certified", "distance", 2.3)]
     drop = [1 - m["closed_loop_cost"] / w["closed_loop_cost"] for w, m in ((w5, m5), (w2, m2))]
-    by_stage = {stage: sum(1 for x in samples if x["certified_by"] == stage) for stage in ("shor-rlt", "global", "gurobi")}
-    stage_text = ", ".join(f"{name} {count}" for name, count in by_stage.items() if count or name != "gurobi")
+    stage_text = _stage_text(samples, optional=("gurobi",))  # Gurobi's stage runs only with --certify
     open_steady = [x for x in samples if not x["certified"] and not x["transient"]]
     min_margin = min(s["objective"] - s["lower_bound"] for s in samples if math.isfinite(s["lower_bound"]))
     return "\n".join(lines) + f"""
@@ -244,12 +244,18 @@ def five_certificates_markdown(samples: list[dict] | None) -> str:
         return ""
     certified = sum(1 for x in samples if x["certified"])
     transient = [x for x in samples if x["transient"]]
-    by_stage = {stage: sum(1 for x in samples if x["certified_by"] == stage) for stage in ("shor-rlt", "global", "gurobi")}
-    stages = ", ".join(f"{name} {count}" for name, count in by_stage.items())
+    stages = _stage_text(samples)
     return f"""
 The five-robot loop (`five_robot_certificates.csv`, by the same stages with Gurobi's): {certified}/{len(samples)}
 samples certified (transient {sum(1 for x in transient if x["certified"])}/{len(transient)}); by stage: {stages}.
 """
+
+
+def _stage_text(samples: list[dict], optional: tuple = ()) -> str:
+    """How many samples each certificate stage certified, ``"shor-rlt 3, global 12, ..."``; a stage
+    in ``optional`` is left out when it certified none."""
+    counts = {stage: sum(1 for x in samples if x["certified_by"] == stage) for stage in STAGES}
+    return ", ".join(f"{name} {count}" for name, count in counts.items() if count or name not in optional)
 
 
 def _open_text(open_steady: list) -> str:
