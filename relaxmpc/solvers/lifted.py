@@ -113,7 +113,6 @@ class LiftedRelaxation:
         self.zr, self.zc = np.array(zr), np.array(zc)
         self.n, self.T = n, T
         self.nv = n + self.p + T
-        self._settings = None
         self._node_solver = None  # Clarabel on the node relaxation, its data updated per box
         self._solves, self._solve_seconds = 0, 0.0
         self._bound_solves, self._bound_seconds = 0, 0.0  # the tightening's solves
@@ -265,7 +264,7 @@ class LiftedRelaxation:
                      clarabel.NonnegativeConeT(sizes["mccormick"] + sizes["rate"] + sizes["box"])]
             cones += [clarabel.SecondOrderConeT(3)] * sizes["cones"]
             P, qv = self._objective
-            self._node_solver = clarabel.DefaultSolver(P, qv, A, b.astype(float), cones, self.settings)
+            self._node_solver = clarabel.DefaultSolver(P, qv, A, b.astype(float), cones, _clarabel_settings())
         else:
             self._node_solver.update(A=A.data, b=b.astype(float))
         solution = self._node_solver.solve()
@@ -303,20 +302,6 @@ class LiftedRelaxation:
         qv = np.concatenate([data["qz"], np.zeros(p + T)])
         return sp.triu(P, format="csc"), qv
 
-    @property
-    def settings(self):
-        """Clarabel's settings for the node QPs (quiet, at most 60 iterations)."""
-        if self._settings is None:
-            import clarabel
-
-            self._settings = clarabel.DefaultSettings()
-            self._settings.verbose = False
-            self._settings.max_iter = 60
-            self._settings.max_threads = 1  # one thread: the branch and bound is serial
-            # no presolve and zeros kept: every box's data has the first one's pattern
-            self._settings.presolve_enable, self._settings.input_sparse_dropzeros = False, False
-        return self._settings
-
     def tighten(self, lower, upper, cutoff: float, stop_at: float = math.inf):
         """Optimization-based bound tightening: each input's least and largest value over the
         relaxation with ``J <= cutoff`` (a second-order cone on its objective), each a bound by weak
@@ -330,13 +315,10 @@ class LiftedRelaxation:
         data, n = self.data(False), self.n
         new_lower, new_upper = np.array(lower, float), np.array(upper, float)
         A, b, cones, sizes, m = self._with_cutoff(data, new_lower, new_upper, cutoff)
-        settings = clarabel.DefaultSettings()
-        settings.verbose, settings.max_iter, settings.max_threads = False, 60, 1
-        settings.presolve_enable, settings.input_sparse_dropzeros = False, False
         # a looser stop than the node solves' (a fifth fewer iterations): each end is a weak-duality
         # bound whatever the accuracy, and a tightening needs no more than a few digits
-        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = OBBT_TOL
-        solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), np.zeros(self.nv), A, b, cones, settings)
+        solver = clarabel.DefaultSolver(sp.csc_matrix((self.nv, self.nv)), np.zeros(self.nv), A, b, cones,
+                                        _clarabel_settings(OBBT_TOL))
         v_low, v_high = self._lifted_box(data, new_lower, new_upper)
         A_t = A.T.tocsr()
         # an end some solve's relaxed point already reaches cannot move: its solve is skipped
@@ -557,6 +539,20 @@ def reduced_cost_box(node: LiftedNode, cutoff: float):
     upper = np.where(slope > 0, np.minimum(upper, lower + reach), upper)
     lower = np.where(slope < 0, np.maximum(lower, upper - reach), lower)
     return lower, upper
+
+
+def _clarabel_settings(tolerance: float | None = None):
+    """Clarabel's settings for the relaxation's solves: quiet, at most 60 iterations, one thread
+    (the branch and bound is serial), no presolve and zeros kept (a solver's data is updated in
+    place, with the same pattern); ``tolerance`` replaces its gap and feasibility stops."""
+    import clarabel
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose, settings.max_iter, settings.max_threads = False, 60, 1
+    settings.presolve_enable, settings.input_sparse_dropzeros = False, False
+    if tolerance is not None:
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
+    return settings
 
 
 def exactly(value) -> Rational:
