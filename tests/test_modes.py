@@ -218,7 +218,7 @@ def test_the_committed_five_robot_certificates_hold():
     import json
 
     from relaxmpc.paper.scenarios import five_robot_scenario
-    from relaxmpc.relaxations.along import logged_answer
+    from relaxmpc.relaxations.along import logged_sample
     from relaxmpc.relaxations.result import certifies
 
     rows = read(FIGS / "five_robot_certificates.csv")
@@ -234,7 +234,7 @@ def test_the_committed_five_robot_certificates_hold():
     for k in (0, 100):
         assert store[modes._key(5.0, k)]["problem_sha256"] == modes.problem_hash(logged_problem(sample_data(log, k)))
     problem = logged_problem(sample_data(log, 0))
-    fresh = rm.certify(problem, time_limit=60, initial_guess=logged_answer(log, 0))
+    fresh = rm.certify(problem, time_limit=60, initial_guess=logged_sample(log, 0)[2])
     assert fresh.status == "optimal" and fresh.stats["exact"]
     assert fresh.stats["lower_bound"] <= float(rows[0]["objective"]) * (1 + 1e-9)
     assert certifies(float(rows[0]["objective"]), fresh.stats["lower_bound"])

@@ -194,14 +194,16 @@ def test_a_user_socp_bound_through_the_helper_is_below_the_proven_optimum():
 
 def test_the_loops_answer_in_the_problems_frame_has_the_loops_objective():
     """A logged plan is stored in the world frame and the logged problem is posed in frame R: the
-    answer handed to a bound or a global method (``logged_answer``) must be the loop's, its J the
+    answer handed to a bound or a global method (``logged_sample``'s) must be the loop's, its J the
     one the loop's solver recorded (and the world-frame plan, read in frame R, is not)."""
+    from relaxmpc.paper.modes import problem_hash
     from relaxmpc.paper.scenarios import section_iv_scenario
-    from relaxmpc.relaxations.along import logged_answer, logged_problem, sample_data
+    from relaxmpc.relaxations.along import logged_problem, logged_sample
 
     log = rm.simulate(section_iv_scenario(5.0).with_(duration=0.5), "distance")
     for k in (0, 4, 9):
-        problem = logged_problem(sample_data(log, k))
+        data, problem, answer = logged_sample(log, k)
+        assert problem_hash(problem) == problem_hash(logged_problem(data))  # the problem logged_problem poses
         recorded = log.solver[k]["objective"]
-        assert problem.objective(logged_answer(log, k)) == pytest.approx(recorded, rel=1e-9, abs=1e-12)
+        assert problem.objective(answer) == pytest.approx(recorded, rel=1e-9, abs=1e-12)
     assert problem.objective(np.asarray(log.plans[9])) > 1.5 * recorded  # the frame trap it avoids

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 import relaxmpc as rm  # noqa: E402
 from relaxmpc.paper.scenarios import five_robot_scenario, section_iv_scenario  # noqa: E402
-from relaxmpc.relaxations.along import logged_answer, logged_problem, sample_data  # noqa: E402
+from relaxmpc.relaxations.along import logged_sample  # noqa: E402
 from relaxmpc.relaxations.result import certifies  # noqa: E402
 
 HERE = Path(__file__).parent
@@ -41,7 +41,8 @@ def samples(every=(20, 20, 50)):
             continue
         log = rm.simulate(scenario, "distance")
         for k in range(0, len(log.inputs), step):
-            yield name, k, logged_problem(sample_data(log, k)), logged_answer(log, k)
+            _, problem, answer = logged_sample(log, k)
+            yield name, k, problem, answer
 
 
 def main(limit: float):

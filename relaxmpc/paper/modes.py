@@ -29,7 +29,7 @@ from ..instances import problem_to_dict
 from ..io import atomic_write_text, dumps, parse_json, read_text
 from ..metrics import handedness_flips, max_input_change, orientation_flips
 from ..relaxations import bound
-from ..relaxations.along import logged_answer, logged_problem, sample_data
+from ..relaxations.along import logged_problem, logged_sample
 from ..relaxations.result import CERTIFY_GAP as GAP  # relative gap certifying a sample's J
 from ..runs import Run, load_signed, run_all, store_signed
 
@@ -131,11 +131,10 @@ def certify_runs(logs: dict, path: Path, certify: bool = False, workers=None, pr
         for k in range(len(log.inputs)):
             if only is not None and (v, k) not in only:
                 continue
-            data = sample_data(log, k)
-            entry = {"problem_sha256": problem_hash(logged_problem(data)), "bounds": {}}
+            data, problem, answer = logged_sample(log, k)
+            entry = {"problem_sha256": problem_hash(problem), "bounds": {}}
             transient = k_conv is None or k < k_conv
-            samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"]),
-                            logged_answer(log, k)))
+            samples.append((v, k, data, entry, transient, float(log.solver[k]["objective"]), answer))
 
     resume = Path(path).parent / ".cache" / "bounds"  # signed, per problem: a killed stage resumes
 

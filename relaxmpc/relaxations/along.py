@@ -28,12 +28,14 @@ def logged_problem(data: tuple, strategy: str = "distance"):
     return problem
 
 
-def logged_answer(log, k: int) -> np.ndarray:
-    """The loop's answer at sample ``k`` (its plan, stored in the world frame) in the frame of
-    :func:`logged_problem`'s problem (frame R): e.g. a global method's incumbent."""
-    sc, t, positions, previous, plan = sample_data(log, k)
-    _, rotation = mpc_problem(sc, log.strategy, t, positions, previous, plan)
-    return np.asarray(log.plans[k]) @ rotation  # u_world = u_R @ rotation.T
+def logged_sample(log, k: int, strategy: str = "distance") -> tuple:
+    """``(data, problem, answer)`` of sample ``k``: its :func:`sample_data`, the problem
+    :func:`logged_problem` poses from it (in frame R), and the loop's answer there in that frame
+    (its plan is stored in the world frame), e.g. a global method's incumbent."""
+    data = sample_data(log, k)
+    sc, t, positions, previous, plan = data
+    problem, rotation = mpc_problem(sc, strategy, t, positions, previous, plan)
+    return data, problem, np.asarray(log.plans[k]) @ rotation  # u_world = u_R @ rotation.T
 
 
 def bounds_along(log, every: int = 10, relaxation: str = "shor-rlt", solver: str = "clarabel") -> list[dict]:
