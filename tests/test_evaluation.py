@@ -177,6 +177,101 @@ def test_exact_model_is_the_hessian(kind):
     np.testing.assert_allclose(H.dense(), 0.5 * (fd + fd.T), rtol=1e-3, atol=1e-3 * max(1.0, abs(fd).max()))
 
 
+def _bearing_pair_term(edges, angles_deg, weight, exact_hessian):
+    """A bearing term written by a user as a PairTerm: ``r = x - |x| b`` (its Hessian given, or
+    left to differences of its Jacobian)."""
+    ang = np.deg2rad(np.asarray(angles_deg))
+    b = np.column_stack([np.cos(ang), np.sin(ang)])
+
+    def r(X):
+        return X - np.linalg.norm(X, axis=2, keepdims=True) * b[None]
+
+    def J(X):
+        u = X / np.linalg.norm(X, axis=2, keepdims=True)
+        return np.eye(2)[None, None] - b[None, :, :, None] * u[:, :, None, :]
+
+    def Hr(X):  # ∂²r_q/∂x² = -b_q (I - u uᵀ) / |x|
+        n = np.linalg.norm(X, axis=2)
+        u = X / n[..., None]
+        P = (np.eye(2)[None, None] - u[..., :, None] * u[..., None, :]) / n[..., None, None]
+        return -b[None, :, :, None, None] * P[:, :, None, :, :]
+
+    return rm.PairTerm(edges, r, J, weight=weight, name="user-bearing", hessian_function=Hr if exact_hessian else None)
+
+
+def _share(problem, base, z, curvature):
+    """``(g, H)`` of the model of ``problem`` less that of ``base`` (its terms' share), dense."""
+    g, H = program_of(problem).model_at(z, curvature)
+    g0, H0 = program_of(base).model_at(z, curvature)
+    return g - g0, H.dense() - H0.dense()
+
+
+@pytest.mark.parametrize("exact_hessian", [True, False])
+@pytest.mark.parametrize("curvature", ["convexified", "newton"])
+def test_a_user_pair_term_gets_the_curvature_of_the_same_built_in_term(exact_hessian, curvature):
+    """A bearing term and a distance term written as user PairTerms against the compiled
+    built-in terms (whose NumPy-free kernel shares no code with them): the same model, with the
+    residual curvature's positive semidefinite part (all of it for bearings) by the user's
+    Hessian or by differences of the user's Jacobian."""
+    edges, angles, targets = ((0, 1), (1, 2)), (30.0, -80.0), (2.0, 1.5)
+    base = random_problem("distance", 6)
+    user = base.with_costs(_bearing_pair_term(edges, angles, 0.7, exact_hessian),
+                           rm.PairTerm(edges, lambda X: np.array(targets) ** 2 - np.sum(X * X, axis=2),
+                                       lambda X: -2.0 * X, weight=0.4, name="user-distance"))
+    builtin = base.with_costs(rm.BearingTracking(edges=edges, angles_deg=angles, weight=0.7),
+                              rm.DistanceTracking(edges=edges, distances=targets, weight=0.4))
+    tol = 1e-10 if exact_hessian else 1e-6
+    for z in np.random.default_rng(7).uniform(-1.5, 1.5, (3, base.n_vars)):
+        # the terms' share of the model (the paper's own terms take the model asked for); the
+        # user's parts keep the PSD part of their curvature in the Newton model too
+        g_user, H_user = _share(user, base, z, curvature)
+        g_ref, H_ref = _share(builtin, base, z, "convexified")
+        np.testing.assert_allclose(g_user, g_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(H_user, H_ref, rtol=tol, atol=tol * abs(H_ref).max())
+        _, H_gn = program_of(user).model_at(z, "gauss-newton")
+        _, H_gn_ref = program_of(builtin).model_at(z, "gauss-newton")
+        np.testing.assert_allclose(H_gn.dense(), H_gn_ref.dense(), rtol=1e-12, atol=1e-12)
+
+
+def test_a_user_least_squares_term_with_its_curvature_gets_the_built_in_model():
+    """A LeastSquaresTerm given the distance term's residuals, Jacobian and curvature (the NumPy
+    methods) against the compiled distance kernel: the same convexified model; without
+    ``curvature_function`` the Gauss-Newton one."""
+    base = random_problem("distance", 9)
+    ref_term = rm.DistanceTracking(edges=((0, 1), (0, 2)), distances=(1.8, 2.5), weight=0.6)
+    user = base.with_costs(rm.LeastSquaresTerm(ref_term.residuals, ref_term.jacobian, weight=0.6,
+                                               curvature_function=ref_term.curvature, name="user-distance"))
+    plain = base.with_costs(rm.LeastSquaresTerm(ref_term.residuals, ref_term.jacobian, weight=0.6,
+                                                name="user-distance"))
+    builtin = base.with_costs(ref_term)
+    for z in np.random.default_rng(8).uniform(-1.5, 1.5, (3, base.n_vars)):
+        for curvature in ("convexified", "newton"):
+            g, H = _share(user, base, z, curvature)
+            g_ref, H_ref = _share(builtin, base, z, "convexified")
+            np.testing.assert_allclose(g, g_ref, rtol=1e-11, atol=1e-11)
+            np.testing.assert_allclose(H, H_ref, rtol=1e-11, atol=1e-11 * abs(H_ref).max())
+        _, H_plain = _share(plain, base, z, "newton")
+        _, H_gn = _share(builtin, base, z, "gauss-newton")
+        np.testing.assert_allclose(H_plain, H_gn, rtol=1e-11, atol=1e-11)
+
+
+def test_a_user_bearing_pair_term_converges_as_the_built_in_term_does():
+    """With its curvature by differences the user term's SCP takes the built-in term's path (not
+    the slower Gauss-Newton one): the same J and about the same number of iterations."""
+    from relaxmpc.studies import extended
+
+    for family in ("steady", "transient"):
+        for problem in extended.family_instances(family, 3, 3):
+            z0 = problem.default_guess()
+            a = rm.solve(extended.extend(problem, "orientation"), method="scp-local", initial_guess=z0)
+            b = rm.solve(extended.extend(problem, "user-pair-term"), method="scp-local", initial_guess=z0)
+            c = rm.solve(extended.extend(problem, "user-pair-term"), method="scp-local", initial_guess=z0,
+                         model="gauss-newton")
+            assert b.objective == pytest.approx(a.objective, rel=1e-7)
+            assert b.iterations <= a.iterations + 1
+            assert c.iterations >= b.iterations
+
+
 def _within_reach(t):
     rel = t.positions[:, 1:, :] - t.positions[:, :1, :]
     return (np.sum(rel ** 2, axis=2) - 4.0).reshape(-1)

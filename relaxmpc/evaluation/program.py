@@ -212,7 +212,7 @@ class Program:
         g = np.zeros(self.n)
         K.model_blocks(point.z, point.P, point.S, self.model, self.costs, self.lay, code, float(alpha), H.diag,
                        H.off, g)
-        point.user_model(H, g)
+        point.user_model(H, g, code)
         return g, H
 
     def compiled_values(self, z: np.ndarray) -> tuple[float, float]:
@@ -321,11 +321,12 @@ class Point:
         return self._trajectory
 
     # ---------------------------------------------------------------- the model
-    def user_model(self, H, g) -> None:
-        """Add the user cost parts' model (Gauss-Newton in their residuals, or their Hessian
-        blocks) to H and g."""
+    def user_model(self, H, g, curvature: int = K.GAUSS_NEWTON) -> None:
+        """Add the user cost parts' model to H and g: Gauss-Newton in their residuals (plus the
+        positive semidefinite part of their residual curvature unless ``curvature`` is
+        Gauss-Newton), or their Hessian blocks."""
         for part in self.program.user_costs:
-            part.add_model(self, H, g)
+            part.add_model(self, H, g, curvature)
 
     def rows(self, lo: np.ndarray, hi: np.ndarray, screen: float):
         """The constraint rows linearized at z, ``values + C δ <= 0``, leaving out those that cannot
@@ -500,8 +501,10 @@ class LeastSquaresPart:
         """The part's value at the point."""
         return float(self.term.value(point.trajectory))
 
-    def add_model(self, point: Point, H, g) -> None:
-        """Add the part's model (gradient and Hessian blocks) to H and g."""
+    def add_model(self, point: Point, H, g, curvature: int = K.GAUSS_NEWTON) -> None:
+        """Add the part's model (gradient and Hessian blocks) to H and g: Gauss-Newton, plus
+        the term's ``curvature(..., convex_only=True)`` in the positions where it gives one
+        (unless ``curvature`` is Gauss-Newton)."""
         p, t, w = self.program.problem, point.trajectory, self.term.weight
         r = self.term.residuals(t)
         constant = self.term.affine and self.term.needs <= {"inputs"}  # J_z is the same at every point
@@ -524,6 +527,16 @@ class LeastSquaresPart:
                 self._model = (JzT, (rows, cols, data))
         g += 2.0 * w * (JzT @ r)
         _block_scatter(H.layout, rows, cols, data, H)
+        if curvature != K.GAUSS_NEWTON and not self.term.affine:
+            Cx = self.term.curvature(t, r, True)
+            if Cx is not None and sp.issparse(Cx) and Cx.nnz:
+                Pz = sp.csr_matrix(t.position_jacobian())
+                Cz = (2.0 * w * (Pz.T @ sp.csr_matrix(Cx) @ Pz)).tocoo()
+                _block_scatter(H.layout, Cz.row, Cz.col, Cz.data, H)
+
+
+_NO_CURVATURE = np.zeros((0, 0, 2, 2))
+FD_STEP = float(np.sqrt(np.finfo(float).eps))  # relative step of a pair term's curvature by differences
 
 
 class PairPart:
@@ -558,19 +571,41 @@ class PairPart:
         flat = r.reshape(-1)
         return float(self.term.weight * (flat @ flat))
 
-    def add_model(self, point: Point, H, g) -> None:
-        """Add the Gauss-Newton model of the term to H and g, through the compiled edge kernel."""
+    def _curvature(self, X: np.ndarray, r: np.ndarray, Jx: np.ndarray) -> np.ndarray:
+        """``C_x = Σ_q r_q ∇²r_q`` (Np, m, 2, 2) at the pair vectors X (r (Np, m, p) and Jx
+        (Np, m, p, 2) the residuals and Jacobian there), from the term's Hessian or by forward
+        differences of its Jacobian (column d: ``(Jx(X + h e_d) - Jx(X))ᵀ r / h``); an empty
+        array (Gauss-Newton) where that is not finite."""
+        Np, m, p = r.shape
+        Hr = self.term.pair_hessian(X, p)
+        C = np.empty((Np, m, 2, 2))
+        if Hr is not None:
+            C[:] = np.einsum("kmq,kmqij->kmij", r, Hr)
+        else:
+            h = FD_STEP * np.maximum(1.0, np.abs(X))
+            for d in range(2):
+                Xd = X.copy()
+                Xd[:, :, d] += h[:, :, d]
+                Jd = np.asarray(self.term.pair_jacobian(Xd), dtype=float).reshape(Np, m, p, 2)
+                K.difference_curvature(r, Jx, Jd, h, d, C)
+        return C if np.isfinite(C).all() else _NO_CURVATURE
+
+    def add_model(self, point: Point, H, g, curvature: int = K.GAUSS_NEWTON) -> None:
+        """Add the term's model to H and g through the compiled edge kernel: Gauss-Newton, plus
+        the positive semidefinite part of its residual curvature unless ``curvature`` is
+        Gauss-Newton."""
         X, r = self._residuals(point)
         if r.ndim == 2:
             r = r[:, :, None]
         Jx = np.asarray(self.term.pair_jacobian(X), dtype=float).reshape(r.shape + (2,))  # (Np, m, p, 2)
+        curv = _NO_CURVATURE if curvature == K.GAUSS_NEWTON else self._curvature(X, r, Jx)
         prog = self.program
         if self.slots is None:
             lay = prog.layout
             self.slots = np.array([lay.pair_slot(a - 1, b - 1) if a > 0 and b > 0 else -1
                                    for a, b in zip(self.a.tolist(), self.b.tolist())], dtype=np.int64)
         K.add_pair_residuals(point.z, point.P, point.S, prog.model, self.a, self.b, self.slots,
-                             np.ascontiguousarray(r), np.ascontiguousarray(Jx), float(self.term.weight), prog.lay,
+                             np.ascontiguousarray(r), np.ascontiguousarray(Jx), curv, float(self.term.weight), prog.lay,
                              H.diag, H.off, g)
 
 
@@ -602,7 +637,7 @@ class SmoothPart:
         """The part's value at the point."""
         return float(self.term.value(point.trajectory))
 
-    def add_model(self, point: Point, H, g) -> None:
+    def add_model(self, point: Point, H, g, curvature: int = K.GAUSS_NEWTON) -> None:
         """Add the part's model (gradient and Hessian blocks) to H and g."""
         p, t = self.program.problem, point.trajectory
         g += p._smooth_gradient(t, self.term)

@@ -387,9 +387,11 @@ def edge_vectors(P, ea, eb, out):
 
 
 @njit
-def add_pair_residuals(z, P, S, model, ea, eb, eslot, res, jac, weight, lay, diag, off, g):
-    """Add a least-squares term given on pair vectors (``res (Np, m, p)`` and ``jac (Np, m, p,
-    2)``, a user :class:`~relaxmpc.PairTerm`) to g and the blocks, Gauss-Newton in x."""
+def add_pair_residuals(z, P, S, model, ea, eb, eslot, res, jac, curv, weight, lay, diag, off, g):
+    """Add a least-squares term given on pair vectors (``res (Np, m, p)``, ``jac (Np, m, p, 2)``
+    and ``curv (Np, m, 2, 2)``, its curvature ``C_x = Σ_q r_q ∇²r_q``; a user
+    :class:`~relaxmpc.PairTerm`) to g and the blocks: Gauss-Newton in x plus the positive
+    semidefinite part of ``C_x`` (curv of shape ``(0, 0, 2, 2)``: Gauss-Newton only)."""
     zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     Np, Nc = model[2].shape
     W = np.empty((Nc, 2))
@@ -397,6 +399,7 @@ def add_pair_residuals(z, P, S, model, ea, eb, eslot, res, jac, weight, lay, dia
     gam = np.empty((Np, 2))
     Gam = np.empty((Np, 2, 2))
     p = res.shape[2]
+    curved = curv.shape[0] > 0
     for e in range(ea.size):
         for k in range(Np):
             g0 = g1 = h00 = h01 = h11 = 0.0
@@ -407,10 +410,53 @@ def add_pair_residuals(z, P, S, model, ea, eb, eslot, res, jac, weight, lay, dia
                 h00 += j0 * j0
                 h01 += j0 * j1
                 h11 += j1 * j1
+            if curved:
+                c00, c01, c11 = psd_part(curv[k, e, 0, 0], 0.5 * (curv[k, e, 0, 1] + curv[k, e, 1, 0]),
+                                         curv[k, e, 1, 1])
+                h00 += c00
+                h01 += c01
+                h11 += c11
             gam[k, 0], gam[k, 1] = 2.0 * weight * g0, 2.0 * weight * g1
             Gam[k, 0, 0], Gam[k, 0, 1] = 2.0 * weight * h00, 2.0 * weight * h01
             Gam[k, 1, 0], Gam[k, 1, 1] = 2.0 * weight * h01, 2.0 * weight * h11
         _scatter_entry(ea[e], eb[e], eslot[e], gam, Gam, S, model, position, zindex, diag, off, g, W, C)
+
+
+@njit
+def difference_curvature(res, jac, jac_d, h, d, out):
+    """Column d of ``C_x = Σ_q r_q ∇²r_q`` per pair and step by forward differences:
+    ``out[k, e, :, d] = Σ_q r_q (jac_d - jac)[k, e, q, :] / h[k, e, d]`` (jac_d the Jacobian at
+    the pair vectors moved by ``h e_d``)."""
+    Np, m, p = res.shape
+    for k in range(Np):
+        for e in range(m):
+            c0 = c1 = 0.0
+            for q in range(p):
+                c0 += res[k, e, q] * (jac_d[k, e, q, 0] - jac[k, e, q, 0])
+                c1 += res[k, e, q] * (jac_d[k, e, q, 1] - jac[k, e, q, 1])
+            out[k, e, 0, d] = c0 / h[k, e, d]
+            out[k, e, 1, d] = c1 / h[k, e, d]
+
+
+@njit
+def psd_part(a, b, c):
+    """The positive semidefinite part ``(a', b', c')`` of the symmetric 2 x 2 matrix
+    ``[[a, b], [b, c]]`` (its negative eigenvalues set to zero)."""
+    mean = 0.5 * (a + c)
+    radius = np.sqrt(0.25 * (a - c) * (a - c) + b * b)
+    low, high = mean - radius, mean + radius
+    if low >= 0.0:
+        return a, b, c
+    if high <= 0.0:
+        return 0.0, 0.0, 0.0
+    # one positive eigenvalue: high v vᵀ, v its eigenvector ((b, high - a) or (high - c, b),
+    # whichever is the longer: one of them is zero when b = 0)
+    v0, v1 = b, high - a
+    n2 = v0 * v0 + v1 * v1
+    w0, w1 = high - c, b
+    if w0 * w0 + w1 * w1 > n2:
+        v0, v1, n2 = w0, w1, w0 * w0 + w1 * w1
+    return high * v0 * v0 / n2, high * v0 * v1 / n2, high * v1 * v1 / n2
 
 
 # ---------------------------------------------------------------------------- constraint rows

@@ -756,6 +756,13 @@ class LeastSquaresTerm(LeastSquaresCost):
         ``casadi_function(sym) -> expression`` (see :class:`~relaxmpc.solvers.nlp.SymbolicTrajectory`);
         without it IPOPT evaluates the term through a callback (first derivatives only, so with a
         limited-memory Hessian).
+    curvature_function : callable, optional
+        ``curvature_function(trajectory, r, convex_only) -> C`` (sparse, ``(Np*N*2)²``): the
+        residual curvature ``Σ_i r_i ∇²r_i`` in the positions, only its positive semidefinite part
+        when ``convex_only`` (see :meth:`~relaxmpc.modelling.terms.LeastSquaresCost.curvature`).
+        The SCP model adds its positive semidefinite part to the Gauss-Newton one; without it
+        the model is Gauss-Newton in this term, which converges slowly where its residuals are
+        large.
     """
 
     residual_function: Callable = None  # type: ignore[assignment]
@@ -764,6 +771,7 @@ class LeastSquaresTerm(LeastSquaresCost):
     name: str = "least-squares"
     affine: bool = False
     casadi_function: Callable | None = None
+    curvature_function: Callable | None = None
     needs: frozenset = field(default=frozenset({"positions", "states", "inputs"}))
 
     kind = "least-squares"
@@ -779,6 +787,11 @@ class LeastSquaresTerm(LeastSquaresCost):
 
     def structure_key(self) -> tuple:
         return ("least-squares", id(self))
+
+    def curvature(self, trajectory, residuals, convex_only: bool):
+        if self.curvature_function is None:
+            return None
+        return self.curvature_function(trajectory, residuals, convex_only)
 
     def casadi_residuals(self, sym, params):
         return None if self.casadi_function is None else self.casadi_function(sym)
@@ -808,6 +821,13 @@ class PairTerm(LeastSquaresCost):
     name : str
     casadi_function : callable, optional
         ``casadi_function(sym) -> expression`` for IPOPT (else a callback is used).
+    hessian_function : callable, optional
+        ``hessian_function(X) -> ∇²r``, shape ``(Np, m, p, 2, 2)`` (or ``(Np, m, 2, 2)`` for
+        p = 1): the residuals' second derivatives in x. Without it the SCP model takes them by
+        forward differences of ``jacobian_function`` (two more calls per model, steps of
+        ``sqrt(eps) max(1, |x|)``). The model adds the positive semidefinite part of
+        ``Σ_q r_q ∇²r_q`` per pair and step to the Gauss-Newton part (none with
+        ``model="gauss-newton"``); it shapes the step only, the trust-region test is on the true J.
     """
 
     pairs: tuple = ()
@@ -816,6 +836,7 @@ class PairTerm(LeastSquaresCost):
     weight: float = 1.0
     name: str = "pair"
     casadi_function: Callable | None = None
+    hessian_function: Callable | None = None
 
     kind = "pair"
     affine = False
@@ -853,6 +874,18 @@ class PairTerm(LeastSquaresCost):
     def pair_jacobian(self, X: np.ndarray) -> np.ndarray:
         """∂r/∂x (Np, m, p, 2) at the pair vectors X."""
         return np.asarray(self.jacobian_function(X), dtype=float)
+
+    def pair_hessian(self, X: np.ndarray, p: int) -> np.ndarray | None:
+        """∇²r (Np, m, p, 2, 2) at the pair vectors X from ``hessian_function``; None without one
+        (the SCP model then takes it by differences of the Jacobian)."""
+        if self.hessian_function is None:
+            return None
+        Np, m = X.shape[:2]
+        Hr = np.asarray(self.hessian_function(X), dtype=float)
+        if Hr.shape not in ((Np, m, p, 2, 2),) + (((Np, m, 2, 2),) if p == 1 else ()):
+            raise InvalidInputError(f"{self.name}.hessian_function", f"must return shape {(Np, m, p, 2, 2)}, "
+                                                                     f"got {Hr.shape}")
+        return Hr.reshape(Np, m, p, 2, 2)
 
     def residuals(self, trajectory) -> np.ndarray:
         return self.pair_residuals(_edge_vectors(trajectory, self.pairs)).reshape(-1)

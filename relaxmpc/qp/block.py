@@ -26,6 +26,7 @@ ROUTE_OF_PATH = {chain.CLOSED_FORM: "block-activeset", chain.ACTIVE_SET: "block-
                  chain.PENALTY: "block-ipm"}
 
 
+_NO_ACTIVE_ROWS = np.zeros(0, np.int8)
 SKIP_AFTER = 2  # consecutive declines from violated soft rows after which the fallback goes first
 
 _NO_ROWS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
@@ -47,7 +48,7 @@ class BlockRoute:
         entry = ROUTES[name]
         self.name, self.methods, self.fallback = name, entry.methods, entry.fallback
         self.act = None
-        self.ract_by_origin: dict = {}
+        self.ract_by_origin = _NO_ACTIVE_ROWS  # the last QP's active rows, indexed by origin
         self.work = None
         self.fallback_store: dict = {}
         self.declined = 0  # consecutive QPs with violated soft rows this route declined
@@ -55,7 +56,7 @@ class BlockRoute:
     def reset(self) -> None:
         """Forget the previous QP's working set (a new SCP run starts without a prediction)."""
         self.act = None
-        self.ract_by_origin = {}
+        self.ract_by_origin = _NO_ACTIVE_ROWS
         self.declined = 0
 
     def _work(self, layout):
@@ -98,8 +99,11 @@ class BlockRoute:
             R = qp.rows.tocsr()
             rind, ridx = R.indptr.astype(np.int64), R.indices.astype(np.int64)
             rdat, ru = np.ascontiguousarray(R.data, dtype=float), np.ascontiguousarray(qp.upper, dtype=float)
-            origin = np.arange(ru.size) if qp.origin is None else np.asarray(qp.origin)
-            ract = np.array([self.ract_by_origin.get(int(o), 0) for o in origin], dtype=np.int8)
+            origin = np.arange(ru.size) if qp.origin is None else np.asarray(qp.origin, dtype=np.int64)
+            known = self.ract_by_origin
+            ract = np.zeros(origin.size, np.int8)
+            inside = origin < known.size
+            ract[inside] = known[origin[inside]]
         else:
             rind, ridx, rdat, ru, origin, ract = _NO_ROWS
         nr = ru.size
@@ -114,7 +118,9 @@ class BlockRoute:
         self.declined = 0
         self.act = None if path == chain.CLOSED_FORM else act2
         if nr:
-            self.ract_by_origin = {int(o): int(a) for o, a in zip(origin, ract2) if a}
+            known = np.zeros(int(origin.max()) + 1, np.int8)
+            known[origin] = ract2
+            self.ract_by_origin = known
         wall = time.perf_counter() - start
         return QPResult(step, "optimal", int(faces + its), wall, wall_time=wall, route=ROUTE_OF_PATH[path])
 

@@ -181,7 +181,7 @@ class StructuredStep:
             udiag[:] = 0.0
             uoff[:] = 0.0
             ug[:] = 0.0
-            point.user_model(BlockMatrix(prog.layout, udiag, uoff), ug)
+            point.user_model(BlockMatrix(prog.layout, udiag, uoff), ug, self.curvature)
             user = (udiag, uoff, ug, True)
         definite, kind = loop.choose_model(point.z, point.P, point.S, prog.model, prog.costs, prog.lay, prog.lim,
                                            self.curvature, H.diag, H.off, g, fd, fo, user)
