@@ -81,24 +81,33 @@ def _one_follower_qp(g, row, upper, penalty):
                   sp.csr_matrix(np.array([row], float)), np.array([upper], float), True, penalty)
 
 
-@pytest.mark.parametrize("route", ["block", "block-ipm"])
+@pytest.mark.parametrize("route", ["block", "block-ipm", "block-dual"])
 def test_the_block_routes_solve_the_penalty_qp_of_rows_they_cannot_meet(route):
     """Hand-worked: δ1 <= -1 cannot hold within |δ| <= 0.5, so the row's penalty is linear and
     min ½|δ|² + μ (δ1 + 1) + ½ ε (δ1 + 1)² puts δ1 on its bound -0.5 (the derivative 0.5 + μ + ε/2
     is positive there); and δ1 >= 0.4 with g = (1, 0), μ = 0.5 holds only at a multiplier of 1.4 >
-    μ, so the penalty QP leaves it: δ1 + 0.5 - ε (0.4 - δ1) = 0."""
+    μ, so the penalty QP leaves it: δ1 + 0.5 - ε (0.4 - δ1) = 0. Each route by its own method:
+    the chain by its active-set method from the rows violated at δ = 0 guessed violated, the dual
+    route in the elastic form (slacks as variables), the interior-point route by its penalty path."""
     import numpy as np
 
     from relaxmpc.qp import get_solver
 
+    by = {"block": "block-activeset", "block-ipm": "block-ipm", "block-dual": "block-dual"}[route]
     solver = get_solver(route, ("penalty-test", route), {})
     out = solver.solve(_one_follower_qp([0.0, 0.0], [1.0, 0.0], -1.0, 1.0))
-    assert out.success and out.route == "block-ipm"
+    assert out.success and out.route == by
     assert np.allclose(out.z[:2], [-0.5, 0.0], atol=1e-12)
     eps = 1e-8 * max(1.0, 0.5)
+    solver.reset()  # no prediction from the first QP
     out = solver.solve(_one_follower_qp([1.0, 0.0], [-1.0, 0.0], -0.4, 0.5))
-    assert out.success and out.route == "block-ipm"
-    assert np.allclose(out.z[:2], [(-0.5 + 0.4 * eps) / (1.0 + eps), 0.0], atol=1e-12)
+    assert out.success and out.route == by
+    expected = [(-0.5 + 0.4 * eps) / (1.0 + eps), 0.0]
+    assert np.allclose(out.z[:2], expected, atol=1e-12)
+    # again, from the row predicted violated by the previous QP
+    out = solver.solve(_one_follower_qp([1.0, 0.0], [-1.0, 0.0], -0.4, 0.5))
+    assert out.success and out.route == by
+    assert np.allclose(out.z[:2], expected, atol=1e-12)
 
 
 def test_the_chain_solves_the_tiny_corpus_penalty_qps_itself():

@@ -13,9 +13,13 @@ In order (each tried only when the ones before fail and its bit is in ``methods`
   tolerance, its active set checked exactly as above, or the same at the tight tolerance (up to
   ``INTERIOR_MAX_ROWS`` general rows, which it takes by Woodbury);
 * INTERIOR: the tight interior-point solution itself;
-* PENALTY: with a finite penalty μ (soft rows), when the hard QP has no solution the penalty QP
-  shares (infeasible, or a row's multiplier above μ): the interior-point method on the soft rows,
-  then the exact solution from its classification (:func:`polish_soft`);
+* with a finite penalty μ (soft rows) the penalty QP: first, where the previous QP left rows
+  violated, the active-set method from that classification (:func:`polish_soft`, ACTIVE_SET);
+  else, when the hard QP has no solution the penalty QP shares (infeasible, or a row's multiplier
+  above μ), the same from the rows violated at δ = 0 guessed violated (ACTIVE_SET), the dual
+  method on its elastic form, slacks as variables (DUAL, up to ``dual_max`` variables and rows),
+  and PENALTY: the interior-point method on the soft rows, then the exact solution from its
+  classification (:func:`polish_soft`);
 * FAILED: none of these (the caller solves the QP another way).
 """
 
@@ -32,6 +36,7 @@ USE_ACTIVE_SET, USE_DUAL, USE_INTERIOR = 1, 2, 4
 FEASIBILITY_TOL = 1e-12  # the unconstrained minimizer is the QP's solution within this
 SMALL_CORRECTIONS = 2  # corrections of a predicted set before the dual method takes over
 POLISH_CORRECTIONS = 3
+SOFT_ROUNDS = 6  # classification changes and re-linearizations of the penalty QP's polish
 DUAL_MAX_VARS = 64
 GENERATION_ROUNDS = 12  # constraint-generation rounds for the general rows
 INTERIOR_MAX_ROWS = 128  # general rows the interior-point method takes in the chain ...
@@ -161,9 +166,27 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
     """:func:`step_qp` on all the rows given: the hard methods, then (soft rows) the penalty QP."""
     nr = ru.size
     soft = penalty < np.inf and nr > 0
-    path, step, act2, ract2, rmult, faces, its = _hard_step_qp(
-        diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act, rdiag,
-        roff, kdiag, koff, methods, dual_max, not soft)
+    faces = 0
+    predicted_violated = False
+    if soft and has_act:
+        for r in range(nr):
+            if ract[r] == interior.VIOLATED:
+                predicted_violated = True
+                break
+    if predicted_violated and methods & USE_ACTIVE_SET:
+        # rows violated in the previous QP: the penalty QP from that classification first
+        ok, step2, act3, ract3, rm3, f = _predicted_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat,
+                                                         ru, act, ract, rdiag, roff, penalty, eps)
+        faces += f
+        if ok:
+            return ACTIVE_SET, step2, act3, ract3, rm3, faces, 0
+    if predicted_violated and methods & USE_DUAL and g.size + nr <= dual_max:
+        path, step, act2, ract2, rmult, its = FAILED, np.zeros(g.size), act, ract, np.zeros(nr), 0
+    else:
+        path, step, act2, ract2, rmult, f, its = _hard_step_qp(
+            diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act, rdiag,
+            roff, kdiag, koff, methods, dual_max, not soft)
+        faces += f
     if not soft:
         return path, step, act2, ract2, rmult, faces, its
     if path != FAILED and path != INTERIOR:
@@ -174,6 +197,24 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
                 break
         if shared:  # the hard QP's solution is the penalty QP's
             return path, step, act2, ract2, rmult, faces, its
+    if methods & USE_ACTIVE_SET and not predicted_violated:
+        # the rows violated at δ = 0 guessed violated at the solution, the bounds as predicted
+        guess = np.zeros(nr, np.int8)
+        for r in range(nr):
+            if ru[r] < 0.0:
+                guess[r] = interior.VIOLATED
+        start = act if has_act else activeset.predict_active(np.zeros(g.size), lo, hi, dlo, dhi, width, rind, ridx,
+                                                             rdat, ru, np.zeros(nr, np.int8))
+        ok, step2, act3, ract3, rm3, f = _predicted_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat,
+                                                         ru, start, guess, rdiag, roff, penalty, eps)
+        faces += f
+        if ok:
+            return ACTIVE_SET, step2, act3, ract3, rm3, faces, its
+    if methods & USE_DUAL and g.size + nr <= dual_max:
+        ok, step2, act3, ract3, rm3 = _elastic_dual(fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat,
+                                                     ru, penalty, eps)
+        if ok:
+            return DUAL, step2, act3, ract3, rm3, faces, its
     if not _interior_takes(methods, nr):
         return FAILED, step, act, ract, rmult, faces, its
     for tol in (interior.LOOSE, interior.TIGHT):
@@ -192,52 +233,168 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
 
 
 @njit
-def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty, eps,
-                x):
-    """The penalty QP's exact solution from an interior-point classification of its soft rows
-    (``ract``: 0 inactive, 1 active, ``interior.VIOLATED``) near ``x``: the violated rows' cost
-    ``μ r + ½ ε r²`` enters the gradient linearly at x's violation (exact to ε times x's error),
-    the others stay hard rows of a QP solved from the predicted working set; accepted when its
-    row multipliers are at most μ and the violated rows are not satisfied strictly, which are the
-    penalty QP's optimality conditions. ``(ok, step, act, ract, row multipliers, face solves)``."""
+def _predicted_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty,
+                    eps):
+    """:func:`polish_soft` from a predicted classification (the previous QP's, or a guess), its
+    violated rows' cost first linearized at δ = 0."""
+    return polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff,
+                       penalty, eps, np.zeros(g.size))
+
+
+@njit
+def _elastic_dual(fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, penalty, eps):
+    """The penalty QP solved exactly by the dual method in its elastic form: the variables
+    ``(δ, t)``, the rows ``Cδ - t <= u``, ``t >= 0``, the cost ``gᵀδ + ½ δᵀHδ + Σ (μ t + ½ ε t²)``
+    (H = L Lᵀ from the factor in hand, the slacks' block ``√ε I``). ``(ok, δ, act, ract, row
+    multipliers)``: ract 1 for a row active with t = 0, ``interior.VIOLATED`` for t > 0."""
+    zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
     n = g.size
     nr = ru.size
-    keep = np.empty(nr, np.bool_)
-    g2 = g.copy()
-    for r in range(nr):
-        keep[r] = ract[r] != interior.VIOLATED
-        if not keep[r]:
-            excess = max(0.0, activeset.row_value(r, x, rind, ridx, rdat) - ru[r])
-            coef = penalty + eps * excess
-            for t in range(rind[r], rind[r + 1]):
-                g2[ridx[t]] += coef * rdat[t]
-    sind, sidx, sdat, su, index = _subset(rind, ridx, rdat, ru, keep)
-    sract = np.empty(su.size, np.int8)
-    for q in range(su.size):
-        sract[q] = ract[index[q]]
-    ok, step, act2, sract2, srm, faces = activeset.solve_predicted(
-        diag, off, lay, g2, lo, hi, dlo, dhi, act, width, sind, sidx, sdat, su, sract, rdiag, roff,
-        np.int64(POLISH_CORRECTIONS), np.bool_(False))
-    ract_out = np.zeros(nr, np.int8)
+    F, b = zindex.shape[0], zindex.shape[1]
+    na = n + nr
+    L = np.zeros((na, na))
+    for k in range(F):
+        for a in range(b):
+            for c in range(a + 1):
+                L[k * b + a, k * b + c] = fdiag[k, a, c]
+        for s_ in range(colptr[k], colptr[k + 1]):
+            i = rows[s_]
+            for a in range(b):
+                for c in range(b):
+                    L[i * b + a, k * b + c] = foff[s_, a, c]
+    root = np.sqrt(eps)
+    at = np.empty(na, np.int64)
+    gs = np.empty(na)
+    for k in range(F):
+        for l in range(b):
+            at[zindex[k, l]] = k * b + l
+            gs[k * b + l] = g[zindex[k, l]]
+    lo2, hi2 = np.empty(na), np.empty(na)
+    dlo2, dhi2 = np.full(na, -np.inf), np.full(na, np.inf)
+    lo2[:n], hi2[:n], dlo2[:n], dhi2[:n] = lo, hi, dlo, dhi
+    for q in range(nr):
+        L[n + q, n + q] = root
+        at[n + q] = n + q
+        gs[n + q] = penalty
+        lo2[n + q], hi2[n + q] = 0.0, np.inf
+    nnz = rind[nr]
+    rind2 = np.empty(nr + 1, np.int64)
+    ridx2 = np.empty(nnz + nr, np.int64)
+    rdat2 = np.empty(nnz + nr)
+    t = 0
+    for q in range(nr):
+        rind2[q] = t
+        for k in range(rind[q], rind[q + 1]):
+            ridx2[t], rdat2[t] = ridx[k], rdat[k]
+            t += 1
+        ridx2[t], rdat2[t] = n + q, -1.0
+        t += 1
+    rind2[nr] = t
+    if root <= 0.0:
+        return False, np.zeros(n), np.zeros(2 * n, np.int8), np.zeros(nr, np.int8), np.zeros(nr)
+    ok, x, flags, mult = dual.solve_dense(L, gs, lo2, hi2, dlo2, dhi2, width, at, rind2, ridx2, rdat2, ru)
+    act = np.zeros(2 * n, np.int8)
+    ract = np.zeros(nr, np.int8)
     rmult = np.zeros(nr)
     if not ok:
-        return False, step, act2, ract_out, rmult, faces
-    scale = 1.0
+        return False, x[:n].copy(), act, ract, rmult
     for i in range(n):
-        scale = max(scale, abs(g2[i]))
-    for q in range(su.size):
-        if srm[q] > penalty * (1.0 + 1e-9):
-            return False, step, act2, ract_out, rmult, faces
-        ract_out[index[q]] = sract2[q]
-        rmult[index[q]] = srm[q]
-    for r in range(nr):
-        if not keep[r]:
-            if activeset.row_value(r, step, rind, ridx, rdat) < ru[r] - activeset.PRIMAL_TOL * scale * max(1.0,
-                                                                                                          abs(ru[r])):
-                return False, step, act2, ract_out, rmult, faces
-            ract_out[r] = 1
-            rmult[r] = penalty
-    return True, step, act2, ract_out, rmult, faces
+        act[i] = 1 if flags[na + i] else (-1 if flags[i] else 0)
+        act[n + i] = 1 if flags[3 * na + i] else (-1 if flags[2 * na + i] else 0)
+    for q in range(nr):
+        rmult[q] = mult[4 * na + q]
+        if x[n + q] > 0.0 and not flags[n + q]:
+            ract[q] = interior.VIOLATED
+        elif flags[4 * na + q]:
+            ract[q] = 1
+    return True, x[:n].copy(), act, ract, rmult
+
+
+@njit
+def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty, eps,
+                x):
+    """The penalty QP's exact solution from a classification of its soft rows (``ract``: 0
+    inactive, 1 active, ``interior.VIOLATED``; an interior-point point's or the previous QP's)
+    near ``x``: the violated rows' cost ``μ r + ½ ε r²`` enters the gradient linearly at x's
+    violation, the others stay hard rows of a QP solved from the predicted working set. The
+    penalty QP's optimality conditions are that the hard rows' multipliers are at most μ and the
+    violated rows are not satisfied strictly; a row breaking them changes class (active to
+    violated, violated to active) and the QP is solved again, as is a step whose linearization
+    point moved (until ε times the move is at rounding level), at most ``SOFT_ROUNDS`` times.
+    ``(ok, step, act, ract, row multipliers, face solves)``; ract marks the violated rows
+    ``interior.VIOLATED``."""
+    n = g.size
+    nr = ru.size
+    ract = ract.copy()
+    x = x.copy()
+    faces = 0
+    for _ in range(SOFT_ROUNDS):
+        keep = np.empty(nr, np.bool_)
+        g2 = g.copy()
+        for r in range(nr):
+            keep[r] = ract[r] != interior.VIOLATED
+            if not keep[r]:
+                excess = max(0.0, activeset.row_value(r, x, rind, ridx, rdat) - ru[r])
+                coef = penalty + eps * excess
+                for t in range(rind[r], rind[r + 1]):
+                    g2[ridx[t]] += coef * rdat[t]
+        sind, sidx, sdat, su, index = _subset(rind, ridx, rdat, ru, keep)
+        sract = np.empty(su.size, np.int8)
+        for q in range(su.size):
+            sract[q] = ract[index[q]]
+        # the active-set method's tolerances are relative to the gradient, which the violated
+        # rows' μ can inflate by orders of magnitude: the objective is scaled back to g's size
+        # (the same solution, the multipliers scaled by the same factor)
+        grow = 1.0
+        for i in range(n):
+            grow = max(grow, abs(g2[i]))
+        base = 1.0
+        for i in range(n):
+            base = max(base, abs(g[i]))
+        grow /= base
+        if grow > 1.0:
+            ok, step, act2, sract2, srm, f = activeset.solve_predicted(
+                diag / grow, off / grow, lay, g2 / grow, lo, hi, dlo, dhi, act, width, sind, sidx, sdat, su, sract,
+                rdiag, roff, np.int64(activeset.CORRECTIONS), np.bool_(False))
+            srm *= grow
+        else:
+            ok, step, act2, sract2, srm, f = activeset.solve_predicted(
+                diag, off, lay, g2, lo, hi, dlo, dhi, act, width, sind, sidx, sdat, su, sract, rdiag, roff,
+                np.int64(activeset.CORRECTIONS), np.bool_(False))
+        faces += f
+        if not ok:
+            return False, step, act2, np.zeros(nr, np.int8), np.zeros(nr), faces
+        scale = 1.0
+        for i in range(n):
+            scale = max(scale, abs(g2[i]))
+        changed = False
+        rmult = np.zeros(nr)
+        for q in range(su.size):
+            r = index[q]
+            if srm[q] > penalty * (1.0 + 1e-9):  # the row is worth more than its penalty: violated
+                ract[r] = interior.VIOLATED
+                changed = True
+            else:
+                ract[r] = sract2[q]
+                rmult[r] = srm[q]
+        for r in range(nr):
+            if not keep[r]:
+                if activeset.row_value(r, step, rind, ridx, rdat) < ru[r] - activeset.PRIMAL_TOL * scale * \
+                        max(1.0, abs(ru[r])):  # satisfied strictly: its slack is zero, the row active
+                    ract[r] = 1
+                    changed = True
+                else:
+                    rmult[r] = penalty
+        moved = 0.0
+        size = 1.0
+        for i in range(n):
+            moved = max(moved, abs(step[i] - x[i]))
+            size = max(size, abs(step[i]))
+        x = step
+        act = act2
+        if not changed and moved * eps <= 1e-14 * size * max(1.0, penalty):
+            return True, step, act2, ract, rmult, faces
+    return False, x, act, np.zeros(nr, np.int8), np.zeros(nr), faces
 
 
 @njit

@@ -61,8 +61,8 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
     rounding level before ``tol``, 0 iteration limit, -1 a failed factorization. ``act`` (2n:
     +1 upper, -1 lower; bounds then rate rows) and ``ract`` (general rows) mark the rows whose
     slack is below their multiplier: the active set the iterate points to; a soft row
-    (``penalty`` finite, slack curvature ``eps``) whose t is above its multiplier is ``VIOLATED``. ``kdiag``, ``koff``
-    are work arrays shaped like ``diag``, ``off``."""
+    (``penalty`` finite, slack curvature ``eps``) whose t is above its multiplier over ``max(1, penalty)``
+    is ``VIOLATED``. ``kdiag``, ``koff`` are work arrays shaped like ``diag``, ``off``."""
     soft = penalty < np.inf
     if not soft:
         eps = 0.0
@@ -332,7 +332,9 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
             st[p] += a_p * dst[p]
             w[p] += a_d * dw[p]
     for r in range(m):
-        if r >= first_general and soft and st[r - first_general] > w[r - first_general]:
+        # t against its multiplier w as a fraction of the penalty (w in [0, μ]; unscaled, a
+        # large μ hid positive slacks behind multipliers still far from zero at the loose tolerance)
+        if r >= first_general and soft and st[r - first_general] * max(1.0, penalty) > w[r - first_general]:
             ract[rindex[r]] = VIOLATED
         elif s[r] < y[r]:
             kind, i = rkind[r], rindex[r]
