@@ -61,9 +61,9 @@ def test_the_kkt_residual_is_zero_at_the_solution_and_not_elsewhere():
 def test_every_compiled_route_agrees_with_clarabel_on_the_full_corpus():
     corpus = standard_corpus("full")
     assert len(corpus) >= 500
-    # DAQP is dense: large QPs go to the others. Measured: 3 of the 669 real-run QPs (0.4 %; two
-    # bearing-cone steps and a minimum-distance step with 1,831 rows) fall back to PIQP, 28 of 714
-    # before the block routes solved the penalty QP themselves
+    # DAQP is dense: large QPs go to the others. Measured: 1 of the 537 real-run QPs (0.2 %; a
+    # minimum-distance step with 1,831 rows) falls back to PIQP, 3 of 669 before the chain's
+    # active-set and elastic dual penalty methods, 28 of 714 before any penalty path
     check(corpus, max_vars={"daqp": 200}, max_rows={"daqp": 400}, real_fallback=0.02)
 
 
