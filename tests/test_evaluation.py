@@ -233,6 +233,45 @@ def test_a_user_pair_term_gets_the_curvature_of_the_same_built_in_term(exact_hes
         np.testing.assert_allclose(H_gn.dense(), H_gn_ref.dense(), rtol=1e-12, atol=1e-12)
 
 
+def test_a_user_least_squares_term_is_evaluated_once_per_point():
+    """J and the model at one point share one call of the residuals; the value is weight * |r|^2
+    worked by hand from the positions, and a term that overrides ``value`` is asked for its own."""
+    base = random_problem("distance", 3)
+    calls, user = [], _ls_term()
+
+    def counted(t):
+        calls.append(1)
+        return user.residual_function(t)
+
+    problem = base.with_costs(rm.LeastSquaresTerm(counted, user.jacobian_function, weight=0.2))
+    prog, z = program_of(problem), np.random.default_rng(3).uniform(-1, 1, base.n_vars)
+    calls.clear()  # building the program probed the term's pattern
+    point = prog.point(z)
+    H = rm.qp.BlockMatrix.zeros(prog.layout)
+    point.user_model(H, np.zeros(prog.n), 0)
+    assert len(calls) == 1
+    P = base.predict(z).positions
+    assert point.J == pytest.approx(program_of(base).objective(z) + 0.2 * np.sum((P[:, 1:] - 1.0) ** 2), rel=1e-12)
+
+    class Halved(rm.LeastSquaresCost):  # a value that is not weight * |r|^2
+        kind, needs, weight = "halved", frozenset({"positions"}), 1.0
+
+        def residuals(self, t):
+            return t.positions[:, 1:, 0].reshape(-1)
+
+        def jacobian(self, t):
+            Np, N = t.positions.shape[:2]
+            cols = [(k * N + i) * 2 for k in range(Np) for i in range(1, N)]
+            return rm.TermJacobian(positions=sp.csr_matrix((np.ones(len(cols)), (range(len(cols)), cols)),
+                                                           shape=(len(cols), Np * N * 2)))
+
+        def value(self, t):
+            return 0.5 * float(np.sum(self.residuals(t) ** 2))
+
+    assert program_of(base.with_costs(Halved())).objective(z) == pytest.approx(
+        program_of(base).objective(z) + 0.5 * np.sum(P[:, 1:, 0] ** 2), rel=1e-12)
+
+
 def test_a_user_least_squares_term_with_its_curvature_gets_the_built_in_model():
     """A LeastSquaresTerm given the distance term's residuals, Jacobian and curvature (the NumPy
     methods) against the compiled distance kernel: the same convexified model; without

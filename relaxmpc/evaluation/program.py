@@ -497,16 +497,28 @@ class LeastSquaresPart:
                 _PAIRS_SEEN[key] = frozenset(out)
         return self._pairs
 
+    def _residuals(self, point: Point) -> np.ndarray:
+        """The term's residuals at the point, computed once per point."""
+        key = id(self)
+        r = point.cache.get(key)
+        if r is None:
+            r = point.cache[key] = np.asarray(self.term.residuals(point.trajectory), dtype=float).reshape(-1)
+        return r
+
     def value(self, point: Point) -> float:
-        """The part's value at the point."""
-        return float(self.term.value(point.trajectory))
+        """The part's value at the point: ``weight * ||r||²`` from the residuals the model reuses
+        (a term that overrides ``value`` is asked for its own)."""
+        if type(self.term).value is not T.LeastSquaresCost.value:
+            return float(self.term.value(point.trajectory))
+        r = self._residuals(point)
+        return float(self.term.weight * (r @ r))
 
     def add_model(self, point: Point, H, g, curvature: int = K.GAUSS_NEWTON) -> None:
         """Add the part's model (gradient and Hessian blocks) to H and g: Gauss-Newton, plus
         the term's ``curvature(..., convex_only=True)`` in the positions where it gives one
         (unless ``curvature`` is Gauss-Newton)."""
         p, t, w = self.program.problem, point.trajectory, self.term.weight
-        r = self.term.residuals(t)
+        r = self._residuals(point)
         constant = self.term.affine and self.term.needs <= {"inputs"}  # J_z is the same at every point
         if constant and self._model is not None:
             JzT, (rows, cols, data) = self._model
