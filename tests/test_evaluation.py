@@ -272,6 +272,38 @@ def test_a_user_least_squares_term_is_evaluated_once_per_point():
         program_of(base).objective(z) + 0.5 * np.sum(P[:, 1:, 0] ** 2), rel=1e-12)
 
 
+def test_a_user_least_squares_model_is_the_same_dense_and_sparse(monkeypatch):
+    """The dense model (small problems, BLAS on one thread) and the sparse one give the same
+    gradient and Hessian, both equal to 2w J_zᵀ(r, J_z) from finite differences of the residuals,
+    and the BLAS thread limit is restored after the model."""
+    from threadpoolctl import threadpool_info
+
+    import relaxmpc.evaluation.program as program
+
+    base = transient_problem(grid_formation(9), 2, prediction_horizon=12)
+    term = _ls_term()
+    problem = base.with_costs(term)
+    z = np.random.default_rng(5).uniform(-1, 1, base.n_vars)
+    threads = [lib["num_threads"] for lib in threadpool_info()]
+    models = {}
+    for name, limit in (("dense", 10 ** 6), ("sparse", 0)):
+        monkeypatch.setattr(program, "DENSE_USER_MODEL", limit)
+        g, H = program_of(problem).model_at(z, "gauss-newton")
+        g0, H0 = program_of(base).model_at(z, "gauss-newton")
+        models[name] = (g - g0, H.dense() - H0.dense())
+        problem.__dict__.pop("_programs", None)  # a fresh program for the next setting
+    assert [lib["num_threads"] for lib in threadpool_info()] == threads
+
+    def r(w):
+        return np.sqrt(0.2) * term.residuals(problem.predict(w))
+
+    Jr = np.column_stack([(r(z + h) - r(z - h)) / 2e-6 for h in 1e-6 * np.eye(problem.n_vars)])
+    for g, H in models.values():
+        np.testing.assert_allclose(g, 2 * Jr.T @ r(z), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(H, 2 * Jr.T @ Jr, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(models["dense"][1], models["sparse"][1], rtol=1e-12, atol=1e-12)
+
+
 def test_a_user_least_squares_term_with_its_curvature_gets_the_built_in_model():
     """A LeastSquaresTerm given the distance term's residuals, Jacobian and curvature (the NumPy
     methods) against the compiled distance kernel: the same convexified model; without

@@ -26,6 +26,8 @@ The paper's problem is not a special case: it is the sum of its terms.
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -527,8 +529,10 @@ class LeastSquaresPart:
                 # small problems: NumPy's dense products beat SciPy's sparse ones (whose per-call
                 # overhead was most of an N = 3 step); entries of followers no residual couples
                 # are exact zeros, so the nonzeros stay in the block pattern
-                JzT = np.ascontiguousarray(p.chain(t, self.term.jacobian(t), dense=True).T)
-                GN = 2.0 * w * (JzT @ JzT.T)
+                Jt = self.term.jacobian(t)
+                with _one_blas_thread(p.n_vars * p.n_vars * r.size):
+                    JzT = np.ascontiguousarray(p.chain(t, Jt, dense=True).T)
+                    GN = 2.0 * w * (JzT @ JzT.T)
                 rows, cols = np.nonzero(GN)
                 data = GN[rows, cols]
             else:
@@ -545,6 +549,25 @@ class LeastSquaresPart:
                 Pz = sp.csr_matrix(t.position_jacobian())
                 Cz = (2.0 * w * (Pz.T @ sp.csr_matrix(Cx) @ Pz)).tocoo()
                 _block_scatter(H.layout, Cz.row, Cz.col, Cz.data, H)
+
+
+_BLAS = []  # the threadpoolctl controller, made on first use
+
+
+def _one_blas_thread(work: int):
+    """A context in which BLAS runs on one thread for a product of about ``work`` multiply-adds:
+    the dense model's products are a few hundred rows wide, where OpenBLAS's threads cost more
+    than they bring, and on a busy machine (a sweep's workers on every core) they wait for each
+    other (the model of a transient N = 20 user term: 0.7 ms on one thread, 7.6 ms on two with
+    both cores busy). Smaller products than 2^16 run on one thread anyway; setting the limit
+    costs about 25 µs."""
+    if work < 1 << 16:
+        return contextlib.nullcontext()
+    if not _BLAS:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=1, user_api="blas")
 
 
 _NO_CURVATURE = np.zeros((0, 0, 2, 2))
