@@ -1,8 +1,8 @@
 """Compile and cache the SCP kernels ahead of use: ``python -m relaxmpc.warmup``.
 
 Solves one small problem of each kind the kernels serve (the paper's distance problem and each
-built-in extension: orientation term, minimum distance, bearing cone, user pair term, unicycle
-model, drift; the centroid QP), so that every kernel and signature they use is compiled into the
+built-in extension: orientation term, minimum distance, bearing cone, user least-squares and pair
+terms, unicycle model, drift; the centroid QP), so that every kernel and signature they use is compiled into the
 cache, then marks this version compiled. ``relaxmpc solve`` starts it in the background the first
 time; a Docker image or a cluster's set-up script can run it once before the workers start.
 """

@@ -2,6 +2,8 @@
 that shares no code with it (tests/reference.py), the problems' own term code, and finite
 differences."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import reference as ref
@@ -272,13 +274,19 @@ def test_a_user_least_squares_term_is_evaluated_once_per_point():
         program_of(base).objective(z) + 0.5 * np.sum(P[:, 1:, 0] ** 2), rel=1e-12)
 
 
-def test_a_user_least_squares_model_is_the_same_dense_and_sparse(monkeypatch):
-    """The dense model (small problems, BLAS on one thread) and the sparse one give the same
-    gradient and Hessian, both equal to 2w J_zᵀ(r, J_z) from finite differences of the residuals,
-    and the BLAS thread limit is restored after the model."""
-    from threadpoolctl import threadpool_info
-
+def _without_position_blocks(monkeypatch, dense_limit):
     import relaxmpc.evaluation.program as program
+
+    monkeypatch.setattr(program.LeastSquaresPart, "_position_model", lambda self, *args: False)
+    monkeypatch.setattr(program, "DENSE_USER_MODEL", dense_limit)
+
+
+def test_a_user_least_squares_model_is_the_same_on_every_path(monkeypatch):
+    """The per-step position blocks (compiled scatter), the dense chain (small problems, BLAS on
+    one thread) and the sparse chain give the same gradient and Hessian, all equal to
+    2w J_zᵀ(r, J_z) from finite differences of the residuals; the BLAS thread limit is restored
+    after the model."""
+    from threadpoolctl import threadpool_info
 
     base = transient_problem(grid_formation(9), 2, prediction_horizon=12)
     term = _ls_term()
@@ -286,10 +294,12 @@ def test_a_user_least_squares_model_is_the_same_dense_and_sparse(monkeypatch):
     z = np.random.default_rng(5).uniform(-1, 1, base.n_vars)
     threads = [lib["num_threads"] for lib in threadpool_info()]
     models = {}
-    for name, limit in (("dense", 10 ** 6), ("sparse", 0)):
-        monkeypatch.setattr(program, "DENSE_USER_MODEL", limit)
-        g, H = program_of(problem).model_at(z, "gauss-newton")
-        g0, H0 = program_of(base).model_at(z, "gauss-newton")
+    for name, limit in (("position", None), ("dense", 10 ** 6), ("sparse", 0)):
+        with monkeypatch.context() as m:
+            if limit is not None:
+                _without_position_blocks(m, limit)
+            g, H = program_of(problem).model_at(z, "gauss-newton")
+            g0, H0 = program_of(base).model_at(z, "gauss-newton")
         models[name] = (g - g0, H.dense() - H0.dense())
         problem.__dict__.pop("_programs", None)  # a fresh program for the next setting
     assert [lib["num_threads"] for lib in threadpool_info()] == threads
@@ -301,15 +311,43 @@ def test_a_user_least_squares_model_is_the_same_dense_and_sparse(monkeypatch):
     for g, H in models.values():
         np.testing.assert_allclose(g, 2 * Jr.T @ r(z), rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(H, 2 * Jr.T @ Jr, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(models["dense"][1], models["sparse"][1], rtol=1e-12, atol=1e-12)
+    for name in ("dense", "sparse"):
+        for a, b in zip(models[name], models["position"]):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * abs(b).max())
+
+
+@pytest.mark.parametrize("model", ["single-integrator", "unicycle"])
+def test_the_position_blocks_give_the_chained_model_with_curvature(monkeypatch, model):
+    """A user bearing term on a follower-follower edge and on edges from the leader, its curvature
+    by differences: the compiled per-step position blocks against the SciPy chain through the
+    prediction's sensitivities, on the single integrator and on unicycles (whose positions are
+    nonlinear in the inputs)."""
+    from relaxmpc.studies import extended
+
+    N = 5
+    base = random_problem("distance", 12, n_robots=N)
+    if model == "unicycle":
+        base = extended.extend(base, "unicycle")
+    problem = base.with_costs(_ls_bearing(((0, 1), (1, 2), (0, 3), (2, 4)), (20.0, -70.0, 135.0, 60.0), 0.8, N))
+    for z in np.random.default_rng(13).uniform(-1.0, 1.0, (2, base.n_vars)):
+        g, H = _share(problem, base, z, "newton")
+        problem.__dict__.pop("_programs", None)
+        with monkeypatch.context() as m:
+            _without_position_blocks(m, 0)
+            g_ref, H_ref = _share(problem, base, z, "newton")
+        problem.__dict__.pop("_programs", None)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-11, atol=1e-11 * abs(g_ref).max())
+        np.testing.assert_allclose(H, H_ref, rtol=1e-11, atol=1e-11 * abs(H_ref).max())
 
 
 def test_a_user_least_squares_term_with_its_curvature_gets_the_built_in_model():
     """A LeastSquaresTerm given the distance term's residuals, Jacobian and curvature (the NumPy
     methods) against the compiled distance kernel: the same convexified model; without
-    ``curvature_function`` the Gauss-Newton one."""
+    ``curvature_function`` the same again by differences of its Jacobian (one edge per block
+    here, so the block's projection is the edge's), and with ``model="gauss-newton"`` the
+    Gauss-Newton one."""
     base = random_problem("distance", 9)
-    ref_term = rm.DistanceTracking(edges=((0, 1), (0, 2)), distances=(1.8, 2.5), weight=0.6)
+    ref_term = rm.DistanceTracking(edges=((0, 1), (0, 2)), distances=(0.3, 0.4), weight=0.6)
     user = base.with_costs(rm.LeastSquaresTerm(ref_term.residuals, ref_term.jacobian, weight=0.6,
                                                curvature_function=ref_term.curvature, name="user-distance"))
     plain = base.with_costs(rm.LeastSquaresTerm(ref_term.residuals, ref_term.jacobian, weight=0.6,
@@ -321,9 +359,142 @@ def test_a_user_least_squares_term_with_its_curvature_gets_the_built_in_model():
             g_ref, H_ref = _share(builtin, base, z, "convexified")
             np.testing.assert_allclose(g, g_ref, rtol=1e-11, atol=1e-11)
             np.testing.assert_allclose(H, H_ref, rtol=1e-11, atol=1e-11 * abs(H_ref).max())
-        _, H_plain = _share(plain, base, z, "newton")
+        g_plain, H_plain = _share(plain, base, z, "newton")
+        g_ref, H_ref = _share(builtin, base, z, "convexified")
+        np.testing.assert_allclose(g_plain, g_ref, rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(H_plain, H_ref, rtol=1e-6, atol=1e-6 * abs(H_ref).max())
+        _, H_plain_gn = _share(plain, base, z, "gauss-newton")
         _, H_gn = _share(builtin, base, z, "gauss-newton")
-        np.testing.assert_allclose(H_plain, H_gn, rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(H_plain_gn, H_gn, rtol=1e-11, atol=1e-11)
+        assert abs(H_ref - H_gn).max() > 0.1 * abs(H_ref).max()  # the states give curvature
+
+
+def _ls_bearing(edges, angles_deg, weight, n_robots):
+    """A bearing term written by a user as a LeastSquaresTerm (NumPy, a dense position Jacobian,
+    no curvature)."""
+    ang = np.deg2rad(np.asarray(angles_deg))
+    beta = np.column_stack([np.cos(ang), np.sin(ang)])
+    a, b = np.array([e[0] for e in edges]), np.array([e[1] for e in edges])
+
+    def r(t):
+        X = t.positions[:, b] - t.positions[:, a]
+        return (X - np.linalg.norm(X, axis=2, keepdims=True) * beta[None]).reshape(-1)
+
+    def J(t):
+        X = t.positions[:, b] - t.positions[:, a]
+        Np = X.shape[0]
+        M = np.zeros((Np, len(edges), 2, Np, n_robots, 2))
+        for k in range(Np):
+            for e in range(len(edges)):
+                u = X[k, e] / np.linalg.norm(X[k, e])
+                D = np.eye(2) - np.outer(beta[e], u)
+                M[k, e, :, k, b[e]] += D
+                M[k, e, :, k, a[e]] -= D
+        return rm.TermJacobian(positions=M.reshape(Np * len(edges) * 2, Np * n_robots * 2))
+
+    return rm.LeastSquaresTerm(r, J, weight=weight, name="ls-bearing")
+
+
+def test_a_user_least_squares_term_coupling_followers_gets_each_blocks_curvature():
+    """A user bearing term on a follower-follower edge, an edge from the leader and a lone
+    follower's edge, without curvature: its model against one worked in plain NumPy, the
+    curvature ``Σ r_i ∇²r_i`` by central differences of ``Jᵀr`` in every position coordinate,
+    projected on the PSD cone per step on each group of coupled followers ({1, 2}, {3})."""
+    edges, angles, w, N = ((0, 1), (1, 2), (0, 3)), (20.0, -70.0, 135.0), 0.8, 5
+    base = random_problem("distance", 4, n_robots=N)
+    term = _ls_bearing(edges, angles, w, N)
+    user = base.with_costs(term)
+    groups = ((1, 2), (3,))
+    for z in np.random.default_rng(11).uniform(-1.5, 1.5, (3, base.n_vars)):
+        t = base.predict(z)
+        P = t.positions.reshape(-1)
+        r0 = term.residuals(t)
+        Jp = term.jacobian(t).positions
+        C = np.zeros((P.size, P.size))
+        for c in range(P.size):
+            h = 1e-6 * max(1.0, abs(P[c]))
+            moved = [P.copy(), P.copy()]
+            moved[0][c] += h
+            moved[1][c] -= h
+            Jc = [term.jacobian(dataclasses.replace(t, positions=x.reshape(t.positions.shape))).positions
+                  for x in moved]
+            C[:, c] = (Jc[0] - Jc[1]).T @ r0 / (2 * h)
+        C = 0.5 * (C + C.T)
+        C_psd = np.zeros_like(C)
+        for k in range(base.prediction_horizon):
+            for group in groups:
+                idx = [(k * N + i) * 2 + d for i in group for d in range(2)]
+                lam, Q = np.linalg.eigh(C[np.ix_(idx, idx)])
+                C_psd[np.ix_(idx, idx)] = (Q * np.maximum(lam, 0)) @ Q.T
+        Pz = base.position_jacobian(t).toarray()
+        Jz = Jp @ Pz
+        H_ref = 2 * w * (Jz.T @ Jz + Pz.T @ C_psd @ Pz)
+        g, H = _share(user, base, z, "newton")
+        np.testing.assert_allclose(g, 2 * w * Jz.T @ r0, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(H, H_ref, rtol=1e-5, atol=1e-6 * abs(H_ref).max())
+        _, H_gn = _share(user, base, z, "gauss-newton")
+        np.testing.assert_allclose(H_gn, 2 * w * Jz.T @ Jz, rtol=1e-10, atol=1e-10)
+
+
+def test_a_user_least_squares_term_beyond_the_differences_keeps_gauss_newton(monkeypatch):
+    """Where the differences do not apply the model is Gauss-Newton in the term: a residual that
+    couples every follower (one block of 16 coordinates, over differences.MAX_BLOCK) and one
+    whose Jacobian has an inputs part; with the limit raised the first gets its curvature."""
+    from relaxmpc.evaluation import differences
+
+    base = random_problem("distance", 2, n_robots=9)
+    assert 2 * (base.n_robots - 1) > differences.MAX_BLOCK
+
+    def spread(t):
+        return np.sum(t.positions[:, 1:] ** 2, axis=(1, 2)) - 4.0
+
+    def spread_jacobian(t):
+        Np, N = t.positions.shape[:2]
+        M = np.zeros((Np, Np, N, 2))
+        for k in range(Np):
+            M[k, k, 1:] = 2 * t.positions[k, 1:]
+        return rm.TermJacobian(positions=M.reshape(Np, Np * N * 2))
+
+    def with_inputs(t):
+        return np.concatenate([spread(t), np.sin(t.inputs.reshape(-1))])
+
+    def with_inputs_jacobian(t):
+        Jp = spread_jacobian(t).positions
+        n = t.inputs.size
+        Jp = np.vstack([Jp, np.zeros((n, Jp.shape[1]))])
+        Ju = np.vstack([np.zeros((spread(t).size, n)), np.diag(np.cos(t.inputs.reshape(-1)))])
+        return rm.TermJacobian(positions=Jp, inputs=Ju)
+
+    for term in (rm.LeastSquaresTerm(spread, spread_jacobian, weight=0.3, name="spread"),
+                 rm.LeastSquaresTerm(with_inputs, with_inputs_jacobian, weight=0.3, name="spread-inputs")):
+        problem = base.with_costs(term)
+        z = np.random.default_rng(3).uniform(-1, 1, base.n_vars)
+        _, H = _share(problem, base, z, "newton")
+        _, H_gn = _share(problem, base, z, "gauss-newton")
+        np.testing.assert_allclose(H, H_gn, rtol=1e-12, atol=1e-13 * abs(H_gn).max())
+    monkeypatch.setattr(differences, "MAX_BLOCK", 16)
+    problem = base.with_costs(rm.LeastSquaresTerm(spread, spread_jacobian, weight=0.3, name="spread"))
+    _, H = _share(problem, base, z, "newton")
+    _, H_gn = _share(problem, base, z, "gauss-newton")
+    assert abs(H - H_gn).max() > 1e-3 * abs(H_gn).max()
+
+
+def test_a_user_least_squares_bearing_term_converges_as_the_pair_term_does():
+    """The same bearing residuals as a LeastSquaresTerm (curvature by differences of its
+    Jacobian) and as a PairTerm: the same J in about the same number of iterations, fewer than
+    the term's Gauss-Newton model takes."""
+    from relaxmpc.studies import extended
+
+    for family in ("steady", "transient"):
+        for problem in extended.family_instances(family, 3, 3):
+            z0 = problem.default_guess()
+            a = rm.solve(extended.extend(problem, "user-pair-term"), method="scp-local", initial_guess=z0)
+            b = rm.solve(extended.extend(problem, "user-least-squares"), method="scp-local", initial_guess=z0)
+            c = rm.solve(extended.extend(problem, "user-least-squares"), method="scp-local", initial_guess=z0,
+                         model="gauss-newton")
+            assert b.objective == pytest.approx(a.objective, rel=1e-7)
+            assert b.iterations <= a.iterations + 1
+            assert c.iterations >= b.iterations
 
 
 def test_a_user_bearing_pair_term_converges_as_the_built_in_term_does():

@@ -36,6 +36,7 @@ from ..modelling import constraints as C
 from ..modelling import models as M
 from ..modelling import terms as T
 from ..modelling.models import Trajectory, applied_index
+from . import differences as D
 from .layout import block_layout
 
 _COST_METHODS = ("residuals", "jacobian", "value", "gradient", "curvature")
@@ -469,6 +470,8 @@ class LeastSquaresPart:
         self.program, self.term = program, term
         self._pairs = None
         self._model = None  # an affine input term's constant (J_zᵀ, Gauss-Newton block)
+        self._blocks = None  # the curvature's blocks (differences), False when too large
+        self._pair_table = None  # the coupled follower pairs as arrays for the position kernels
 
     def pairs(self) -> set:
         """The follower pairs the term couples, from its Jacobian at the default start and at a
@@ -491,13 +494,29 @@ class LeastSquaresPart:
             z0 = p.default_guess().reshape(-1)
             for z in (z0, z0 + 0.01 * rng.standard_normal(p.n_vars)):
                 t = p.predict(z)
-                out |= _follower_pairs(lay, p.chain(t, self.term.jacobian(t)))
+                jac = self.term.jacobian(t)
+                out |= _follower_pairs(lay, p.chain(t, jac))
+                out |= self._block_pairs(jac)
             self._pairs = out
             if key is not None:
                 if len(_PAIRS_SEEN) > 4096:
                     _PAIRS_SEEN.clear()
                 _PAIRS_SEEN[key] = frozenset(out)
         return self._pairs
+
+    def _block_pairs(self, jac) -> set:
+        """The follower pairs within each block of the curvature by differences: its positive
+        semidefinite projection may couple any two followers of a block."""
+        J = None if self.term.affine else D.positions_only(jac)
+        blocks = None if J is None else D.blocks_of(J, self.program.N)
+        if blocks is None:
+            return set()
+        N = self.program.N
+        out = set()
+        for members in blocks.members:
+            followers = sorted({int(c // 2) % N - 1 for c in members[members >= 0]})
+            out |= {(a, b) for i, a in enumerate(followers) for b in followers[i + 1:]}
+        return out
 
     def _residuals(self, point: Point) -> np.ndarray:
         """The term's residuals at the point, computed once per point."""
@@ -515,40 +534,110 @@ class LeastSquaresPart:
         r = self._residuals(point)
         return float(self.term.weight * (r @ r))
 
+    def _curvature_rows(self, t: Trajectory, r: np.ndarray, jac):
+        """``(J, F)``: the term's position Jacobian (None unless it is positions-only) and rows
+        whose Gram matrix is its residual curvature by colored differences
+        (:mod:`relaxmpc.evaluation.differences`; None where they do not apply)."""
+        J = D.positions_only(jac)
+        if J is None or self._blocks is False:
+            return J, None
+        if self._blocks is None or not self._blocks.same_pattern(J):
+            self._blocks = D.blocks_of(J, self.program.N)
+            if self._blocks is None:  # blocks too large: Gauss-Newton from now on
+                self._blocks = False
+                return J, None
+        return J, D.curvature_rows(self.term, t, r, J, self._blocks)
+
+    def _position_model(self, point: Point, J: sp.csr_matrix, F, r: np.ndarray, H, g) -> bool:
+        """Add the model of a term whose Jacobian is in the positions, each residual on one step,
+        through per-step position blocks and the compiled scatter of the built-in terms (no
+        product with the prediction's sensitivities in NumPy or SciPy); False, with H and g
+        untouched, where it does not apply (a residual across steps, a pair outside the
+        layout)."""
+        prog = self.program
+        if self._pair_table is None:
+            pairs = sorted(self.pairs())
+            pa = np.array([f + 1 for f, _ in pairs], dtype=np.int64)
+            pb = np.array([h + 1 for _, h in pairs], dtype=np.int64)
+            pair_of = np.full((prog.N, prog.N), -1, dtype=np.int64)
+            pair_of[pa, pb] = np.arange(pa.size)
+            slots = np.array([prog.layout.pair_slot(f, h) for f, h in pairs], dtype=np.int64)
+            self._pair_table = (pa, pb, pair_of, slots)
+        pa, pb, pair_of, slots = self._pair_table
+        if (slots < 0).any():
+            return False
+        scale = 2.0 * self.term.weight
+        GamD = np.zeros((prog.Np, prog.N, 2, 2))
+        GamP = np.zeros((prog.Np, pa.size, 2, 2))
+        for A in (J, F):
+            if A is not None and not K.position_gram(A.indptr.astype(np.int64), A.indices.astype(np.int64),
+                                                     np.asarray(A.data, dtype=float), prog.N, pair_of, scale,
+                                                     GamD, GamP):
+                return False
+        gP = (scale * D.transpose_times(J, r)).reshape(prog.Np, prog.N, 2)
+        K.add_position_blocks(point.z, point.P, point.S, prog.model, gP, GamD, pa - 1, pb - 1, slots, GamP,
+                              prog.lay, H.diag, H.off, g)
+        return True
+
     def add_model(self, point: Point, H, g, curvature: int = K.GAUSS_NEWTON) -> None:
         """Add the part's model (gradient and Hessian blocks) to H and g: Gauss-Newton, plus
-        the term's ``curvature(..., convex_only=True)`` in the positions where it gives one
-        (unless ``curvature`` is Gauss-Newton)."""
+        (unless ``curvature`` is Gauss-Newton) the positive semidefinite part of the residual
+        curvature, the term's ``curvature(..., convex_only=True)`` where it gives one, else by
+        colored differences of its Jacobian where they apply (rows ``F`` with ``FᵀF`` that
+        part). A Jacobian in the positions with one step per residual takes the per-step
+        position blocks (:meth:`_position_model`); any other is chained through the prediction
+        and its Gram product formed densely (small problems) or sparsely."""
         p, t, w = self.program.problem, point.trajectory, self.term.weight
         r = self._residuals(point)
+        m = r.size
         constant = self.term.affine and self.term.needs <= {"inputs"}  # J_z is the same at every point
+        Cx = None
         if constant and self._model is not None:
             JzT, (rows, cols, data) = self._model
         else:
+            jac = self.term.jacobian(t)
+            J = F = None
+            if curvature != K.GAUSS_NEWTON and not self.term.affine:
+                Cx = self.term.curvature(t, r, True)
+                if Cx is None:
+                    J, F = self._curvature_rows(t, r, jac)
+            if Cx is None or (sp.issparse(Cx) and not Cx.nnz) or (np.isscalar(Cx) and Cx == 0):
+                J = D.positions_only(jac) if J is None else J
+                if J is not None and self._position_model(point, J, F, r, H, g):
+                    return
+            if F is not None:
+                jac = T.TermJacobian(positions=_csr_rows(J, F))
             if p.n_vars <= DENSE_USER_MODEL:
                 # small problems: NumPy's dense products beat SciPy's sparse ones (whose per-call
                 # overhead was most of an N = 3 step); entries of followers no residual couples
                 # are exact zeros, so the nonzeros stay in the block pattern
-                Jt = self.term.jacobian(t)
                 with _one_blas_thread(p.n_vars * p.n_vars * r.size):
-                    JzT = np.ascontiguousarray(p.chain(t, Jt, dense=True).T)
+                    JzT = np.ascontiguousarray(p.chain(t, jac, dense=True).T)
                     GN = 2.0 * w * (JzT @ JzT.T)
                 rows, cols = np.nonzero(GN)
                 data = GN[rows, cols]
+                JzT = JzT[:, :m]
             else:
-                Jz = sp.csr_matrix(p.chain(t, self.term.jacobian(t)))
-                JzT, GN = Jz.T.tocsr(), (2.0 * w * (Jz.T @ Jz)).tocoo()
+                Jz = sp.csr_matrix(p.chain(t, jac))
+                GN = (2.0 * w * (Jz.T @ Jz)).tocoo()
+                JzT = Jz[:m].T.tocsr() if Jz.shape[0] > m else Jz.T.tocsr()
                 rows, cols, data = GN.row, GN.col, GN.data
             if constant:
                 self._model = (JzT, (rows, cols, data))
         g += 2.0 * w * (JzT @ r)
         _block_scatter(H.layout, rows, cols, data, H)
-        if curvature != K.GAUSS_NEWTON and not self.term.affine:
-            Cx = self.term.curvature(t, r, True)
-            if Cx is not None and sp.issparse(Cx) and Cx.nnz:
-                Pz = sp.csr_matrix(t.position_jacobian())
-                Cz = (2.0 * w * (Pz.T @ sp.csr_matrix(Cx) @ Pz)).tocoo()
-                _block_scatter(H.layout, Cz.row, Cz.col, Cz.data, H)
+        if Cx is not None and sp.issparse(Cx) and Cx.nnz:
+            Pz = sp.csr_matrix(t.position_jacobian())
+            Cz = (2.0 * w * (Pz.T @ sp.csr_matrix(Cx) @ Pz)).tocoo()
+            _block_scatter(H.layout, Cz.row, Cz.col, Cz.data, H)
+
+
+def _csr_rows(A: sp.csr_matrix, B) -> sp.csr_matrix:
+    """``[A; B]`` for CSR matrices (or :class:`~relaxmpc.evaluation.differences.Rows`) of the
+    same width, without SciPy's general vstack."""
+    return sp.csr_matrix((np.concatenate([A.data, B.data]), np.concatenate([A.indices, B.indices]),
+                          np.concatenate([A.indptr, A.indptr[-1] + B.indptr[1:]])),
+                         shape=(A.shape[0] + B.shape[0], A.shape[1]))
 
 
 _BLAS = []  # the threadpoolctl controller, made on first use

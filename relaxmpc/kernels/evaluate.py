@@ -423,6 +423,160 @@ def add_pair_residuals(z, P, S, model, ea, eb, eslot, res, jac, curv, weight, la
 
 
 @njit
+def position_gram(indptr, indices, data, n_robots, pair_of, scale, GamD, GamP):
+    """Add ``scale * JᵀJ`` of a position Jacobian (CSR; column ``(k N + i) 2 + d``) to per-step
+    blocks: ``GamD[k, i]`` robot i's own 2 × 2 block, ``GamP[k, e]`` the block ``B[d_i, d_j]``
+    of the follower pair ``e = pair_of[i, j]`` (i < j). The leader's columns are left out (its
+    motion is data). False, with the blocks partly added, when a row spans two steps or
+    couples a pair ``pair_of`` does not hold."""
+    width = 2 * n_robots
+    for row in range(indptr.size - 1):
+        for p in range(indptr[row], indptr[row + 1]):
+            c1 = indices[p]
+            i = (c1 // 2) % n_robots
+            if i == 0:
+                continue
+            k = c1 // width
+            d1 = c1 % 2
+            v1 = scale * data[p]
+            for q in range(indptr[row], indptr[row + 1]):
+                c2 = indices[q]
+                j = (c2 // 2) % n_robots
+                if j == 0:
+                    continue
+                if c2 // width != k:
+                    return False
+                if i == j:
+                    GamD[k, i, d1, c2 % 2] += v1 * data[q]
+                elif i < j:
+                    e = pair_of[i, j]
+                    if e < 0:
+                        return False
+                    GamP[k, e, d1, c2 % 2] += v1 * data[q]
+    return True
+
+
+@njit
+def _scatter_cross(fi, fj, slot_e, B, S, model, position, off, C4):
+    """Add ``Σ_k S_i(k)ᵀ B(k) S_j(k)`` (followers fi and fj, ``B (Np, 2, 2)`` with fi's position
+    coordinates as rows) to their off block, stored with the later-eliminated follower's rows
+    (``C4 (Nc, Nc, 2, 2)`` work array for the single integrator)."""
+    kind, Te, hold, applied, p0, theta0, leader, drift, previous, nu = model
+    Np, Nc = hold.shape
+    swap = position[fi] < position[fj]
+    Blk = off[slot_e]
+    if kind == SINGLE_INTEGRATOR:
+        C4[:] = 0.0
+        for k in range(Np):
+            for j in range(Nc):
+                hj = hold[k, j]
+                if hj == 0.0:
+                    continue
+                for l in range(Nc):
+                    w = hj * hold[k, l]
+                    if w != 0.0:
+                        for d1 in range(2):
+                            for d2 in range(2):
+                                C4[j, l, d1, d2] += w * B[k, d1, d2]
+        t2 = Te * Te
+        for j in range(Nc):
+            for l in range(Nc):
+                for d1 in range(2):
+                    for d2 in range(2):
+                        if swap:
+                            Blk[l * nu + d2, j * nu + d1] += t2 * C4[j, l, d1, d2]
+                        else:
+                            Blk[j * nu + d1, l * nu + d2] += t2 * C4[j, l, d1, d2]
+        return
+    b = S.shape[3]
+    for k in range(Np):
+        for r in range(b):
+            for c in range(b):
+                v = 0.0
+                for d1 in range(2):
+                    for d2 in range(2):
+                        v += S[k, fi, d1, r] * B[k, d1, d2] * S[k, fj, d2, c]
+                if swap:
+                    Blk[c, r] += v
+                else:
+                    Blk[r, c] += v
+
+
+@njit
+def add_position_blocks(z, P, S, model, gP, GamD, fa, fb, pslot, GamP, lay, diag, off, g):
+    """Add a term given in the positions by per-step blocks to g and the model blocks: the
+    gradient ``gP (Np, N, 2)`` and each follower's own block ``GamD (Np, N, 2, 2)`` as entries
+    on the edges from the leader (the built-in terms' scatter), the cross block ``GamP[:, e]``
+    of each coupled pair of followers (fa[e], fb[e]) (0-based) into their off block."""
+    zindex, block_of, local_of, position, colptr, rows, slot, structural = lay
+    Np, Nc = model[2].shape
+    W = np.empty((Nc, 2))
+    C = np.empty((Nc, Nc, 3))
+    C4 = np.empty((Nc, Nc, 2, 2))
+    gam = np.empty((Np, 2))
+    Gam = np.empty((Np, 2, 2))
+    for i in range(1, gP.shape[1]):
+        gam[:] = gP[:, i]
+        for k in range(Np):
+            Gam[k, 0, 0] = GamD[k, i, 0, 0]
+            Gam[k, 0, 1] = Gam[k, 1, 0] = 0.5 * (GamD[k, i, 0, 1] + GamD[k, i, 1, 0])
+            Gam[k, 1, 1] = GamD[k, i, 1, 1]
+        _scatter_entry(0, i, -1, gam, Gam, S, model, position, zindex, diag, off, g, W, C)
+    for e in range(fa.size):
+        _scatter_cross(fa[e], fb[e], pslot[e], GamP[:, e], S, model, position, off, C4)
+
+
+@njit
+def psd_rows(C, size, F):
+    """Per block q (``C[q]`` its first ``size[q]`` rows and columns, made symmetric): the rows
+    ``F[q] = Λ₊^½ Qᵀ`` of its positive semidefinite part ``Q Λ₊ Qᵀ = F[q]ᵀF[q]`` (zero past the
+    size; 2 × 2 blocks in closed form). False where an entry is not finite."""
+    nb = C.shape[0]
+    F[:] = 0.0
+    for q in range(nb):
+        s = size[q]
+        for a in range(s):
+            for b in range(s):
+                if not np.isfinite(C[q, a, b]):
+                    return False
+        if s == 1:
+            F[q, 0, 0] = np.sqrt(max(C[q, 0, 0], 0.0))
+        elif s == 2:
+            a, d = C[q, 0, 0], C[q, 1, 1]
+            b = 0.5 * (C[q, 0, 1] + C[q, 1, 0])
+            mid, rad = 0.5 * (a + d), np.sqrt(0.25 * (a - d) ** 2 + b * b)
+            for j in range(2):
+                lam = mid + rad if j == 0 else mid - rad
+                if lam <= 0.0:
+                    continue
+                if b == 0.0:
+                    v0, v1 = (1.0, 0.0) if (a >= d) == (j == 0) else (0.0, 1.0)
+                else:
+                    x0, x1 = b, lam - a
+                    y0, y1 = lam - d, b
+                    if x0 * x0 + x1 * x1 >= y0 * y0 + y1 * y1:
+                        v0, v1 = x0, x1
+                    else:
+                        v0, v1 = y0, y1
+                    n = np.sqrt(v0 * v0 + v1 * v1)
+                    v0, v1 = v0 / n, v1 / n
+                r = np.sqrt(lam)
+                F[q, j, 0], F[q, j, 1] = r * v0, r * v1
+        elif s > 2:
+            A = np.empty((s, s))
+            for a in range(s):
+                for b in range(s):
+                    A[a, b] = 0.5 * (C[q, a, b] + C[q, b, a])
+            lam, Q = np.linalg.eigh(A)
+            for j in range(s):
+                if lam[j] > 0.0:
+                    r = np.sqrt(lam[j])
+                    for a in range(s):
+                        F[q, j, a] = r * Q[a, j]
+    return True
+
+
+@njit
 def difference_curvature(res, jac, jac_d, h, d, out):
     """Column d of ``C_x = Σ_q r_q ∇²r_q`` per pair and step by forward differences:
     ``out[k, e, :, d] = Σ_q r_q (jac_d - jac)[k, e, q, :] / h[k, e, d]`` (jac_d the Jacobian at

@@ -146,7 +146,10 @@ class LeastSquaresCost(CostTerm):
 
     def curvature(self, trajectory, residuals: np.ndarray, convex_only: bool):
         """``Σ_i r_i ∇²r_i`` w.r.t. the positions (sparse, ``(Np*N*2)²``), only the positive
-        semidefinite part when ``convex_only``; None when unknown (Gauss-Newton is used)."""
+        semidefinite part when ``convex_only``; 0 when there is none; None when unknown: the
+        SCP model then forms it by differences of the Jacobian where the term's residuals
+        depend on the positions alone and couple few followers
+        (``relaxmpc.evaluation.differences``), and is Gauss-Newton in the term otherwise."""
         return None
 
     def casadi_residuals(self, sym, params):
@@ -760,9 +763,13 @@ class LeastSquaresTerm(LeastSquaresCost):
         ``curvature_function(trajectory, r, convex_only) -> C`` (sparse, ``(Np*N*2)²``): the
         residual curvature ``Σ_i r_i ∇²r_i`` in the positions, only its positive semidefinite part
         when ``convex_only`` (see :meth:`~relaxmpc.modelling.terms.LeastSquaresCost.curvature`).
-        The SCP model adds its positive semidefinite part to the Gauss-Newton one; without it
-        the model is Gauss-Newton in this term, which converges slowly where its residuals are
-        large.
+        The SCP model adds its positive semidefinite part to the Gauss-Newton one. Without it
+        the model forms that part by forward differences of ``jacobian_function`` (as many
+        extra calls as the largest group of coupled follower-position coordinates per step:
+        two for a term on edges from the leader) where the Jacobian has a positions part
+        only and no group exceeds ``relaxmpc.evaluation.differences.MAX_BLOCK``
+        coordinates; otherwise the model is Gauss-Newton in this term, which converges slowly
+        where its residuals are large.
     """
 
     residual_function: Callable = None  # type: ignore[assignment]
