@@ -9,8 +9,10 @@ Each part of a problem finds its evaluator here, as cvxpy maps atoms to solver f
   edge-residual table, :class:`~relaxmpc.InputRate` and :class:`~relaxmpc.InputMagnitude` the input
   quadratics; a term written as pairs of robots (:class:`~relaxmpc.PairTerm`) gives the kernels its
   residuals and their derivatives in the edge vectors; any other least-squares term is assembled
-  sparsely from its Jacobian (chained through the prediction), any smooth term from its gradient
-  and Hessian blocks;
+  from its Jacobian, by the same compiled scatter per step, robot and coupled pair where the
+  Jacobian is in the positions with one step per residual and otherwise chained through the
+  prediction, its curvature by differences where it gives none
+  (:mod:`relaxmpc.evaluation.differences`); any smooth term from its gradient and Hessian blocks;
 * constraints: :class:`~relaxmpc.InputLimits` (box) become the bounds and rate rows of the step QP
   (the norm set: cones), :class:`~relaxmpc.MinimumDistance` edge rows,
   :class:`~relaxmpc.LinearPositionConstraint` (and :class:`~relaxmpc.BearingCone`) rows linear in
