@@ -479,36 +479,20 @@ def test_a_user_least_squares_term_beyond_the_differences_keeps_gauss_newton(mon
     assert abs(H - H_gn).max() > 1e-3 * abs(H_gn).max()
 
 
-def test_a_user_least_squares_bearing_term_converges_as_the_pair_term_does():
-    """The same bearing residuals as a LeastSquaresTerm (curvature by differences of its
-    Jacobian) and as a PairTerm: the same J in about the same number of iterations, fewer than
-    the term's Gauss-Newton model takes."""
+@pytest.mark.parametrize("reference, user", [("orientation", "user-pair-term"),
+                                             ("user-pair-term", "user-least-squares")])
+def test_a_user_bearing_term_converges_as_the_reference_term_does(reference, user):
+    """With its curvature by differences a user bearing term's SCP takes the reference term's
+    path (not the slower Gauss-Newton one): a PairTerm the built-in term's, a LeastSquaresTerm
+    with the same residuals the PairTerm's; the same J and about the same number of iterations."""
     from relaxmpc.studies import extended
 
     for family in ("steady", "transient"):
         for problem in extended.family_instances(family, 3, 3):
             z0 = problem.default_guess()
-            a = rm.solve(extended.extend(problem, "user-pair-term"), method="scp-local", initial_guess=z0)
-            b = rm.solve(extended.extend(problem, "user-least-squares"), method="scp-local", initial_guess=z0)
-            c = rm.solve(extended.extend(problem, "user-least-squares"), method="scp-local", initial_guess=z0,
-                         model="gauss-newton")
-            assert b.objective == pytest.approx(a.objective, rel=1e-7)
-            assert b.iterations <= a.iterations + 1
-            assert c.iterations >= b.iterations
-
-
-def test_a_user_bearing_pair_term_converges_as_the_built_in_term_does():
-    """With its curvature by differences the user term's SCP takes the built-in term's path (not
-    the slower Gauss-Newton one): the same J and about the same number of iterations."""
-    from relaxmpc.studies import extended
-
-    for family in ("steady", "transient"):
-        for problem in extended.family_instances(family, 3, 3):
-            z0 = problem.default_guess()
-            a = rm.solve(extended.extend(problem, "orientation"), method="scp-local", initial_guess=z0)
-            b = rm.solve(extended.extend(problem, "user-pair-term"), method="scp-local", initial_guess=z0)
-            c = rm.solve(extended.extend(problem, "user-pair-term"), method="scp-local", initial_guess=z0,
-                         model="gauss-newton")
+            a = rm.solve(extended.extend(problem, reference), method="scp-local", initial_guess=z0)
+            b = rm.solve(extended.extend(problem, user), method="scp-local", initial_guess=z0)
+            c = rm.solve(extended.extend(problem, user), method="scp-local", initial_guess=z0, model="gauss-newton")
             assert b.objective == pytest.approx(a.objective, rel=1e-7)
             assert b.iterations <= a.iterations + 1
             assert c.iterations >= b.iterations

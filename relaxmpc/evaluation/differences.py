@@ -48,11 +48,16 @@ def _nonzero(part) -> bool:
     return bool(np.any(np.asarray(part)))
 
 
+def _in_positions(jac) -> bool:
+    """Whether a :class:`~relaxmpc.TermJacobian` has a positions part and no nonzero states or
+    inputs part (the differences move the positions alone)."""
+    return jac.positions is not None and not _nonzero(jac.states) and not _nonzero(jac.inputs)
+
+
 def positions_only(jac):
     """The positions part of a :class:`~relaxmpc.TermJacobian` as canonical CSR (sorted, no
-    duplicates: equal patterns compare equal), or None when the Jacobian also has a nonzero
-    states or inputs part (the differences move the positions alone)."""
-    if jac.positions is None or _nonzero(jac.states) or _nonzero(jac.inputs):
+    duplicates: equal patterns compare equal), or None unless it is in the positions alone."""
+    if not _in_positions(jac):
         return None
     J = jac.positions
     if sp.isspmatrix_csr(J) and J.dtype == np.float64 and J.has_canonical_format:
@@ -163,7 +168,7 @@ def _by_jacobian(term, trajectory, r, J, blocks, flat, valid):
         rows = valid[:, a]
         moved[M[rows, a]] += h[rows, a]
         jac = term.jacobian(_moved(trajectory, moved, trajectory.positions.shape))
-        if jac.positions is None or _nonzero(jac.states) or _nonzero(jac.inputs) or jac.positions.shape != J.shape:
+        if not _in_positions(jac) or jac.positions.shape != J.shape:
             return None
         V[a, :-1] = transpose_times(jac.positions, r) - g0
     index = np.where(valid, M, flat.size)

@@ -510,7 +510,10 @@ class LeastSquaresPart:
         """The follower pairs within each block of the curvature by differences: its positive
         semidefinite projection may couple any two followers of a block."""
         J = None if self.term.affine else D.positions_only(jac)
-        blocks = None if J is None else D.blocks_of(J, self.program.N)
+        if J is None:
+            return set()
+        blocks = D.blocks_of(J, self.program.N)
+        self._blocks = False if blocks is None else blocks  # the model's first evaluation reuses them
         if blocks is None:
             return set()
         N = self.program.N
@@ -593,7 +596,7 @@ class LeastSquaresPart:
         r = self._residuals(point)
         m = r.size
         constant = self.term.affine and self.term.needs <= {"inputs"}  # J_z is the same at every point
-        Cx = None
+        Cx = None  # the term's own curvature, in the positions
         if constant and self._model is not None:
             JzT, (rows, cols, data) = self._model
         else:
@@ -603,7 +606,7 @@ class LeastSquaresPart:
                 Cx = self.term.curvature(t, r, True)
                 if Cx is None:
                     J, F = self._curvature_rows(t, r, jac)
-            if Cx is None or (sp.issparse(Cx) and not Cx.nnz) or (np.isscalar(Cx) and Cx == 0):
+            if not _explicit(Cx):
                 J = D.positions_only(jac) if J is None else J
                 if J is not None and self._position_model(point, J, F, r, H, g):
                     return
@@ -628,10 +631,15 @@ class LeastSquaresPart:
                 self._model = (JzT, (rows, cols, data))
         g += 2.0 * w * (JzT @ r)
         _block_scatter(H.layout, rows, cols, data, H)
-        if Cx is not None and sp.issparse(Cx) and Cx.nnz:
+        if _explicit(Cx):
             Pz = sp.csr_matrix(t.position_jacobian())
             Cz = (2.0 * w * (Pz.T @ sp.csr_matrix(Cx) @ Pz)).tocoo()
             _block_scatter(H.layout, Cz.row, Cz.col, Cz.data, H)
+
+
+def _explicit(Cx) -> bool:
+    """Whether a term's ``curvature()`` gave a (sparse, nonzero) matrix to add."""
+    return Cx is not None and sp.issparse(Cx) and Cx.nnz > 0
 
 
 def _csr_rows(A: sp.csr_matrix, B) -> sp.csr_matrix:

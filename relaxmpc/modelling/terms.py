@@ -764,12 +764,12 @@ class LeastSquaresTerm(LeastSquaresCost):
         residual curvature ``Σ_i r_i ∇²r_i`` in the positions, only its positive semidefinite part
         when ``convex_only`` (see :meth:`~relaxmpc.modelling.terms.LeastSquaresCost.curvature`).
         The SCP model adds its positive semidefinite part to the Gauss-Newton one. Without it
-        the model forms that part by forward differences of ``jacobian_function`` (as many
-        extra calls as the largest group of coupled follower-position coordinates per step:
-        two for a term on edges from the leader) where the Jacobian has a positions part
-        only and no group exceeds ``relaxmpc.evaluation.differences.MAX_BLOCK``
-        coordinates; otherwise the model is Gauss-Newton in this term, which converges slowly
-        where its residuals are large.
+        the model forms that part by finite differences where the Jacobian has a positions
+        part only and no group of coupled follower-position coordinates per step exceeds
+        ``relaxmpc.evaluation.differences.MAX_BLOCK`` coordinates: six residual calls for
+        groups of two (a term on edges from the leader), else one ``jacobian_function`` call
+        per coordinate of the largest group. Otherwise the model is Gauss-Newton in this term,
+        which converges slowly where its residuals are large.
     """
 
     residual_function: Callable = None  # type: ignore[assignment]
