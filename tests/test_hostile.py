@@ -140,6 +140,13 @@ def test_resource_estimates_refuse_before_allocating():
         with pytest.raises(rm.ResourceLimitError, match="'qp' needs an estimated .* GiB"):
             rm.solve(problem)  # memory is checked per method, from the terms' counts: nothing large is built
         assert time.process_time() - started < 10.0  # CPU seconds (about 0.5 s); the program alone takes 37 s
+    from relaxmpc.paper import paper_problem
+
+    small = paper_problem()
+    assert rm.solve(small, method="scp-local").status == "optimal"  # its estimate is kept ...
+    with rm.limits.limits(max_memory_gb=0.01), pytest.raises(rm.ResourceLimitError, match="GiB"):
+        rm.solve(small, method="scp-local")  # ... and judged against the limit of the moment
+    assert rm.solve(small, method="scp-local").status == "optimal"
     with pytest.raises(rm.ResourceLimitError, match="Np"):
         rm.sim.initial_problem(rm.paper_scenario(prediction_horizon=10**6))
     with pytest.raises(rm.ResourceLimitError):

@@ -101,6 +101,27 @@ def test_scp_from_infeasible_start_returns_feasible_answer():
     assert problem.constraint_violation(result.inputs) <= 1e-8
 
 
+@pytest.mark.parametrize("seed", [3, 4])
+def test_start_outside_the_limits_is_projected_onto_them_in_the_compiled_call(seed):
+    """A start outside the box and rate limits is replaced by its Euclidean projection onto them
+    (inside the compiled solve): the first recorded merit is J at the projection CVXPY finds."""
+    cp = pytest.importorskip("cvxpy")
+    rng = np.random.default_rng(seed)
+    problem = random_problem("distance", seed)
+    z0 = rng.uniform(-8.0, 8.0, problem.n_vars)
+    lo, hi, rate = problem.input_limits.tiled(problem)
+    z = cp.Variable(problem.n_vars)
+    inc = problem.increment_matrix @ z - problem.increment_offset
+    cp.Problem(cp.Minimize(cp.sum_squares(z - z0)), [z >= lo, z <= hi, cp.abs(inc) <= rate]).solve(
+        solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    result = rm.solve(problem, method="scp-local", initial_guess=z0)
+    assert result.stats["start_projected"] and result.stats["compiled_iterations"] == result.iterations
+    J_projection = problem.objective(z.value)
+    assert result.history[0]["objective"] == pytest.approx(J_projection, rel=1e-7)
+    assert result.status == "optimal" and problem.input_limits.within(problem, result.inputs)
+    assert result.objective <= J_projection
+
+
 def test_zero_residual_problem_has_zero_optimum():
     # already in formation, leader still, previous inputs zero: J* = 0 at U = 0
     f = rm.Formation.isosceles()

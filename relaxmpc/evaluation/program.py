@@ -188,7 +188,6 @@ class Program:
                     lay.structural)
         self.compiled = not self.user_costs and not self.user_rows and not self.l1_parts and kind != K.GIVEN
         self._scratch = None
-        self.projection_work = None  # the start projection's arrays (relaxmpc.solvers.start)
         self.b = nu * Nc
         self.S_shape = (Np, F, 2, self.b) if kind != K.SINGLE_INTEGRATOR else (1, 1, 2, 1)
 

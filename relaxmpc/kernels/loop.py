@@ -34,6 +34,8 @@ EXTEND_MAX = 8.0
 BASIN = 1e-3  # an iterate this close (inf-norm) to a better start's solution is in its basin
 LOCAL_RATIO = 0.1  # |rho - 1| below this: the model is accurate at the iterate (the Newton regime)
 CONVERGED, COLLAPSED, ITERATION_LIMIT, HANDOVER, DOMINATED, TIME_LIMIT = 0, 1, 2, 3, 4, 5
+NOT_PROJECTED = 6  # solve_from: the start's projection onto the input limits needs the Python route
+PROJECTION_TOL = 1e-12  # a start within the limits to this is used as it is
 
 COMPILED_CLOCK = interpreted() or sys.platform.startswith("linux")
 """Whether :func:`monotonic` reads the clock of ``time.perf_counter`` inside compiled code
@@ -347,3 +349,86 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
         if radius < min_radius:
             return COLLAPSED, z, J, M, it, radius
     return ITERATION_LIMIT, z, J, M, max_iterations, radius
+
+
+@njit
+def project(z0, lim, previous, lay):
+    """``(ok, z)``: the Euclidean projection of z0 onto the box and rate limits (``min ||z -
+    z0||²``), the step QP with H = I (its own factor) by the chain's methods, clipped to the
+    bounds; ok is False when the chain declines or the clipped point leaves the limits by more
+    than ``PROJECTION_TOL`` (the caller then projects another way)."""
+    lb, ub, rate = lim
+    zindex = lay[0]
+    F, b = zindex.shape[0], zindex.shape[1]
+    m = lay[5].size
+    n = z0.size
+    width = previous.size
+    eye = np.zeros((F, b, b))
+    for k in range(F):
+        for a in range(b):
+            eye[k, a, a] = 1.0
+    zero = np.zeros((m, b, b))
+    lo, hi, dlo, dhi = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        inc = z0[i] - (previous[i] if i < width else z0[i - width])
+        lo[i], hi[i] = lb[i] - z0[i], ub[i] - z0[i]
+        dlo[i], dhi[i] = -rate[i] - inc, rate[i] - inc
+    path, step, _, _, _, _, _ = chain.step_qp(
+        eye, zero, eye, zero, lay, np.zeros(n), lo, hi, dlo, dhi, width, np.zeros(1, np.int64), np.zeros(0, np.int64),
+        np.zeros(0), np.zeros(0), np.zeros(2 * n, np.int8), np.zeros(0, np.int8), np.bool_(False),
+        np.empty((F, b, b)), np.empty((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
+        np.int64(chain.USE_ACTIVE_SET | chain.USE_DUAL | chain.USE_INTERIOR), np.int64(chain.DUAL_MAX_VARS),
+        np.bool_(False), np.inf, 0.0)
+    z = np.empty(n)
+    if path == chain.FAILED:
+        return False, z
+    for i in range(n):
+        z[i] = min(ub[i], max(lb[i], z0[i] + step[i]))
+    return evaluate.limits_violation(z, previous, lb, ub, rate) <= PROJECTION_TOL, z
+
+
+@njit
+def solve_from(z0, model, costs, rows, prows, irows, lim, lay, curvature, relative_penalty, slack_factor, settings,
+               radius, max_radius, incumbent_z, incumbent_J, methods, dual_max, row_capacity, row_nnz, row_width,
+               deadline):
+    """One whole single-start solve in one compiled call: z0 projected onto the input limits
+    when outside them (:func:`project`), the penalty ``mu = relative_penalty max(1, |J(z)|)`` at
+    the start, the buffers, :func:`run_loop`, and the end point's row violation. Returns ``(end
+    state, z, J, merit, iterations, radius, history, counts, projected, mu, row violation, limits
+    violation)`` at the end point;
+    end state ``NOT_PROJECTED`` when the projection needs the Python route (nothing else done).
+    The soft rows' slack curvature is ``slack_factor max(1, mu)``."""
+    kind, Te, hold, applied, p0, theta0, leader, drift, previous, nu = model
+    lb, ub, rate = lim
+    zindex = lay[0]
+    F, b = zindex.shape[0], zindex.shape[1]
+    m = lay[5].size
+    n = z0.size
+    Np = hold.shape[0]
+    max_iterations = settings[8]
+    history = np.empty((max_iterations + 1, 7))
+    counts = np.zeros(9, np.int64)
+    projected = evaluate.limits_violation(z0, previous, lb, ub, rate) > PROJECTION_TOL
+    z = z0
+    if projected:
+        ok, z = project(z0, lim, previous, lay)
+        if not ok:
+            return NOT_PROJECTED, z0, np.nan, np.nan, 0, radius, history, counts, True, np.nan, np.nan, np.inf
+    P = np.empty((Np, F + 1, 2))
+    S = np.zeros((Np, F, 2, b) if kind != evaluate.SINGLE_INTEGRATOR else (1, 1, 2, 1))
+    evaluate.predict(z, model, P, S, np.bool_(False))
+    mu = relative_penalty * max(1.0, abs(evaluate.cost_value(z, P, model, costs)))
+    work = (np.zeros((F, b, b)), np.zeros((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
+            np.empty((F, b, b)), np.empty((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)), np.zeros(n), P, S)
+    user = (np.zeros((F, b, b)), np.zeros((m, b, b)), np.zeros(n), False)
+    end, z, J, M, its, radius = run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, settings, work,
+                                         user, radius, max_radius, history, counts, incumbent_z, incumbent_J,
+                                         methods, dual_max, row_capacity, row_nnz, row_width, deadline,
+                                         slack_factor * max(1.0, mu))
+    worst = 0.0
+    if row_capacity > 0:
+        Pz = np.empty((Np, F + 1, 2))
+        evaluate.predict(z, model, Pz, S, np.bool_(False))
+        worst = evaluate.row_violation(z, Pz, model, rows, prows, irows)[1]
+    return end, z, J, M, its, radius, history, counts, projected, mu, worst, \
+        evaluate.limits_violation(z, previous, lb, ub, rate)

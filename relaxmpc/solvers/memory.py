@@ -31,6 +31,7 @@ an address-space limit, and one just outside it).
 from __future__ import annotations
 
 from ..errors import ResourceLimitError
+from ..limits import LIMITS
 
 WORD = 8.0
 BASE = 64 * 2**20  # buffers, Python objects and the program itself at any size
@@ -68,8 +69,6 @@ def estimated_bytes(problem, family: str) -> float:
     """The estimated memory (bytes) a solve of ``problem`` by a method of ``family`` adds. When
     counts read from the terms alone already exceed the limit, that lower estimate is returned
     and the evaluation program (itself large then) is not built."""
-    from ..limits import LIMITS
-
     key = (problem.shape_key(), family)
     found = _ESTIMATES.get(key)
     if found is not None:
@@ -126,14 +125,24 @@ def relaxation_bytes(problem, relaxation: str) -> float:
 
 def check(problem, entry, route: str | None) -> None:
     """Refuse a solve whose estimated memory exceeds ``max_memory_gb``."""
-    family = family_of(entry, route)
-    refuse_above(estimated_bytes(problem, family), f"solving this problem with {entry.name!r}")
+    key = (problem.shape_key(), getattr(entry, "memory", "data"), route)
+    need = _CHECKED.get(key)  # a closed loop's samples share one estimate
+    if need is None:
+        need = estimated_bytes(problem, family_of(entry, route))
+        if need > LIMITS.max_memory_gb * 2**30:  # (perhaps the lower estimate: not kept)
+            refuse_above(need, f"solving this problem with {entry.name!r}")
+        if len(_CHECKED) > 1024:
+            _CHECKED.clear()
+        _CHECKED[key] = need
+    elif need > LIMITS.max_memory_gb * 2**30:
+        refuse_above(need, f"solving this problem with {entry.name!r}")
+
+
+_CHECKED: dict = {}  # estimated bytes by (problem shape, method family, route)
 
 
 def refuse_above(need: float, what: str) -> None:
     """Raise :class:`~relaxmpc.errors.ResourceLimitError` if ``need`` bytes exceed the limit."""
-    from ..limits import LIMITS
-
     if need > LIMITS.max_memory_gb * 2**30:
         raise ResourceLimitError("positions", f"{what} needs an estimated {need / 2**30:.3g} GiB, more than the "
                                               f"limit of {LIMITS.max_memory_gb:g} GiB (relaxmpc.set_limits or "

@@ -199,13 +199,14 @@ def _single(problem, request, z0: np.ndarray, local: bool = True, incumbent=None
     start = time.perf_counter()
     route = request.backend or default_route(problem.input_set == "norm")
     model = StructuredStep(problem, route, settings.model, settings.penalty, request.workspace)
-    z0, projected = project_start(problem, np.asarray(z0, dtype=float).reshape(-1), request.workspace)
+    z0 = np.asarray(z0, dtype=float).reshape(-1)
     v = _v_lim(problem)
     radius = settings.initial_radius or (LOCAL_RADIUS * v if local else v)
     max_radius = settings.max_radius or 2.0 * v
-    if model.can_run_compiled(request.deadline):
-        outcome = model.run_compiled(z0, settings, radius, max_radius, incumbent, request.deadline)
+    if model.can_run_compiled(request.deadline):  # the start's projection too
+        outcome, projected = model.run_compiled(z0, settings, radius, max_radius, incumbent, request.deadline)
     else:
+        z0, projected = project_start(problem, z0, request.workspace)
         outcome = trust_region.run(model, z0, settings, radius, max_radius, model._unbounded, request.deadline)
     U = outcome.z.reshape(problem.input_shape)
     status, message = outcome.status, outcome.message
@@ -227,6 +228,8 @@ def _single(problem, request, z0: np.ndarray, local: bool = True, incumbent=None
         # (the same function as the problem's own J: a test compares them), and its violation
         result.objective = float(J)
         result._verified = violation <= 1e-6 or status != "optimal"
+    # within the box and rate limits to 1e-12 absolute: within them relative to each limit too
+    result._within = model.within_limits
     return result
 
 

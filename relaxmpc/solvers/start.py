@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..evaluation.program import program_of
-from ..kernels import chain
+from ..kernels import loop
 from ..qp import BlockMatrix, StepQP, get_solver
 
-PROJECTION_TOL = 1e-12
+PROJECTION_TOL = loop.PROJECTION_TOL
 
 
 def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tuple[np.ndarray, bool]:
@@ -23,7 +23,6 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
         return z0, False
     n = prog.n
     lb, ub, rate = prog.lim
-    inc = problem.increment_matrix @ z0 - problem.increment_offset
     cones = None
     if prog.cones:
         from .step import cone_data
@@ -33,9 +32,10 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
                     prog.F * prog.nu, cones=cones)
         route = "clarabel"
     else:
-        z = _compiled_projection(prog, z0, inc)
+        z = _compiled_projection(prog, z0)
         if z is not None:
             return z, True
+        inc = problem.increment_matrix @ z0 - problem.increment_offset
         qp = StepQP(BlockMatrix.identity(prog.layout), np.zeros(n), lb - z0, ub - z0, -rate - inc, rate - inc,
                     prog.F * prog.nu)
         route = "block"
@@ -51,24 +51,9 @@ def project_start(problem, z0: np.ndarray, workspace: dict | None = None) -> tup
     return z, True
 
 
-def _compiled_projection(prog, z0: np.ndarray, inc: np.ndarray) -> np.ndarray | None:
+def _compiled_projection(prog, z0: np.ndarray) -> np.ndarray | None:
     """The box-and-rate projection by the compiled chain called directly (H = I is its own
-    factor), without the route's Python set-up (two thirds of a projection's 70 us at N = 3);
-    None when the chain declines or the clipped answer leaves the limits."""
-    lay = prog.layout
-    if prog.projection_work is None:
-        F, b, m = lay.n_followers, lay.block, lay.n_off
-        eye = np.ascontiguousarray(np.broadcast_to(np.eye(b), (F, b, b)))
-        prog.projection_work = (eye, np.zeros((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
-                                np.empty((F, b, b)), np.empty((m, b, b)), np.zeros(2 * prog.n, np.int8),
-                                np.zeros(prog.n), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0),
-                                np.zeros(0, np.int8))
-    eye, zero, rdiag, roff, kdiag, koff, act, g, rind, ridx, rdat, ract = prog.projection_work
-    lb, ub, rate = prog.lim
-    path, step, *_ = chain.step_qp(eye, zero, eye, zero, prog.lay, g, lb - z0, ub - z0, -rate - inc, rate - inc,
-                                   prog.F * prog.nu, rind, ridx, rdat, rdat, act, ract, False, rdiag, roff,
-                                   kdiag, koff, 7, chain.DUAL_MAX_VARS, False, np.inf, 0.0)
-    if path == chain.FAILED:
-        return None
-    z = np.clip(z0 + step, lb, ub)
-    return z if prog.limits_violation(z) <= PROJECTION_TOL else None
+    factor, ``relaxmpc.kernels.loop.project``), without the route's Python set-up; None when the
+    chain declines or the clipped answer leaves the limits."""
+    ok, z = loop.project(z0, prog.lim, prog.previous, prog.lay)
+    return z if ok else None

@@ -31,6 +31,7 @@ from ..qp import BlockMatrix, StepQP, get_solver
 from ..qp.form import SLACK_CURVATURE
 from ..qp.routes import ROUTES
 from . import trust_region
+from .start import project_start
 from .trust_region import Step
 
 CURVATURE = {"gauss-newton": GAUSS_NEWTON, "convexified": CONVEXIFIED, "newton": NEWTON}
@@ -38,6 +39,7 @@ ROUNDING_TOL = loop.ROUNDING_TOL
 DOMINATED = ("dominated", "stopped: this start cannot end below a better start's value")
 PATH_KEYS = ("closed_form_steps", "active_set_steps", "dual_steps", "interior_polished_steps", "interior_steps",
              "penalty_steps")
+PATH_ROUTES = ("block-activeset", "block-activeset", "block-dual", "block-ipm", "block-ipm", "block-ipm")  # by path
 
 
 def cone_data(program, z: np.ndarray):
@@ -79,6 +81,7 @@ class StructuredStep:
         self.last_route = ""
         self.compiled_iterations = 0
         self.path_counts = np.zeros(9, dtype=np.int64)
+        self.within_limits = False  # the end point checked within the input limits to rounding, compiled
         self._solver = None
         self._work = None
         jit.announce("scp", "the SCP kernels", "1-2 minutes of CPU")
@@ -255,32 +258,27 @@ class StructuredStep:
 
     def run_compiled(self, z0, settings, radius: float, max_radius: float, incumbent=None,
                      deadline: float = np.inf):
-        """The iteration in one compiled call (``relaxmpc.kernels.loop.run_loop``) from z0
-        (within the input limits) until ``deadline`` (``time.perf_counter`` seconds); where it
+        """``(outcome, projected)``: the iteration in one compiled call
+        (``relaxmpc.kernels.loop.solve_from``) from z0, first projected onto the input limits when
+        outside them (``projected``), until ``deadline`` (``time.perf_counter`` seconds); where it
         hands over, :func:`~relaxmpc.solvers.trust_region.run` continues from that point with this
         step model."""
         prog = self.program
-        lay = prog.layout
         z0 = np.ascontiguousarray(z0, dtype=float).reshape(-1)
-        J0, _ = prog.compiled_values(z0)
-        self.mu = self.relative_penalty * max(1.0, abs(J0))  # as start() sets it
-        F, b, m = lay.n_followers, lay.block, lay.n_off
-        work = (np.zeros((F, b, b)), np.zeros((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
-                np.empty((F, b, b)), np.empty((m, b, b)), np.empty((F, b, b)), np.empty((m, b, b)),
-                np.zeros(prog.n), prog.new_positions(), prog.new_sensitivities())
-        user = self._buffers()[4]
-        history = np.empty((settings.max_iterations + 1, 7))
-        counts = np.zeros(9, dtype=np.int64)
         tr = (float(settings.min_radius), float(settings.rho0), float(settings.rho1), float(settings.rho2),
               float(settings.shrink), float(settings.grow), float(settings.tol_decrease), float(settings.tol_step),
               int(settings.max_iterations))
         inc_z, inc_J = incumbent if incumbent is not None else (z0, np.inf)
-        end, z, J, M, its, radius = loop.run_loop(
-            z0, prog.model, prog.costs, prog.rows, prog.prows, prog.irows, prog.lim, prog.lay, self.curvature,
-            float(self.mu), tr, work, user, float(radius), float(max_radius), history, counts,
-            np.ascontiguousarray(inc_z, dtype=float), float(inc_J), self.route_entry.methods, chain.DUAL_MAX_VARS,
-            prog.n_compiled_rows, prog.row_nnz, prog.row_width, float(deadline),
-            float(SLACK_CURVATURE * max(1.0, self.mu)))
+        inc_z = np.ascontiguousarray(inc_z, dtype=float)
+        args = (prog.model, prog.costs, prog.rows, prog.prows, prog.irows, prog.lim, prog.lay, self.curvature,
+                float(self.relative_penalty), float(SLACK_CURVATURE), tr, float(radius), float(max_radius), inc_z,
+                float(inc_J), self.route_entry.methods, chain.DUAL_MAX_VARS, prog.n_compiled_rows, prog.row_nnz,
+                prog.row_width, float(deadline))
+        end, z, J, M, its, radius, history, counts, projected, mu, worst, excess = loop.solve_from(z0, *args)
+        if end == loop.NOT_PROJECTED:  # the projection by another route, then the same call
+            z0, projected = project_start(self.problem, z0, self.workspace)
+            end, z, J, M, its, radius, history, counts, _, mu, worst, excess = loop.solve_from(z0, *args)
+        self.mu = mu
         self._count_compiled(counts, its)
         records = [trust_region.record(int(h[0]), h[1], h[4], h[5], h[2], h[3], h[6] > 0.5)
                    for h in history[:its + 1].tolist()]
@@ -294,23 +292,25 @@ class StructuredStep:
             for h in outcome.history[1:]:
                 h["iteration"] += its
             outcome.history = records + outcome.history[1:]
-            return outcome
+            return outcome, projected
         status, message = {loop.CONVERGED: trust_region.CONVERGED, loop.COLLAPSED: trust_region.COLLAPSED,
                            loop.ITERATION_LIMIT: trust_region.unfinished(settings), loop.DOMINATED: DOMINATED,
                            loop.TIME_LIMIT: trust_region.timed_out(settings)}[end]
-        self.current = Settled(z, float(J), prog.compiled_values(z)[1] if prog.n_compiled_rows else 0.0, float(M))
-        return trust_region.LoopOutcome(z, float(M), status, message, records, 0, 0.0, True, objective=float(J))
+        self.current = Settled(z, float(J), float(worst), float(M))
+        self.within_limits = excess <= ROUNDING_TOL
+        return trust_region.LoopOutcome(z, float(M), status, message, records, 0, 0.0, True, objective=float(J)), \
+            projected
 
     def _count_compiled(self, counts, its: int) -> None:
         """Add one compiled run's steps per path (and so per block route) to the statistics."""
         self.path_counts += counts
         self.compiled_iterations += its
-        for path, route in ((0, "block-activeset"), (1, "block-activeset"), (2, "block-dual"), (3, "block-ipm"),
-                            (4, "block-ipm"), (5, "block-ipm")):
-            if counts[path]:
-                self.route_steps[route] = self.route_steps.get(route, 0) + int(counts[path])
+        steps = counts.tolist()
+        for path, route in enumerate(PATH_ROUTES):
+            if steps[path]:
+                self.route_steps[route] = self.route_steps.get(route, 0) + steps[path]
                 self.last_route = route
-        self.model_counts["convexified"] += int(counts[8])
+        self.model_counts["convexified"] += steps[8]
 
     def _unbounded(self, z) -> float:
         lim = self.program.problem.input_limits
