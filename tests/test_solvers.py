@@ -223,3 +223,25 @@ def test_a_norm_set_solve_does_not_depend_on_what_the_process_solved_before():
     after = rm.solve(target, method="scp-local")
     assert alone.status == after.status == "optimal" and alone.solver == "clarabel"
     assert after.objective == alone.objective and np.array_equal(after.inputs, alone.inputs)
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_compiled_loop_takes_the_python_loops_iterates_and_models(seed, monkeypatch):
+    """The compiled iteration (relaxmpc.kernels.loop) against the same rules run from Python
+    (trust_region.run over StructuredStep): the same accepted objectives, step counts and model
+    choices (Newton, damped, convexified) per solve."""
+    from relaxmpc.solvers.step import StructuredStep
+
+    problem = random_problem("distance", seed, n_robots=4, initial_guess=None)
+    compiled = rm.solve(problem, method="scp-local")
+    monkeypatch.setattr(StructuredStep, "can_run_compiled", lambda self, deadline=np.inf: False)
+    python = rm.solve(problem, method="scp-local")
+    assert compiled.stats["compiled_iterations"] == compiled.iterations > 0
+    assert python.stats["compiled_iterations"] == 0 and python.iterations == compiled.iterations
+    a = [h["objective"] for h in compiled.history]
+    b = [h["objective"] for h in python.history]
+    assert a == pytest.approx(b, rel=1e-10, abs=1e-12)
+    for key in ("newton_steps", "damped_steps", "convexified_steps"):
+        assert compiled.stats[key] == python.stats[key], key
+    assert sum(compiled.stats[k] for k in ("newton_steps", "damped_steps", "convexified_steps")) == \
+        compiled.iterations

@@ -34,6 +34,7 @@ EXTEND_MAX = 8.0
 BASIN = 1e-3  # an iterate this close (inf-norm) to a better start's solution is in its basin
 LOCAL_RATIO = 0.1  # |rho - 1| below this: the model is accurate at the iterate (the Newton regime)
 CONVERGED, COLLAPSED, ITERATION_LIMIT, HANDOVER, DOMINATED, TIME_LIMIT = 0, 1, 2, 3, 4, 5
+COUNTS = 11  # run_loop's counts: steps per chain path (6), face solves, interior-point iterations, models
 NOT_PROJECTED = 6  # solve_from: the start's projection onto the input limits needs the Python route
 PROJECTION_TOL = 1e-12  # a start within the limits to this is used as it is
 
@@ -173,10 +174,11 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
     tol_decrease, tol_step, max_iterations)``; ``work = (diag, off, fdiag, foff, rdiag, roff, kdiag,
     koff, g, P, S)``; ``user`` the (empty) user-part addend of :func:`choose_model`. ``history``
     (max_iterations + 1, 7) receives (iteration, merit, predicted,
-    actual, radius, step, accepted) rows; ``counts`` (9) the steps per path of
-    :func:`~relaxmpc.kernels.chain.step_qp` (6), face solves, interior-point iterations and
-    convexified models; ``slack_curvature`` the soft rows' slack curvature ε (the step QP's,
-    :attr:`relaxmpc.qp.StepQP.slack_curvature` at the penalty mu).
+    actual, radius, step, accepted) rows; ``counts`` (``COUNTS``) the steps per path of
+    :func:`~relaxmpc.kernels.chain.step_qp` (6), face solves, interior-point iterations, and the
+    models chosen: convexified (or the model asked for), Newton, damped; ``slack_curvature``
+    the soft rows' slack curvature ε (the step QP's, :attr:`relaxmpc.qp.StepQP.slack_curvature`
+    at the penalty mu).
 
     End state HANDOVER: the next step needs the Python loop (module docstring); DOMINATED
     (multi-start, with an incumbent solution ``incumbent_z`` of value ``incumbent_J``; ``inf``
@@ -220,8 +222,7 @@ def run_loop(z, model, costs, rows, prows, irows, lim, lay, curvature, mu, setti
         definite, kind = choose_model(z, P, S, model, costs, lay, lim, curvature, diag, off, g, fdiag, foff, user)
         if not definite:
             return HANDOVER, z, J, M, it - 1, radius
-        if kind == 2:
-            counts[8] += 1
+        counts[8 if kind == 2 else (10 if kind == 1 else 9)] += 1  # the model: convexified, Newton, damped
         # the rows by constraint generation: the step QP with the rows active in the previous QP
         # and those violated at z; the rows its solution violates (evaluated without building
         # them, through the predicted displacement) join, until it violates none
@@ -407,7 +408,7 @@ def solve_from(z0, model, costs, rows, prows, irows, lim, lay, curvature, relati
     Np = hold.shape[0]
     max_iterations = settings[8]
     history = np.empty((max_iterations + 1, 7))
-    counts = np.zeros(9, np.int64)
+    counts = np.zeros(COUNTS, np.int64)
     projected = evaluate.limits_violation(z0, previous, lb, ub, rate) > PROJECTION_TOL
     z = z0
     if projected:

@@ -80,7 +80,7 @@ class StructuredStep:
         self.route_steps: dict = {}
         self.last_route = ""
         self.compiled_iterations = 0
-        self.path_counts = np.zeros(9, dtype=np.int64)
+        self.path_counts = np.zeros(loop.COUNTS, dtype=np.int64)
         self.within_limits = False  # the end point checked within the input limits to rounding, compiled
         self._solver = None
         self._work = None
@@ -310,7 +310,8 @@ class StructuredStep:
             if steps[path]:
                 self.route_steps[route] = self.route_steps.get(route, 0) + steps[path]
                 self.last_route = route
-        self.model_counts["convexified"] += steps[8]
+        for key, k in (("convexified", 8), ("newton", 9), ("damped", 10)):
+            self.model_counts[key] += steps[k]
 
     def _unbounded(self, z) -> float:
         lim = self.program.problem.input_limits
