@@ -11,6 +11,11 @@ limits beyond rounding) the loop hands over: the Python loop continues from that
 route's fallback.
 A finite deadline (the clock of ``time.perf_counter``) is checked before every iteration, as the
 Python loop does, so a time limit does not send the solve to the slower loop.
+
+:func:`solve_from` is a whole single-start solve in one call: the start's projection onto the
+input limits (:func:`project`), the penalty at the start, the buffers, :func:`run_loop` and the end
+point's checks. Done from Python around the loop, these cost about as much as the loop at N = 3
+(130 us against 150-230 us for the paper's states; 48 us remain around the one call).
 """
 
 from __future__ import annotations

@@ -278,6 +278,8 @@ class StructuredStep:
         if end == loop.NOT_PROJECTED:  # the projection by another route, then the same call
             z0, projected = project_start(self.problem, z0, self.workspace)
             end, z, J, M, its, radius, history, counts, _, mu, worst, excess = loop.solve_from(z0, *args)
+            if end == loop.NOT_PROJECTED:  # a start the compiled check still finds outside: the Python loop
+                return trust_region.run(self, z0, settings, radius, max_radius, self._unbounded, deadline), projected
         self.mu = mu
         self._count_compiled(counts, its)
         records = [trust_region.record(int(h[0]), h[1], h[4], h[5], h[2], h[3], h[6] > 0.5)
