@@ -432,9 +432,8 @@ def solve_from(z0, model, costs, rows, prows, irows, lim, lay, curvature, relati
                                          methods, dual_max, row_capacity, row_nnz, row_width, deadline,
                                          slack_factor * max(1.0, mu))
     worst = 0.0
-    if row_capacity > 0:
-        Pz = np.empty((Np, F + 1, 2))
-        evaluate.predict(z, model, Pz, S, np.bool_(False))
-        worst = evaluate.row_violation(z, Pz, model, rows, prows, irows)[1]
+    if row_capacity > 0:  # (the loop's positions buffer, free again)
+        evaluate.predict(z, model, P, S, np.bool_(False))
+        worst = evaluate.row_violation(z, P, model, rows, prows, irows)[1]
     return end, z, J, M, its, radius, history, counts, projected, mu, worst, \
         evaluate.limits_violation(z, previous, lb, ub, rate)

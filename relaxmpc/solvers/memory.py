@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from ..errors import ResourceLimitError
 from ..limits import LIMITS
+from ..qp.routes import ROUTES
 
 WORD = 8.0
 BASE = 64 * 2**20  # buffers, Python objects and the program itself at any size
@@ -105,8 +106,6 @@ def family_of(entry, route: str | None) -> str:
     """The memory family of a method entry with a QP route (``None``: its default)."""
     family = getattr(entry, "memory", "data")
     if family == "structured" and route is not None:
-        from ..qp.routes import ROUTES
-
         if route.startswith("cvxpy"):
             return "cvxpy"
         if not ROUTES[route].compiled and route != "block":
@@ -125,20 +124,7 @@ def relaxation_bytes(problem, relaxation: str) -> float:
 
 def check(problem, entry, route: str | None) -> None:
     """Refuse a solve whose estimated memory exceeds ``max_memory_gb``."""
-    key = (problem.shape_key(), getattr(entry, "memory", "data"), route)
-    need = _CHECKED.get(key)  # a closed loop's samples share one estimate
-    if need is None:
-        need = estimated_bytes(problem, family_of(entry, route))
-        if need > LIMITS.max_memory_gb * 2**30:  # (perhaps the lower estimate: not kept)
-            refuse_above(need, f"solving this problem with {entry.name!r}")
-        if len(_CHECKED) > 1024:
-            _CHECKED.clear()
-        _CHECKED[key] = need
-    elif need > LIMITS.max_memory_gb * 2**30:
-        refuse_above(need, f"solving this problem with {entry.name!r}")
-
-
-_CHECKED: dict = {}  # estimated bytes by (problem shape, method family, route)
+    refuse_above(estimated_bytes(problem, family_of(entry, route)), f"solving this problem with {entry.name!r}")
 
 
 def refuse_above(need: float, what: str) -> None:
