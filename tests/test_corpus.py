@@ -121,3 +121,54 @@ def test_the_chain_solves_the_tiny_corpus_penalty_qps_itself():
     rows = solve_all(corpus, ["block"], kkt_max_vars=200)
     assert all(r["solved_by"] in MEMBERS for r in rows), [r["solved_by"] for r in rows]
     assert all(abs(r["objective_gap"]) <= 1e-6 and r["kkt"] <= 1e-8 for r in rows)
+
+
+def test_the_interior_point_route_solves_large_penalty_qps_exactly():
+    """The penalty QPs of real runs whose soft rows are violated at δ = 0 (bearing cone and minimum
+    distance on transient fleets of N = 20, seed 7: μ grows to 1e4-1e7 on the infeasible states,
+    and trust regions shrink to 1e-5): the interior-point route alone (its iterates polished as it
+    goes, its Newton steps refined) solves every one, at Clarabel's optimum and a KKT residual of
+    1e-8 computed from the answer alone. Before, 7 of 46 ended off Clarabel's optimum."""
+    import numpy as np
+
+    from relaxmpc.studies.corpus import record
+    from relaxmpc.studies.extended import extend
+    from relaxmpc.studies.transient import transient_instances
+
+    corpus = []
+    for _, problem in transient_instances((20,), seed=7, per_size=4):
+        for name in ("bearing-cone", "minimum-distance"):
+            corpus += [c for c in record(extend(problem, name), "transient", name)
+                       if c.qp.soft and c.qp.n_rows and np.any(c.qp.upper < 0)]
+    assert len(corpus) >= 30
+    assert max(c.qp.penalty for c in corpus) >= 1e4
+    rows = solve_all(corpus, ["block-ipm"], kkt_max_vars=400)
+    assert all(r["solved_by"] == "block-ipm" for r in rows), [r["status"] for r in rows]
+    assert all(abs(r["objective_gap"]) <= 1e-6 and r["kkt"] <= 1e-8 for r in rows), \
+        [(r["objective_gap"], r["kkt"]) for r in rows]
+
+
+def test_a_library_route_answers_a_new_run_as_a_fresh_solver_does():
+    """PIQP's update in place keeps the previous data's scaling (its answers differed from a fresh
+    solver's at 1e-12, and so did whole SCP runs after an earlier one); ``reset`` (called at each
+    run's start) makes the next QP's answer a fresh solver's, bit for bit."""
+    import dataclasses
+
+    import numpy as np
+
+    from relaxmpc.qp.piqp_ import DENSE_MAX_VARS
+    from relaxmpc.qp.routes import ROUTES
+    from relaxmpc.studies.corpus import record
+    from relaxmpc.studies.transient import transient_instances
+
+    _, problem = next(iter(transient_instances((20,), seed=7, per_size=1)))
+    qps = [dataclasses.replace(c.qp, origin=None, factor=None) for c in record(problem, "transient", "plain")]
+    first, second = qps[0], qps[1]
+    assert first.n == second.n > DENSE_MAX_VARS  # PIQP's sparse interface, updated in place
+    used = ROUTES["piqp"].factory()
+    used.solve(first)
+    used.solve(second)  # updated in place (PIQP 0.7: 1.7e-12 from a fresh solver's answer)
+    used.reset()
+    again = used.solve(second).z
+    fresh = ROUTES["piqp"].factory().solve(second).z
+    assert np.array_equal(again, fresh)

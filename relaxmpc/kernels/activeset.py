@@ -257,16 +257,27 @@ def face_step(diag, off, lay, g, lo, hi, dlo, dhi, act, width, rind, ridx, rdat,
     if not blocks.cholesky(rdiag, roff, colptr, rows, slot, size, np.bool_(False)):
         return -1, step, np.zeros(2 * n), rmult
     blocks.solve(rdiag, roff, colptr, rows, size, rhs)
-    # active general rows: Schur complement on the reduced factor
+    # active general rows: Schur complement on the reduced factor; a row whose inputs the working
+    # set fixes all (a trust region's box active everywhere) has its value fixed, no multiplier of
+    # its own (the bounds' carry it) and is only checked, as an inactive row is
     nw = 0
+    pinned = np.zeros(nr, np.bool_)
     for r in range(nr):
         if ract[r] != 0:
-            nw += 1
+            free = False
+            for t in range(rind[r], rind[r + 1]):
+                if rep[ridx[t]] >= 0 and rdat[t] != 0.0:
+                    free = True
+                    break
+            if free:
+                nw += 1
+            else:
+                pinned[r] = True
     wrow = np.empty(nw, np.int64)
     if nw > 0:
         q = 0
         for r in range(nr):
-            if ract[r] != 0:
+            if ract[r] != 0 and not pinned[r]:
                 wrow[q] = r
                 q += 1
         Y = np.zeros((nw, F, b))
@@ -345,7 +356,7 @@ def face_step(diag, off, lay, g, lo, hi, dlo, dhi, act, width, rind, ridx, rdat,
         if d > dhi[i] + tol or d < dlo[i] - tol:
             optimal = False
     for r in range(nr):
-        if ract[r] == 0 and row_value(r, step, rind, ridx, rdat) > ru[r] + tol * max(1.0, abs(ru[r])):
+        if (ract[r] == 0 or pinned[r]) and row_value(r, step, rind, ridx, rdat) > ru[r] + tol * max(1.0, abs(ru[r])):
             optimal = False
     return (1 if optimal else 0), step, mult, rmult
 

@@ -18,8 +18,9 @@ In order (each tried only when the ones before fail and its bit is in ``methods`
   else, when the hard QP has no solution the penalty QP shares (infeasible, or a row's multiplier
   above μ), the same from the rows violated at δ = 0 guessed violated (ACTIVE_SET), the dual
   method on its elastic form, slacks as variables (DUAL, up to ``dual_max`` variables and rows),
-  and PENALTY: the interior-point method on the soft rows, then the exact solution from its
-  classification (:func:`polish_soft`);
+  and PENALTY: the interior-point method on the soft rows to the tight tolerance, each iterate
+  from the loose one on polished to the exact solution its classification points to
+  (:func:`relaxmpc.kernels.soft.polish_soft`) until one is;
 * FAILED: none of these (the caller solves the QP another way).
 """
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from . import activeset, blocks, dual, interior
 from .jit import njit
+from .soft import polish_soft, subset
 
 CLOSED_FORM, ACTIVE_SET, DUAL, INTERIOR_POLISHED, INTERIOR, PENALTY, FAILED = 0, 1, 2, 3, 4, 5, 6
 PATHS = ("closed_form", "active_set", "dual", "interior_polished", "interior", "penalty")
@@ -36,7 +38,6 @@ USE_ACTIVE_SET, USE_DUAL, USE_INTERIOR = 1, 2, 4
 FEASIBILITY_TOL = 1e-12  # the unconstrained minimizer is the QP's solution within this
 SMALL_CORRECTIONS = 2  # corrections of a predicted set before the dual method takes over
 POLISH_CORRECTIONS = 3
-SOFT_ROUNDS = 6  # classification changes and re-linearizations of the penalty QP's polish
 DUAL_MAX_VARS = 64
 GENERATION_ROUNDS = 12  # constraint-generation rounds for the general rows
 INTERIOR_MAX_ROWS = 128  # general rows the interior-point method takes in the chain ...
@@ -78,35 +79,6 @@ def factor(diag, off, fdiag, foff, lay):
 
 
 @njit
-def _subset(rind, ridx, rdat, ru, keep):
-    """The rows marked in ``keep`` as their own CSR, and their indices."""
-    nr = ru.size
-    count, nnz = 0, 0
-    for r in range(nr):
-        if keep[r]:
-            count += 1
-            nnz += rind[r + 1] - rind[r]
-    sind = np.zeros(count + 1, np.int64)
-    sidx = np.empty(nnz, np.int64)
-    sdat = np.empty(nnz)
-    su = np.empty(count)
-    index = np.empty(count, np.int64)
-    q, t = 0, 0
-    for r in range(nr):
-        if not keep[r]:
-            continue
-        for s in range(rind[r], rind[r + 1]):
-            sidx[t] = ridx[s]
-            sdat[t] = rdat[s]
-            t += 1
-        sind[q + 1] = t
-        su[q] = ru[r]
-        index[q] = r
-        q += 1
-    return sind, sidx, sdat, su, index
-
-
-@njit
 def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, has_act,
             rdiag, roff, kdiag, koff, methods, dual_max, generate, penalty, eps):
     """``(path, step, act, ract, row multipliers, face solves, interior-point iterations)``
@@ -132,7 +104,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
     for i in range(n):
         scale = max(scale, abs(g[i]))
     for _ in range(GENERATION_ROUNDS):
-        sind, sidx, sdat, su, index = _subset(rind, ridx, rdat, ru, keep)
+        sind, sidx, sdat, su, index = subset(rind, ridx, rdat, ru, keep)
         sact = np.empty(su.size, np.int8)
         for q in range(su.size):
             sact[q] = ract[index[q]]
@@ -156,7 +128,11 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
                 ract_out[index[q]] = sract[q]
                 rmult[index[q]] = srm[q]
             return path, step, act2, ract_out, rmult, faces, its
+        # the next round starts from this one's working set and classification of its rows
         act, has_act = act2, np.bool_(path != CLOSED_FORM)
+        ract = ract.copy()
+        for q in range(su.size):
+            ract[index[q]] = sract[q]
     return FAILED, np.zeros(n), act, ract, np.zeros(nr), faces, its
 
 
@@ -217,18 +193,15 @@ def _step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx
             return DUAL, step2, act3, ract3, rm3, faces, its
     if not _interior_takes(methods, nr):
         return FAILED, step, act, ract, rmult, faces, its
-    for tol in (interior.LOOSE, interior.TIGHT):
-        status, xi, guess, rguess, more = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
-                                                            rdat, ru, kdiag, koff, tol,
-                                                            np.int64(interior.MAX_ITERATIONS), penalty, eps)
-        its += more
-        if status != 1 and status != 2:
-            continue
-        ok, step2, act3, ract3, rm3, f = polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru,
-                                                     guess, rguess, rdiag, roff, penalty, eps, xi)
-        faces += f
-        if ok:
-            return PENALTY, step2, act3, ract3, rm3, faces, its
+    # one run to the tight tolerance, every iterate from the loose one on polished until one is exact
+    status, xi, guess, rguess, more, rm3, f = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
+                                                                rdat, ru, kdiag, koff, interior.TIGHT,
+                                                                np.int64(interior.MAX_ITERATIONS), penalty, eps, rdiag,
+                                                                roff, np.bool_(True))
+    its += more
+    faces += f
+    if status == interior.POLISHED:
+        return PENALTY, xi, guess, rguess, rm3, faces, its
     return FAILED, step, act, ract, rmult, faces, its
 
 
@@ -308,93 +281,6 @@ def _elastic_dual(fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat
         elif flags[4 * na + q]:
             ract[q] = 1
     return True, x[:n].copy(), act, ract, rmult
-
-
-@njit
-def polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, act, ract, rdiag, roff, penalty, eps,
-                x):
-    """The penalty QP's exact solution from a classification of its soft rows (``ract``: 0
-    inactive, 1 active, ``interior.VIOLATED``; an interior-point point's or the previous QP's)
-    near ``x``: the violated rows' cost ``μ r + ½ ε r²`` enters the gradient linearly at x's
-    violation, the others stay hard rows of a QP solved from the predicted working set. The
-    penalty QP's optimality conditions are that the hard rows' multipliers are at most μ and the
-    violated rows are not satisfied strictly; a row breaking them changes class (active to
-    violated, violated to active) and the QP is solved again, as is a step whose linearization
-    point moved (until ε times the move is at rounding level), at most ``SOFT_ROUNDS`` times.
-    ``(ok, step, act, ract, row multipliers, face solves)``; ract marks the violated rows
-    ``interior.VIOLATED``."""
-    n = g.size
-    nr = ru.size
-    ract = ract.copy()
-    x = x.copy()
-    faces = 0
-    for _ in range(SOFT_ROUNDS):
-        keep = np.empty(nr, np.bool_)
-        g2 = g.copy()
-        for r in range(nr):
-            keep[r] = ract[r] != interior.VIOLATED
-            if not keep[r]:
-                excess = max(0.0, activeset.row_value(r, x, rind, ridx, rdat) - ru[r])
-                coef = penalty + eps * excess
-                for t in range(rind[r], rind[r + 1]):
-                    g2[ridx[t]] += coef * rdat[t]
-        sind, sidx, sdat, su, index = _subset(rind, ridx, rdat, ru, keep)
-        sract = np.empty(su.size, np.int8)
-        for q in range(su.size):
-            sract[q] = ract[index[q]]
-        # the active-set method's tolerances are relative to the gradient, which the violated
-        # rows' μ can inflate by orders of magnitude: the objective is scaled back to g's size
-        # (the same solution, the multipliers scaled by the same factor)
-        grow = 1.0
-        for i in range(n):
-            grow = max(grow, abs(g2[i]))
-        base = 1.0
-        for i in range(n):
-            base = max(base, abs(g[i]))
-        grow /= base
-        if grow > 1.0:
-            ok, step, act2, sract2, srm, f = activeset.solve_predicted(
-                diag / grow, off / grow, lay, g2 / grow, lo, hi, dlo, dhi, act, width, sind, sidx, sdat, su, sract,
-                rdiag, roff, np.int64(activeset.CORRECTIONS), np.bool_(False))
-            srm *= grow
-        else:
-            ok, step, act2, sract2, srm, f = activeset.solve_predicted(
-                diag, off, lay, g2, lo, hi, dlo, dhi, act, width, sind, sidx, sdat, su, sract, rdiag, roff,
-                np.int64(activeset.CORRECTIONS), np.bool_(False))
-        faces += f
-        if not ok:
-            return False, step, act2, np.zeros(nr, np.int8), np.zeros(nr), faces
-        scale = 1.0
-        for i in range(n):
-            scale = max(scale, abs(g2[i]))
-        changed = False
-        rmult = np.zeros(nr)
-        for q in range(su.size):
-            r = index[q]
-            if srm[q] > penalty * (1.0 + 1e-9):  # the row is worth more than its penalty: violated
-                ract[r] = interior.VIOLATED
-                changed = True
-            else:
-                ract[r] = sract2[q]
-                rmult[r] = srm[q]
-        for r in range(nr):
-            if not keep[r]:
-                if activeset.row_value(r, step, rind, ridx, rdat) < ru[r] - activeset.PRIMAL_TOL * scale * \
-                        max(1.0, abs(ru[r])):  # satisfied strictly: its slack is zero, the row active
-                    ract[r] = 1
-                    changed = True
-                else:
-                    rmult[r] = penalty
-        moved = 0.0
-        size = 1.0
-        for i in range(n):
-            moved = max(moved, abs(step[i] - x[i]))
-            size = max(size, abs(step[i]))
-        x = step
-        act = act2
-        if not changed and moved * eps <= 1e-14 * size * max(1.0, penalty):
-            return True, step, act2, ract, rmult, faces
-    return False, x, act, np.zeros(nr, np.int8), np.zeros(nr), faces
 
 
 @njit
@@ -484,9 +370,10 @@ def _hard_step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind,
     iterations = 0
     if with_interior and _interior_takes(methods, nr):
         for tol in (interior.LOOSE, interior.TIGHT):
-            status, xi, guess, rguess, its = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind,
-                                                               ridx, rdat, ru, kdiag, koff, tol,
-                                                               np.int64(interior.MAX_ITERATIONS), np.inf, 0.0)
+            status, xi, guess, rguess, its, _, _ = interior.solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width,
+                                                                     rind, ridx, rdat, ru, kdiag, koff, tol,
+                                                                     np.int64(interior.MAX_ITERATIONS), np.inf, 0.0,
+                                                                     rdiag, roff, np.bool_(False))
             iterations += its
             if status != 1 and status != 2:
                 continue

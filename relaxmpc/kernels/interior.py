@@ -27,12 +27,14 @@ import numpy as np
 from . import blocks
 from .activeset import _small_cholesky, _small_solve, one_sided_rows
 from .jit import njit
+from .soft import VIOLATED, polish_soft
 
 TOL = 1e-9  # residuals and complementarity, relative to the data's scale
 MAX_ITERATIONS = 60
 STALL = 1e-7  # below this error, three iterations without halving it end the method (rounding level)
 LOOSE, TIGHT = 1e-6, 1e-9  # the tolerances of the polished and the plain solution
-VIOLATED = 2  # ract of a soft row whose slack is positive at the solution (1: active, 0: inactive)
+REFINEMENTS = 3  # iterative refinements of a soft QP's Newton step
+POLISHED = 3  # status: a soft QP's exact solution, polished from an iterate's classification
 
 
 @njit
@@ -54,15 +56,113 @@ def _max_step(s, ds, fraction):
 
 
 @njit
+def _solve_reduced(kdiag, koff, colptr, rows, size, rhs, ng, rindex, first_general, rind, ridx, rdat, block_of,
+                   local_of, M, cw, Y):
+    """``rhs <- (K + CᵀΣC)⁻¹ rhs`` from K's block factor and the Woodbury data (Y = K⁻¹Cᵀ, M's factor)."""
+    F, b = rhs.shape[0], rhs.shape[1]
+    blocks.solve(kdiag, koff, colptr, rows, size, rhs)
+    if ng > 0:
+        for p in range(ng):
+            row = rindex[first_general + p]
+            acc = 0.0
+            for t in range(rind[row], rind[row + 1]):
+                c = ridx[t]
+                acc += rdat[t] * rhs[block_of[c], local_of[c]]
+            cw[p] = acc
+        _small_solve(M, ng, cw)
+        for p in range(ng):
+            for k in range(F):
+                for l in range(b):
+                    rhs[k, l] -= cw[p] * Y[p, k, l]
+
+
+@njit
+def _refine(diag, off, colptr, rows, structural, zindex, aind, aidx, adat, sig, m, target, dx, work, kdiag, koff,
+            size, ng, rindex, first_general, rind, ridx, rdat, block_of, local_of, M, cw, Y, xb, Hx):
+    """One step of iterative refinement of ``(H + AᵀΣA) dx = target``: the residual, computed
+    from H and the rows themselves, solved with the same factor and added to dx. Whether it
+    changed dx (False: the residual is at rounding level)."""
+    F, b = target.shape[0], target.shape[1]
+    for k in range(F):
+        for l in range(b):
+            xb[k, l] = dx[zindex[k, l]]
+    blocks.product(diag, off, colptr, rows, structural, xb, Hx)
+    n = dx.size
+    flat = np.zeros(n)
+    for r in range(m):
+        v = 0.0
+        for t in range(aind[r], aind[r + 1]):
+            v += adat[t] * dx[aidx[t]]
+        v *= sig[r]
+        for t in range(aind[r], aind[r + 1]):
+            flat[aidx[t]] += v * adat[t]
+    big, worst = 0.0, 0.0
+    for k in range(F):
+        for l in range(b):
+            i = zindex[k, l]
+            work[k, l] = target[k, l] - Hx[k, l] - flat[i]
+            worst = max(worst, abs(work[k, l]))
+            big = max(big, abs(target[k, l]), abs(Hx[k, l]))
+    if worst <= 1e-14 * big:
+        return False
+    _solve_reduced(kdiag, koff, colptr, rows, size, work, ng, rindex, first_general, rind, ridx, rdat, block_of,
+                   local_of, M, cw, Y)
+    for k in range(F):
+        for l in range(b):
+            dx[zindex[k, l]] += work[k, l]
+    return True
+
+
+@njit
+def _classify(m, first_general, soft, penalty, s, y, st, w, rkind, rindex, n, act, ract, unit, scale_c):
+    """Mark in ``act``, ``ract`` the rows whose slack is below their multiplier (the active set the
+    iterate points to) and the soft rows whose t is above its multiplier over ``max(1, penalty)``
+    (``VIOLATED``). Soft rows: each slack in its row's units (``unit``: the bound's interval, or
+    the row's reach over the box) against its multiplier on g's scale ``scale_c`` (and t's
+    multiplier as a fraction of μ), so that neither a small trust region nor a large μ decides."""
+    act[:] = 0
+    ract[:] = 0
+    for r in range(m):
+        # t against its multiplier w as a fraction of the penalty (w in [0, μ]; unscaled, a
+        # large μ hid positive slacks behind multipliers still far from zero at the loose tolerance)
+        if r >= first_general and soft and st[r - first_general] * max(1.0, penalty) > \
+                w[r - first_general] * (unit[r] if soft else 1.0):
+            ract[rindex[r]] = VIOLATED
+        elif (s[r] * scale_c < y[r] * unit[r]) if soft else (s[r] < y[r]):
+            kind, i = rkind[r], rindex[r]
+            if kind == 4:
+                ract[i] = 1
+            elif kind == 0:
+                act[i] = -1
+            elif kind == 1:
+                act[i] = 1
+            elif kind == 2:
+                act[n + i] = -1
+            else:
+                act[n + i] = 1
+
+
+@njit
 def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, kdiag, koff, tol, max_iterations,
-             penalty, eps):
-    """Returns ``(status, δ, act, ract, iterations)``: status 1 solved to ``tol`` (the largest of
-    the residuals and the mean complementarity, relative to the data's scale), 2 stalled at
-    rounding level before ``tol``, 0 iteration limit, -1 a failed factorization. ``act`` (2n:
-    +1 upper, -1 lower; bounds then rate rows) and ``ract`` (general rows) mark the rows whose
-    slack is below their multiplier: the active set the iterate points to; a soft row
-    (``penalty`` finite, slack curvature ``eps``) whose t is above its multiplier over ``max(1, penalty)``
-    is ``VIOLATED``. ``kdiag``, ``koff`` are work arrays shaped like ``diag``, ``off``."""
+             penalty, eps, rdiag, roff, polish):
+    """Returns ``(status, δ, act, ract, iterations, row multipliers, face solves)``: status 1
+    solved to ``tol`` (the largest of the residuals and the mean complementarity, relative to the
+    data's scale), 2 stalled at rounding level before ``tol``, 0 iteration limit, -1 a failed
+    factorization, ``POLISHED`` (below). ``act`` (2n: +1 upper, -1 lower; bounds then rate rows)
+    and ``ract`` (general rows) mark the rows whose slack is below their multiplier: the active
+    set the iterate points to; a soft row (``penalty`` finite, slack curvature ``eps``) whose t
+    is above its multiplier over ``max(1, penalty)`` is ``VIOLATED``. ``kdiag``, ``koff`` (and
+    ``rdiag``, ``roff``) are work arrays shaped like ``diag``, ``off``.
+
+    ``polish`` (soft rows): from the first iterate within ``LOOSE`` on, every iterate's
+    classification is polished to the penalty QP's exact solution (:func:`polish_soft`) until
+    one succeeds, which is returned with status ``POLISHED``, its row multipliers and the face
+    solves spent. With a large μ the error is measured on μ's scale, so an iterate within the
+    tolerance can still misclassify bounds whose multipliers are of g's size, and the
+    iterations after it, which drive the complementarity down, can lose the dual residual to
+    rounding in the block factorization (its weights span 20 orders of magnitude); the exact
+    solution lies between the two (on the bearing cone's penalty QPs at μ = 6e6, 3 to 7
+    iterations after the first within ``LOOSE``)."""
     soft = penalty < np.inf
     if not soft:
         eps = 0.0
@@ -114,7 +214,7 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         kdiag[:] = diag
         koff[:] = off
         if not blocks.cholesky(kdiag, koff, colptr, rows, slot, size, np.bool_(False)):
-            return -1, x, act, ract, 0
+            return -1, x, act, ract, 0, np.zeros(nr), 0
         rhs = np.empty((F, b))
         for k in range(F):
             for l in range(b):
@@ -123,13 +223,32 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         for k in range(F):
             for l in range(b):
                 x[zindex[k, l]] = rhs[k, l]
-        return 1, x, act, ract, 0
+        return 1, x, act, ract, 0, np.zeros(nr), 0
     scale_g = 1.0
     for i in range(n):
         scale_g = max(scale_g, abs(g[i]))
     scale_b = 1.0
     for r in range(m):
         scale_b = max(scale_b, abs(low[r]))
+    # the complementarity's scale: g's (a soft row's μ would let bounds whose multipliers are of
+    # g's size look converged while their slacks and multipliers still point both ways)
+    scale_c = scale_g
+    unit = np.ones(m)  # each row's units (soft QPs' classification)
+    if soft:
+        reach = 0.0
+        for i in range(n):
+            if np.isfinite(hi[i] - lo[i]):
+                reach = max(reach, hi[i] - lo[i])
+        reach = reach if reach > 0.0 else 1.0
+        for r in range(m):
+            kind, i = rkind[r], rindex[r]
+            span = (hi[i] - lo[i]) if kind <= 1 else ((dhi[i] - dlo[i]) if kind <= 3 else np.inf)
+            if kind == 4:
+                largest = 0.0
+                for t in range(rind[i], rind[i + 1]):
+                    largest = max(largest, abs(rdat[t]))
+                span = largest * reach
+            unit[r] = span if np.isfinite(span) and span > 0.0 else reach
     s = np.empty(m)
     y = np.ones(m)
     for r in range(m):
@@ -157,6 +276,7 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
     dy_a = np.empty(m)
     # Woodbury data of the general rows
     Y = np.empty((ng, F, b))
+    target = np.empty((F, b))
     M = np.empty((ng, ng))
     cw = np.empty(ng)
     sigma = 0.0
@@ -164,6 +284,8 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
     stalled = 0
     status = 0
     it = 0
+    attempting = False
+    faces = 0
     for it in range(max_iterations):  # noqa: B007 - the count is returned
         for k in range(F):
             for l in range(b):
@@ -198,7 +320,15 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
         for r in range(m):
             res_p = max(res_p, abs(rp[r]))
         mu /= m + ns
-        err = max(res_d / scale_g, res_p / scale_b, mu / scale_g)
+        err = max(res_d / scale_g, res_p / scale_b, mu / (scale_c if soft else scale_g))
+        if polish and soft and (attempting or err <= LOOSE):
+            attempting = True
+            _classify(m, first_general, soft, penalty, s, y, st, w, rkind, rindex, n, act, ract, unit, scale_c)
+            ok, step, act2, ract2, rmult, f = polish_soft(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat,
+                                                          ru, act, ract, rdiag, roff, penalty, eps, x)
+            faces += f
+            if ok:
+                return POLISHED, step, act2, ract2, it, rmult, faces
         if err <= tol:
             status = 1
             break
@@ -270,23 +400,19 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
                 for l in range(b):
                     i = zindex[k, l]
                     rhs[k, l] = -rd[i] + At[i]
-            blocks.solve(kdiag, koff, colptr, rows, size, rhs)
-            if ng > 0:
-                for p in range(ng):
-                    row = rindex[first_general + p]
-                    acc = 0.0
-                    for t in range(rind[row], rind[row + 1]):
-                        c = ridx[t]
-                        acc += rdat[t] * rhs[block_of[c], local_of[c]]
-                    cw[p] = acc
-                _small_solve(M, ng, cw)
-                for p in range(ng):
-                    for k in range(F):
-                        for l in range(b):
-                            rhs[k, l] -= cw[p] * Y[p, k, l]
+            if soft:
+                target[:] = rhs
+            _solve_reduced(kdiag, koff, colptr, rows, size, rhs, ng, rindex, first_general, rind, ridx, rdat,
+                           block_of, local_of, M, cw, Y)
             for k in range(F):
                 for l in range(b):
                     dx[zindex[k, l]] = rhs[k, l]
+            if soft:  # μ's scale: rounding in the factor grows with the weights, and is refined away
+                for _ in range(REFINEMENTS):
+                    if not _refine(diag, off, colptr, rows, structural, zindex, aind, aidx, adat, sig, m, target,
+                                   dx, rhs, kdiag, koff, size, ng, rindex, first_general, rind, ridx, rdat, block_of,
+                                   local_of, M, cw, Y, xb, Hx):
+                        break
             for r in range(m):
                 cc = -s[r] * y[r]
                 if phase == 1:
@@ -331,21 +457,5 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
             tv[p] += a_p * dt[p]
             st[p] += a_p * dst[p]
             w[p] += a_d * dw[p]
-    for r in range(m):
-        # t against its multiplier w as a fraction of the penalty (w in [0, μ]; unscaled, a
-        # large μ hid positive slacks behind multipliers still far from zero at the loose tolerance)
-        if r >= first_general and soft and st[r - first_general] * max(1.0, penalty) > w[r - first_general]:
-            ract[rindex[r]] = VIOLATED
-        elif s[r] < y[r]:
-            kind, i = rkind[r], rindex[r]
-            if kind == 4:
-                ract[i] = 1
-            elif kind == 0:
-                act[i] = -1
-            elif kind == 1:
-                act[i] = 1
-            elif kind == 2:
-                act[n + i] = -1
-            else:
-                act[n + i] = 1
-    return status, x, act, ract, it
+    _classify(m, first_general, soft, penalty, s, y, st, w, rkind, rindex, n, act, ract, unit, scale_c)
+    return status, x, act, ract, it, np.zeros(nr), faces

@@ -54,10 +54,12 @@ class BlockRoute:
         self.declined = 0  # consecutive QPs with violated soft rows this route declined
 
     def reset(self) -> None:
-        """Forget the previous QP's working set (a new SCP run starts without a prediction)."""
+        """Forget the previous QP's working set and the fallback's solvers (a new SCP run starts
+        without a prediction, and its answer does not depend on the runs before it)."""
         self.act = None
         self.ract_by_origin = _NO_ACTIVE_ROWS
         self.declined = 0
+        self.fallback_store.clear()
 
     def _work(self, layout):
         if self.work is None or self.work[0] is not layout:

@@ -25,6 +25,10 @@ class DaqpRoute:
         self.daqp = daqp
         self.sense = None
 
+    def reset(self) -> None:
+        """Forget the previous QP's active set: a new SCP run starts cold, as a fresh process does."""
+        self.sense = None
+
     def solve(self, step_qp) -> QPResult:
         """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) with DAQP: a
         :class:`~relaxmpc.qp.QPResult`."""

@@ -43,6 +43,11 @@ class PiqpRoute:
         self.solver = None
         self.key = None
 
+    def reset(self) -> None:
+        """Drop the solver: a new SCP run sets it up afresh (an update in place keeps the previous
+        data's scaling, and the next run's steps differed from a fresh run's at 1e-12)."""
+        self.solver, self.key = None, None
+
     def solve(self, step_qp) -> QPResult:
         """Solve a :class:`~relaxmpc.qp.StepQP` (or a :class:`~relaxmpc.qp.QP`) with PIQP: a
         :class:`~relaxmpc.qp.QPResult`."""
