@@ -172,3 +172,34 @@ def test_a_library_route_answers_a_new_run_as_a_fresh_solver_does():
     again = used.solve(second).z
     fresh = ROUTES["piqp"].factory().solve(second).z
     assert np.array_equal(again, fresh)
+
+
+def test_after_failed_attempts_the_chain_tries_again_at_doubling_intervals(monkeypatch):
+    """QPs whose soft rows are violated and on which the compiled methods fail go to the fallback;
+    after two such failures in a row the fallback takes the next 1, then 2, 4, ... QPs first, and
+    the compiled methods try again in between (before, they never did while the rows stayed
+    violated: a run's later QPs, which they solve, all went to PIQP). Hand-worked QP of the test
+    above: δ = (-0.5, 0) either way."""
+    import numpy as np
+
+    from relaxmpc.kernels import chain
+    from relaxmpc.qp import get_solver
+
+    real, attempts = chain.step_qp, []
+
+    def failing_first(*args):
+        attempts.append(len(calls) - 1)
+        out = real(*args)
+        return (chain.FAILED,) + out[1:] if len(attempts) <= 4 else out
+
+    monkeypatch.setattr(chain, "step_qp", failing_first)
+    solver = get_solver("block", ("skip-test",), {})
+    calls = []
+    for k in range(12):
+        calls.append(k)
+        out = solver.solve(_one_follower_qp([0.0, 0.0], [1.0, 0.0], -1.0, 1.0))
+        assert out.success and np.allclose(out.z[:2], [-0.5, 0.0], atol=1e-9)
+        calls[-1] = out.route
+    # attempts at QPs 0, 1 (two failures), 3 (after 1 skipped), 6 (after 2), then 11 (after 4) succeeds
+    assert attempts == [0, 1, 3, 6, 11]
+    assert calls[:11] == ["piqp"] * 11 and calls[11] == "block-activeset"

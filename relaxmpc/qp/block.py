@@ -27,7 +27,8 @@ ROUTE_OF_PATH = {chain.CLOSED_FORM: "block-activeset", chain.ACTIVE_SET: "block-
 
 
 _NO_ACTIVE_ROWS = np.zeros(0, np.int8)
-SKIP_AFTER = 2  # consecutive declines from violated soft rows after which the fallback goes first
+SKIP_AFTER = 2  # consecutive declines from violated soft rows after which the fallback goes first ...
+MAX_SKIP = 16  # ... for 1, 2, 4, ... QPs (at most this many) before the next compiled attempt
 
 _NO_ROWS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
             np.zeros(0, np.int8))
@@ -52,13 +53,14 @@ class BlockRoute:
         self.work = None
         self.fallback_store: dict = {}
         self.declined = 0  # consecutive QPs with violated soft rows this route declined
+        self.skipping = 0  # QPs the fallback takes first before the next compiled attempt
 
     def reset(self) -> None:
         """Forget the previous QP's working set and the fallback's solvers (a new SCP run starts
         without a prediction, and its answer does not depend on the runs before it)."""
         self.act = None
         self.ract_by_origin = _NO_ACTIVE_ROWS
-        self.declined = 0
+        self.declined = self.skipping = 0
         self.fallback_store.clear()
 
     def _work(self, layout):
@@ -82,10 +84,13 @@ class BlockRoute:
             return self._decline(qp, start, "an l1 cost term's rows (never hard)")
         violated = qp.n_rows > 0 and qp.soft and bool(np.any(qp.upper < 0.0))
         if not violated:
-            self.declined = 0
-        elif self.declined >= SKIP_AFTER and self.fallback is not None:
-            # the last QPs from violated rows had no hard solution the penalty QP shares: while
-            # the rows stay violated, the fallback takes them without a compiled attempt
+            self.declined = self.skipping = 0
+        elif self.skipping > 0 and self.fallback is not None:
+            # the last compiled attempts at QPs from violated rows failed: while the rows stay
+            # violated, the fallback takes the next ones first, then a compiled attempt again
+            # (the penalty and the linearization move, and the attempts that fail are the
+            # expensive ones: each skip doubles the next, up to MAX_SKIP)
+            self.skipping -= 1
             return self._decline(qp, start, "violated soft rows, as in the previous QPs", count=False)
         lay = qp.H.layout
         layt, fdiag, rdiag, kdiag, foff, roff, koff, inf, minus_inf, no_act = self._work(lay)
@@ -117,7 +122,7 @@ class BlockRoute:
             True, float(qp.penalty) if nr and qp.soft else np.inf, float(qp.slack_curvature))
         if path == chain.FAILED:
             return self._decline(qp, start, "every compiled method failed", faces + its, count=violated)
-        self.declined = 0
+        self.declined = self.skipping = 0
         self.act = None if path == chain.CLOSED_FORM else act2
         if nr:
             known = np.zeros(int(origin.max()) + 1, np.int8)
@@ -130,6 +135,8 @@ class BlockRoute:
         self.act = None
         if count:
             self.declined += 1
+            if self.declined >= SKIP_AFTER:
+                self.skipping = min(2 ** (self.declined - SKIP_AFTER), MAX_SKIP)
         if self.fallback is None:
             wall = time.perf_counter() - start
             return QPResult(None, "solver_error", iterations, wall, f"{self.name} declined: {why}", wall_time=wall,
