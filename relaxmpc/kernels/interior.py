@@ -125,8 +125,7 @@ def _classify(m, first_general, soft, penalty, s, y, st, w, rkind, rindex, n, ac
     for r in range(m):
         # t against its multiplier w as a fraction of the penalty (w in [0, μ]; unscaled, a
         # large μ hid positive slacks behind multipliers still far from zero at the loose tolerance)
-        if r >= first_general and soft and st[r - first_general] * max(1.0, penalty) > \
-                w[r - first_general] * (unit[r] if soft else 1.0):
+        if r >= first_general and soft and st[r - first_general] * max(1.0, penalty) > w[r - first_general] * unit[r]:
             ract[rindex[r]] = VIOLATED
         elif (s[r] * scale_c < y[r] * unit[r]) if soft else (s[r] < y[r]):
             kind, i = rkind[r], rindex[r]
@@ -157,12 +156,13 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
     ``polish`` (soft rows): from the first iterate within ``LOOSE`` on, every iterate's
     classification is polished to the penalty QP's exact solution (:func:`polish_soft`) until
     one succeeds, which is returned with status ``POLISHED``, its row multipliers and the face
-    solves spent. With a large μ the error is measured on μ's scale, so an iterate within the
-    tolerance can still misclassify bounds whose multipliers are of g's size, and the
-    iterations after it, which drive the complementarity down, can lose the dual residual to
-    rounding in the block factorization (its weights span 20 orders of magnitude); the exact
-    solution lies between the two (on the bearing cone's penalty QPs at μ = 6e6, 3 to 7
-    iterations after the first within ``LOOSE``)."""
+    solves spent. A soft QP's scales need care once μ has grown (1e4-1e7 on infeasible states):
+    the residuals are on μ's scale while some bounds' multipliers are of g's size, and the
+    block factorization's weights span 20 orders of magnitude. So its complementarity is
+    measured on g's scale (``scale_c``), its Newton steps are refined (:func:`_refine`: their
+    residual had grown from 1e-16 to 1e-6 of μ's scale), and its classification reads each
+    slack in its row's units. On the bearing cone's penalty QPs at μ = 6e6 an iterate 3 to 7
+    past the first within ``LOOSE`` polishes; before these, neither run's end point did."""
     soft = penalty < np.inf
     if not soft:
         eps = 0.0
