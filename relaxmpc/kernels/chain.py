@@ -98,6 +98,7 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
     keep = np.zeros(nr, np.bool_)
     for r in range(nr):
         keep[r] = ract[r] != 0 or ru[r] < 0.0
+    ract = ract.copy()  # updated round by round, the caller's left as it is
     n = g.size
     faces, its = 0, 0
     scale = 1.0
@@ -130,7 +131,6 @@ def step_qp(diag, off, fdiag, foff, lay, g, lo, hi, dlo, dhi, width, rind, ridx,
             return path, step, act2, ract_out, rmult, faces, its
         # the next round starts from this one's working set and classification of its rows
         act, has_act = act2, np.bool_(path != CLOSED_FORM)
-        ract = ract.copy()
         for q in range(su.size):
             ract[index[q]] = sract[q]
     return FAILED, np.zeros(n), act, ract, np.zeros(nr), faces, its

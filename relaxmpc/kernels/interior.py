@@ -78,17 +78,17 @@ def _solve_reduced(kdiag, koff, colptr, rows, size, rhs, ng, rindex, first_gener
 
 @njit
 def _refine(diag, off, colptr, rows, structural, zindex, aind, aidx, adat, sig, m, target, dx, work, kdiag, koff,
-            size, ng, rindex, first_general, rind, ridx, rdat, block_of, local_of, M, cw, Y, xb, Hx):
+            size, ng, rindex, first_general, rind, ridx, rdat, block_of, local_of, M, cw, Y, xb, Hx, flat):
     """One step of iterative refinement of ``(H + AᵀΣA) dx = target``: the residual, computed
     from H and the rows themselves, solved with the same factor and added to dx. Whether it
-    changed dx (False: the residual is at rounding level)."""
+    changed dx (False: the residual is at rounding level). ``work``, ``xb``, ``Hx`` (block
+    shaped) and ``flat`` (n) are work arrays."""
     F, b = target.shape[0], target.shape[1]
     for k in range(F):
         for l in range(b):
             xb[k, l] = dx[zindex[k, l]]
     blocks.product(diag, off, colptr, rows, structural, xb, Hx)
-    n = dx.size
-    flat = np.zeros(n)
+    flat[:] = 0.0
     for r in range(m):
         v = 0.0
         for t in range(aind[r], aind[r + 1]):
@@ -411,7 +411,7 @@ def solve_qp(diag, off, lay, g, lo, hi, dlo, dhi, width, rind, ridx, rdat, ru, k
                 for _ in range(REFINEMENTS):
                     if not _refine(diag, off, colptr, rows, structural, zindex, aind, aidx, adat, sig, m, target,
                                    dx, rhs, kdiag, koff, size, ng, rindex, first_general, rind, ridx, rdat, block_of,
-                                   local_of, M, cw, Y, xb, Hx):
+                                   local_of, M, cw, Y, xb, Hx, At):  # (At is free until the next phase)
                         break
             for r in range(m):
                 cc = -s[r] * y[r]
