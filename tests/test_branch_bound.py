@@ -254,6 +254,22 @@ def test_a_time_limited_certificate_is_not_optimal_and_keeps_its_bound():
     assert result.stats["lower_bound"] <= 49.0153372  # the proven optimum (Gurobi, SCIP, moment2)
 
 
+def test_tightening_is_decided_by_node_solves_not_by_a_longer_time_limit():
+    # hand-worked from the measured five-robot t = 0 problem: a round of 64 bound solves (8 s
+    # estimated), node solves of 31 ms, 2.3 % at the root: branching, whatever the limit
+    worth = bb._worth_tightening
+    assert not worth(8.0, 0.031, 9.9, 0.023) and not worth(8.0, 0.031, 59.9, 0.023)
+    assert worth(8.0, 0.031, 9.9, 0.20)  # 20 % below J (a steady sample): one round, as it fits
+    assert not worth(8.0, 0.031, 7.0, 0.20)  # ... unless it does not fit
+    assert worth(1.8, 0.0139, 10.0, 0.021)  # N = 3, t = 0: 128 node solves, cheap
+    assert not worth(1.8, 0.0139, 6.0, 0.021)  # ... but not under a quarter of 6 s
+    rng = np.random.default_rng(5)
+    for _ in range(200):  # once a round fits a quarter of the time left, more time changes nothing
+        round_time, node_time, gap = rng.uniform(0.01, 10), rng.uniform(1e-3, 0.1), rng.uniform(0, 0.3)
+        left = 4 * round_time * rng.uniform(1.001, 2.0)
+        assert worth(round_time, node_time, left, gap) == worth(round_time, node_time, 100 * left, gap)
+
+
 def test_what_the_branch_and_bound_cannot_hold_is_refused_by_name():
     problem = rm.paper.paper_problem("distance").with_constraints(rm.MinimumDistance(0.5))
     with pytest.raises(rm.UnsupportedProblemError, match="minimum-distance"):

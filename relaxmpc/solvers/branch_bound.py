@@ -44,11 +44,12 @@ one residual ``t`` per edge and predicted step. Per node (a box of inputs):
    bound is 0, and the proof takes about 60 nodes instead of about 30 s.
 5. **Optimization-based bound tightening** (``obbt_rounds``): before a node is split, each input's
    range over the lifted relaxation with ``J <= J_best`` (:meth:`~relaxmpc.solvers.lifted.LiftedRelaxation.tighten`), in
-   rounds while a round shrinks the box by a fifth, when a round costs under a quarter of the time
-   left, or fits in it and the node's bound is more than :data:`OBBT_WIDE_GAP` below J
-   (``_worth_tightening``). On a steady closed-loop sample, where J is nearly flat along one
-   direction (the formation turning about the leader), this shrinks the whole box around the
-   optimum and certifies it in 2-6 nodes where branching alone left the bound at 0 after 20 000.
+   rounds while a round shrinks the box by a fifth, when a round is cheap (under a quarter of the
+   time left and under :data:`OBBT_CHEAP_NODES` node solves), or fits in the time left and the
+   node's bound is more than :data:`OBBT_WIDE_GAP` below J (``_worth_tightening``). On a steady
+   closed-loop sample, where J is nearly flat along one direction (the formation turning about the
+   leader), this shrinks the whole box around the optimum and certifies it in 2-6 nodes where
+   branching alone left the bound at 0 after 20 000.
 
 The search is best-first, branching on the input whose interval contributes most to the
 underestimation (split at the node's minimizer when it is inside the middle 60 %, else at the
@@ -566,7 +567,8 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
             break
         heapq.heappop(heap)
         if relaxation is not None and settings.obbt_rounds and not node.tightened and _worth_tightening(
-                relaxation.round_time, stop_at - time.perf_counter(), relative_gap(best_J, node.bound)):
+                relaxation.round_time, relaxation.mean_solve_time, stop_at - time.perf_counter(),
+                relative_gap(best_J, node.bound)):
             node = _tightened(q, relaxation, node, best_J, settings, stop_at, closed)
             nodes += 1
             if node is None:
@@ -630,19 +632,26 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
 
 
 OBBT_WIDE_GAP = 0.05  # a node this far below J (relative) is tightened even when a round is costly
+OBBT_CHEAP_NODES = 200  # a round costing less than this many node solves is cheap (N = 3: 35-128; N = 5: 256 and more)
 
 
-def _worth_tightening(round_time: float, time_left: float, gap: float) -> bool:
-    """Whether to tighten a node before splitting it: always when a round (2n solves of the
-    relaxation) costs under a quarter of the time left; when it costs more but fits, only if the
-    node's bound is more than :data:`OBBT_WIDE_GAP` below J. A bound within a few percent of J is
-    one that branching closes (the five-robot t = 0 problem: 2.3 % at the root, proven in about 240
-    nodes, where a 6 s round would not have closed it), a wider one a steady sample's nearly flat J,
-    where branching stalls and one round certifies (five-robot k = 100: 20 % at the root, proven
-    after one round in 7 s)."""
-    if round_time < time_left / 4:
+def _worth_tightening(round_time: float, node_time: float, time_left: float, gap: float) -> bool:
+    """Whether to tighten a node before splitting it (a round: 2n solves of the relaxation, each
+    carrying the cutoff's cone). Never when the round would not finish in the time left; always
+    when it is cheap, under a quarter of the time left and under :data:`OBBT_CHEAP_NODES` node
+    solves; otherwise only if the node's bound is more than :data:`OBBT_WIDE_GAP` below J. A
+    bound within a few percent of J is one that branching closes: the five-robot t = 0 problem,
+    2.3 % at the root, is proven in about 240 nodes (10 s), where rounds at 64 solves of about 55
+    ms each took 40 s; a wider one is a steady sample's nearly flat J, where branching stalls and
+    one round certifies (five-robot k = 100: 20 % at the root, proven after one round in 7-9 s,
+    open after 1,300 nodes and 60 s without). The cheap case is set by node solves, not by the
+    time limit alone, so that a longer limit never makes a proof slower (it did: at N = 5 the
+    60 s default tightened where 10 s branched)."""
+    if round_time >= time_left:
+        return False
+    if round_time < time_left / 4 and round_time < OBBT_CHEAP_NODES * node_time:
         return True
-    return round_time < time_left and gap > OBBT_WIDE_GAP
+    return gap > OBBT_WIDE_GAP
 
 
 def _tightened(q: Quartic, relaxation: LiftedRelaxation, node: Node, cutoff: float, settings, stop_at: float,
