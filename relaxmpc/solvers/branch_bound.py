@@ -632,7 +632,7 @@ def branch_and_bound(problem, settings: BranchBoundSettings = BranchBoundSetting
 
 
 OBBT_WIDE_GAP = 0.05  # a node this far below J (relative) is tightened even when a round is costly
-OBBT_CHEAP_NODES = 200  # a round costing less than this many node solves is cheap (N = 3: 35-128; N = 5: 256 and more)
+OBBT_CHEAP_NODES = 200  # a round under this many node solves is cheap (estimated before one has run: 2n x 4)
 
 
 def _worth_tightening(round_time: float, node_time: float, time_left: float, gap: float) -> bool:
