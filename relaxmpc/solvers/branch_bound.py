@@ -645,8 +645,8 @@ def _worth_tightening(round_time: float, node_time: float, time_left: float, gap
     ms each took 40 s; a wider one is a steady sample's nearly flat J, where branching stalls and
     one round certifies (five-robot k = 100: 20 % at the root, proven after one round in 7-9 s,
     open after 1,300 nodes and 60 s without). The cheap case is set by node solves, not by the
-    time limit alone, so that a longer limit never makes a proof slower (it did: at N = 5 the
-    60 s default tightened where 10 s branched)."""
+    time limit alone, so that a longer limit does not turn a proof by branching into a costlier
+    one by tightening (it did: at N = 5 the 60 s default tightened where 10 s branched)."""
     if round_time >= time_left:
         return False
     if round_time < time_left / 4 and round_time < OBBT_CHEAP_NODES * node_time:
