@@ -56,13 +56,12 @@ def _henneberg(n: int, rng) -> list:
 
 
 def _braced(n: int) -> list:
+    """The grid's edges (right and down neighbours) and each cell's diagonal, sorted."""
     cols = int(np.ceil(np.sqrt(n)))
-    edges = set()
+    edges = []
     for i in range(n):
-        r, c = divmod(i, cols)
-        for j in (i + 1 if c + 1 < cols else -1, i + cols, i + cols + 1 if c + 1 < cols else -1):
-            if 0 <= j < n and j != i:
-                edges.add((i, j))
+        right = i % cols + 1 < cols
+        edges += [(i, j) for j, keep in ((i + 1, right), (i + cols, True), (i + cols + 1, right)) if keep and j < n]
     return sorted(edges)
 
 
