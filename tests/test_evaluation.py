@@ -602,3 +602,37 @@ def test_layout_grows_when_a_user_term_couples_new_followers():
     assert lay.pair_slot(0, 1) >= 0 and lay.pair_slot(2, 4) < 0
     grown = block_layout(5, 2, 3, ((0, 1), (2, 4)))
     assert grown.pair_slot(2, 4) >= 0
+
+
+def _kernel_signatures() -> dict:
+    from relaxmpc import kernels
+    import importlib
+    import pkgutil
+
+    out = {}
+    for info in pkgutil.iter_modules(kernels.__path__):
+        module = importlib.import_module(f"relaxmpc.kernels.{info.name}")
+        for name, obj in vars(module).items():
+            if hasattr(obj, "signatures") and hasattr(obj, "py_func"):
+                out[(info.name, name)] = list(obj.signatures)
+    return out
+
+
+def test_a_pickled_problem_runs_the_kernels_compiled_for_the_original():
+    """A pool or Dask worker receives its problem through pickle, which gives back every array
+    writable: the problem's own read-only arrays, and those of the compiled program it caches.
+    The kernels must see the same types as for the original, or each one compiles again (a new
+    signature, about a minute on this machine's whole chain); the answer is the same bit for bit."""
+    import pickle
+
+    problem = transient_problem(grid_formation(6), 3, prediction_horizon=10)
+    before_solve = pickle.loads(pickle.dumps(problem))  # a fresh program built from writable arrays
+    first = rm.solve(problem, method="scp-local")
+    signatures = _kernel_signatures()
+    if not any(signatures.values()):
+        pytest.skip("the kernels run interpreted (RELAXMPC_JIT=off)")
+    after_solve = pickle.loads(pickle.dumps(problem))  # with its cached program
+    for copy in (before_solve, after_solve):
+        again = rm.solve(copy, method="scp-local")
+        assert again.objective == first.objective and np.array_equal(again.inputs, first.inputs)
+        assert _kernel_signatures() == signatures

@@ -186,10 +186,24 @@ class Program:
         self.costs = (*self._entries, slot, self.rate_weight, self.magnitude_weight)
         self.lay = (lay.zindex, lay.block_of, lay.local_of, lay.position, lay.colptr, lay.rows, lay.slot,
                     lay.structural)
+        self._freeze()
         self.compiled = not self.user_costs and not self.user_rows and not self.l1_parts and kind != K.GIVEN
         self._scratch = None
         self.b = nu * Nc
         self.S_shape = (Np, F, 2, self.b) if kind != K.SINGLE_INTEGRATOR else (1, 1, 2, 1)
+
+    def _freeze(self) -> None:
+        """Every array the kernels read made read-only: one compiled specialization whatever the
+        flags of the problem's own arrays. Each mix of flags is a new signature of every kernel,
+        about a minute to compile: a problem whose arrays were read-only and its copy through
+        pickle (writable again), as a pool or Dask worker receives it, compiled twice."""
+        self.model, self.costs, self.lim, self.rows, self.prows, self.irows, self.lay = (
+            _read_only(t) for t in (self.model, self.costs, self.lim, self.rows, self.prows, self.irows, self.lay))
+        self.previous = self.model[8]
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._freeze()  # unpickled arrays are writable
 
     # ---------------------------------------------------------------- evaluation
     def new_positions(self) -> np.ndarray:
@@ -251,6 +265,17 @@ def _one_sided(A, lower, upper):
     up, lo = np.isfinite(upper), np.isfinite(lower)
     rows = sp.vstack([A[np.flatnonzero(up)], -A[np.flatnonzero(lo)]], format="csr")
     return rows, np.concatenate([np.asarray(upper, float)[up], -np.asarray(lower, float)[lo]])
+
+
+def _read_only(arrays: tuple) -> tuple:
+    """The tuple with each array a read-only view of itself (other entries as they are)."""
+    out = []
+    for a in arrays:
+        if isinstance(a, np.ndarray) and a.flags.writeable:
+            a = a.view()
+            a.flags.writeable = False
+        out.append(a)
+    return tuple(out)
 
 
 def _stack_rows(parts: list, width: int) -> tuple:
