@@ -605,9 +605,10 @@ def test_layout_grows_when_a_user_term_couples_new_followers():
 
 
 def _kernel_signatures() -> dict:
-    from relaxmpc import kernels
     import importlib
     import pkgutil
+
+    from relaxmpc import kernels
 
     out = {}
     for info in pkgutil.iter_modules(kernels.__path__):

@@ -36,9 +36,11 @@ with ``J <= cutoff``, each end again a weak-duality bound).
 Costs, as measured: the residual rows are kept on their structural nonzeros (a dense row per
 residual was three times as many entries at N = 5, and Clarabel's factorization paid for every
 one), one Clarabel solver per relaxation is updated in place from box to box (the pattern never
-changes), the tightening's solves stop at a looser tolerance (:data:`OBBT_TOL`) and skip an end that
-an earlier solve's relaxed point already reaches (:data:`OBBT_REACHED`), and the exact arithmetic is
-GMP's (3-4 times as fast as :class:`fractions.Fraction` here).
+changes), its KKT solves are not refined iteratively (40 % of an iteration; every bound is one of
+weak duality, valid from any multipliers), the tightening's solves stop at a looser tolerance
+(:data:`OBBT_TOL`) and skip an end that an earlier solve's relaxed point already reaches
+(:data:`OBBT_REACHED`), and the exact arithmetic is GMP's (3-4 times as fast as
+:class:`fractions.Fraction` here).
 
 Measured (``benchmarks/certify/``): at the root of the paper's t = 0 problem the bound is 47.98 against
 J = 49.0153, where the per-residual underestimators give 0 (and 46.7 after 12 000 nodes); on a steady
@@ -56,7 +58,9 @@ from functools import cached_property
 import numpy as np
 from gmpy2 import mpq as Rational  # GMP rationals: the exact bounds' arithmetic (3-4x faster than fractions.Fraction)
 
-OBBT_REACHED = 1e-6  # an input's end within this fraction of its width from a relaxed point is reached
+# an input's end within this fraction of its width from a relaxed point is reached (its solve could move it
+# by no more); at 1e-6 the unrefined solves' points rarely count (paper t = 0: 96 solves, 73 at 1e-3)
+OBBT_REACHED = 1e-3
 OBBT_TOL = 1e-6  # Clarabel's gap and feasibility tolerances in the tightening's solves
 
 
@@ -544,12 +548,20 @@ def reduced_cost_box(node: LiftedNode, cutoff: float):
 def _clarabel_settings(tolerance: float | None = None):
     """Clarabel's settings for the relaxation's solves: quiet, at most 60 iterations, one thread
     (the branch and bound is serial), no presolve and zeros kept (a solver's data is updated in
-    place, with the same pattern); ``tolerance`` replaces its gap and feasibility stops."""
+    place, with the same pattern), no iterative refinement of the KKT solves; ``tolerance``
+    replaces its gap and feasibility stops.
+
+    The refinement is off because every bound is one of weak duality from whatever multipliers
+    the solver returns, so a solve needs only to be good, not refined. Measured on the same
+    relaxations in one process, it took 40 % of each iteration (N = 3 tightening solve: 0.50 ->
+    0.33 ms an iteration, 15.4 -> 13.7 iterations; N = 5 node solve: 2.3 -> 1.4 ms, 14.5
+    iterations either way, the same objective to ten digits)."""
     import clarabel
 
     settings = clarabel.DefaultSettings()
     settings.verbose, settings.max_iter, settings.max_threads = False, 60, 1
     settings.presolve_enable, settings.input_sparse_dropzeros = False, False
+    settings.iterative_refinement_enable = False
     if tolerance is not None:
         settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
     return settings
