@@ -66,9 +66,10 @@ tightening (interval propagation, reduced costs, optimization-based), each with 
 its rounding.
 
 Measured (``benchmarks/certify/``, 10 s, one thread): all 400 samples of the two Table II closed
-loops proven (median 1.9 s CPU, at most 5.7 s), the paper's t = 0 problem in 0.4-0.7 s, the
-five-robot t = 0 in 5.4-8.6 s (the machine's speed varied that much), 32 of the five-robot loop's
-200 samples within 10 s each.
+loops proven (median 1.7 s CPU, at most 5.4 s), the paper's t = 0 problem in 0.41-0.44 s (Gurobi
+0.33-0.36 s), the five-robot t = 0 in 6.8 s (Gurobi 2.0 s), in a slow period of the machine (its
+speed varies about twofold in a day); 32 of the five-robot loop's 200 samples within 10 s each in
+a fast period, before the relaxation's solves dropped Clarabel's iterative refinement.
 """
 
 from __future__ import annotations
