@@ -92,7 +92,6 @@ class Program:
         applied = applied_index(Np, Nc).astype(np.int64)
         leader = np.ascontiguousarray(p.leader_positions, dtype=float)
         self.model = (kind, float(Te), hold, applied, p0, theta0, leader, drift, previous, nu)
-        self.previous = previous
         # ---------------------------------------------------------------- costs
         entries = []  # (kind, a, b, weight, p0, p1)
         w_rate = w_mag = 0.0
@@ -199,7 +198,7 @@ class Program:
         pickle (writable again), as a pool or Dask worker receives it, compiled twice."""
         self.model, self.costs, self.lim, self.rows, self.prows, self.irows, self.lay = (
             _read_only(t) for t in (self.model, self.costs, self.lim, self.rows, self.prows, self.irows, self.lay))
-        self.previous = self.model[8]
+        self.previous = self.model[8]  # the previous inputs, as the kernels read them
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
